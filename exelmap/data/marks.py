@@ -1,0 +1,57 @@
+"""Mapping of the 15 av2 `LaneMarkType` values to OpenLane-V2's 3-way boundary type.
+
+OpenLane-V2 boundary types: 0 none (a virtual boundary, no paint), 1 solid, 2 dashed.
+
+| av2 `LaneMarkType`                            | left boundary | right boundary |
+|-----------------------------------------------|---------------|----------------|
+| NONE, UNKNOWN                                 | 0             | 0              |
+| SOLID_WHITE/YELLOW/BLUE, DOUBLE_SOLID_*       | 1             | 1              |
+| DASHED_WHITE/YELLOW, DOUBLE_DASH_*            | 2             | 2              |
+| DASH_SOLID_* (dashed left line, solid right)  | 1             | 2              |
+| SOLID_DASH_* (solid left line, dashed right)  | 2             | 1              |
+
+Mixed marks are two parallel lines named from left to right in the lane's direction of travel. What a lane
+"sees" of a boundary is the line nearest to it: the right line of its left boundary and the left line of its
+right boundary. So a DASH_SOLID left boundary is solid for this lane (it may not cross it) while a DASH_SOLID
+right boundary is dashed (it may). UNKNOWN carries no usable type and is mapped to 0 like NONE.
+"""
+
+from __future__ import annotations
+
+from typing import Final, Literal
+
+from av2.map.lane_segment import LaneMarkType
+
+NONE: Final = 0
+SOLID: Final = 1
+DASHED: Final = 2
+
+_BOTH_SIDES: Final[dict[LaneMarkType, int]] = {
+    LaneMarkType.NONE: NONE,
+    LaneMarkType.UNKNOWN: NONE,
+    LaneMarkType.SOLID_WHITE: SOLID,
+    LaneMarkType.SOLID_YELLOW: SOLID,
+    LaneMarkType.SOLID_BLUE: SOLID,
+    LaneMarkType.DOUBLE_SOLID_WHITE: SOLID,
+    LaneMarkType.DOUBLE_SOLID_YELLOW: SOLID,
+    LaneMarkType.DASHED_WHITE: DASHED,
+    LaneMarkType.DASHED_YELLOW: DASHED,
+    LaneMarkType.DOUBLE_DASH_WHITE: DASHED,
+    LaneMarkType.DOUBLE_DASH_YELLOW: DASHED,
+}
+# (line on the left, line on the right) of a mixed mark, in the direction of travel.
+_MIXED: Final[dict[LaneMarkType, tuple[int, int]]] = {
+    LaneMarkType.DASH_SOLID_WHITE: (DASHED, SOLID),
+    LaneMarkType.DASH_SOLID_YELLOW: (DASHED, SOLID),
+    LaneMarkType.SOLID_DASH_WHITE: (SOLID, DASHED),
+    LaneMarkType.SOLID_DASH_YELLOW: (SOLID, DASHED),
+}
+
+
+def boundary_type(mark: LaneMarkType, side: Literal["left", "right"]) -> int:
+    """Return the OpenLane-V2 type (0 none, 1 solid, 2 dashed) of a lane's `side` boundary marked `mark`."""
+    if mark in _MIXED:
+        left_line, right_line = _MIXED[mark]
+        # The line nearest the lane: the right line of its left boundary, the left line of its right boundary.
+        return right_line if side == "left" else left_line
+    return _BOTH_SIDES[mark]

@@ -1,0 +1,306 @@
+"""`exelmap prepare`: AV2 / TbV logs → per-frame lane-segment shards (the dataset every later stage reads).
+
+Per log, once: read and validate the map, resegment it (`exelmap.data.resegment`), read poses and the camera rig.
+Per frame, in one vectorised batch for the whole log: transform, crop to the field of view, resample
+(`exelmap.data.fov`). Output layout (`docs/format.md`):
+
+    DATASET/manifest.json
+    DATASET/maps/<log_id>.parquet     one row per element, city frame
+    DATASET/frames/<log_id>.parquet   one row per frame, elements in the ego frame
+
+Shards are written atomically; a rerun skips logs whose shards carry the same config hash.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from time import perf_counter
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+from tqdm import tqdm
+
+from exelmap import __version__
+from exelmap.data import schema
+from exelmap.data.av2_map import BadElementPolicy, read_log_map
+from exelmap.data.cameras import REFERENCE_CAMERA, RING_CAMERAS, CameraCalibration, image_timestamps, read_rig
+from exelmap.data.elements import LANE, PED_CROSSING
+from exelmap.data.fov import crop_to_fov
+from exelmap.data.logs import LogRef, find_logs
+from exelmap.data.poses import interpolate_poses, nearest_index, read_poses, sample_timestamps
+from exelmap.data.resegment import resegment
+from exelmap.errors import DataError, UsageError
+
+MANIFEST = "manifest.json"
+
+
+@dataclass(frozen=True)
+class PrepareConfig:
+    """Configuration of `prepare`.
+
+    Args:
+        fov_x: half extent of the field of view along ego x (forward), metres.
+        fov_y: half extent along ego y (left), metres.
+        rate_hz: frame rate; OpenLane-V2 samples at 2 Hz.
+        num_points: points per polyline (OpenLane-V2: 10).
+        min_piece_length: cropped pieces with a shorter 2D centerline (metres) are dropped.
+        cameras: cameras recorded per frame.
+        on_bad_element: "fail" fails the log on a bad lane segment or crossing; "drop" drops the element and
+            records a warning. The default is "fail": a silently missing crossing would look like a map change.
+    """
+
+    fov_x: float = 25.0
+    fov_y: float = 25.0
+    rate_hz: float = 2.0
+    num_points: int = 10
+    min_piece_length: float = 1.0
+    cameras: tuple[str, ...] = RING_CAMERAS
+    on_bad_element: BadElementPolicy = "fail"
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict."""
+        d = asdict(self)
+        d["cameras"] = list(self.cameras)
+        return d
+
+    def hash(self) -> str:
+        """Stable 16-hex-digit hash of the config and the schema version."""
+        payload = json.dumps({"config": self.to_dict(), "schema_version": schema.SCHEMA_VERSION}, sort_keys=True)
+        return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+    def validate(self) -> None:
+        """Raise `UsageError` on values that cannot work."""
+        if self.fov_x <= 0 or self.fov_y <= 0:
+            raise UsageError(f"field of view must be positive, got {self.fov_x} x {self.fov_y}")
+        if self.rate_hz <= 0:
+            raise UsageError(f"rate must be positive, got {self.rate_hz}")
+        if self.num_points < 2:
+            raise UsageError(f"num_points must be at least 2, got {self.num_points}")
+        if self.on_bad_element not in ("fail", "drop"):
+            raise UsageError(f"on_bad_element must be 'fail' or 'drop', got {self.on_bad_element!r}")
+
+
+PRESETS: dict[str, PrepareConfig] = {
+    "exelmap": PrepareConfig(),  # the ExelMap paper: ±25 m square, 2 Hz
+    "lanesegnet": PrepareConfig(fov_x=51.2, fov_y=25.6),  # LaneSegNet / OpenLane-V2 range
+}
+
+
+@dataclass
+class LogResult:
+    """Outcome for one log: status "ok", "skipped" (already done with this config) or "failed"."""
+
+    log_id: str
+    split: str | None
+    status: str
+    reason: str | None = None
+    counts: dict[str, int] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+@dataclass
+class PrepareSummary:
+    """What `prepare` did."""
+
+    out: Path
+    config: PrepareConfig
+    results: list[LogResult]
+    seconds: float
+
+    @property
+    def failed(self) -> list[LogResult]:
+        return [r for r in self.results if r.status == "failed"]
+
+    def total(self, key: str) -> int:
+        return sum(r.counts.get(key, 0) for r in self.results if r.status != "failed")
+
+
+def shard_paths(out: Path, log_id: str) -> tuple[Path, Path]:
+    """`(maps, frames)` shard paths of a log."""
+    return out / "maps" / f"{log_id}.parquet", out / "frames" / f"{log_id}.parquet"
+
+
+def _camera_records(
+    log: LogRef, root: Path, rig: list[CameraCalibration], frame_ns: np.ndarray
+) -> list[list[dict[str, Any]]]:
+    """Per frame, one record per camera of the rig with its nearest image (or none)."""
+    per_camera = []
+    for cam in rig:
+        stamps = image_timestamps(log.path, cam.name)
+        static = {
+            "name": cam.name,
+            "width": cam.width,
+            "height": cam.height,
+            "K": cam.K.reshape(-1).tolist(),
+            "distortion": cam.distortion.tolist(),
+            "ego_SE3_cam": cam.ego_SE3_cam.reshape(-1).tolist(),
+        }
+        if len(stamps) == 0:
+            per_camera.append([{**static, "image_path": None, "timestamp_ns": None}] * len(frame_ns))
+            continue
+        folder = (log.path / "sensors" / "cameras" / cam.name).relative_to(root).as_posix()
+        nearest = stamps[nearest_index(stamps, frame_ns)]
+        per_camera.append(
+            [{**static, "image_path": f"{folder}/{ts}.jpg", "timestamp_ns": int(ts)} for ts in nearest.tolist()]
+        )
+    return [list(frame) for frame in zip(*per_camera, strict=True)] if rig else [[] for _ in frame_ns]
+
+
+def prepare_log(log: LogRef, root: Path, out: Path, config: PrepareConfig, overwrite: bool = False) -> LogResult:
+    """Convert one log into its `maps/` and `frames/` shards.
+
+    Never raises for bad input: a `DataError` becomes a "failed" result naming log, file and field, and no
+    shard of the log is left behind.
+    """
+    start = perf_counter()
+    maps_path, frames_path = shard_paths(out, log.log_id)
+    config_hash = config.hash()
+    if not overwrite:
+        metas = [schema.read_shard_metadata(p) for p in (maps_path, frames_path)]
+        if all(m and m.get("config_hash") == config_hash and m.get("schema_version") == schema.SCHEMA_VERSION
+               for m in metas):
+            return LogResult(log.log_id, log.split, "skipped", counts=metas[1]["counts"], seconds=perf_counter() - start)
+    try:
+        log_map = read_log_map(log.path, config.on_bad_element)
+        elements = resegment(log_map.static_map)
+        pose_ns, city_SE3_ego = read_poses(log.path)
+        rig = read_rig(log.path, config.cameras)
+        reference_ns = image_timestamps(log.path, REFERENCE_CAMERA)
+        if len(reference_ns):
+            if not rig:
+                raise DataError("camera images but no calibration/ folder", path=log.path / "calibration")
+            reference_ns = reference_ns[(reference_ns >= pose_ns[0]) & (reference_ns <= pose_ns[-1])]
+            if len(reference_ns) == 0:
+                raise DataError("no ring_front_center image within the pose time range", path=log.path / "sensors")
+            frame_ns = sample_timestamps(reference_ns, config.rate_hz)
+            frame_poses = interpolate_poses(pose_ns, city_SE3_ego, frame_ns)
+        else:
+            frame_ns = sample_timestamps(pose_ns, config.rate_hz)
+            frame_poses = city_SE3_ego[np.searchsorted(pose_ns, frame_ns)]
+        crops = crop_to_fov(
+            elements, frame_poses, config.fov_x, config.fov_y, config.num_points, config.min_piece_length
+        )
+        counts = {
+            "frames": len(frame_ns),
+            "frame_elements": len(crops),
+            "elements": len(elements),
+            "lanes": int(np.sum(elements.kind == LANE)),
+            "ped_crossings": int(np.sum(elements.kind == PED_CROSSING)),
+            "av2_lane_segments": len(log_map.static_map.vector_lane_segments),
+            "av2_ped_crossings": len(log_map.static_map.vector_pedestrian_crossings),
+            "cameras": len(rig),
+        }
+        cameras = schema.camera_list_array(_camera_records(log, root, rig, frame_ns))
+        element_lists = schema.list_per_frame(
+            schema.element_struct_array(elements, crops, config.num_points), crops.frame_offsets
+        )
+        frames = pa.Table.from_arrays(
+            [*schema.frame_base_arrays(log.log_id, frame_ns, log_map.city, frame_poses, cameras), element_lists],
+            schema=schema.frames_schema(config.num_points),
+        )
+        maps = schema.maps_table(log.log_id, elements, config.num_points)
+        metadata = schema.shard_metadata(config_hash, counts)
+        # Frames last: a log counts as done only when its frames shard exists with this config hash.
+        frames_path.unlink(missing_ok=True)
+        schema.write_parquet_atomic(maps, maps_path, metadata)
+        schema.write_parquet_atomic(frames, frames_path, metadata)
+    except DataError as e:
+        for path in (frames_path, maps_path):
+            path.unlink(missing_ok=True)
+        return LogResult(log.log_id, log.split, "failed", reason=str(e.with_context(log_id=log.log_id)),
+                         seconds=perf_counter() - start)
+    return LogResult(log.log_id, log.split, "ok", counts=counts, warnings=log_map.warnings,
+                     seconds=perf_counter() - start)
+
+
+def _prepare_log_safe(log: LogRef, root: Path, out: Path, config: PrepareConfig, overwrite: bool) -> LogResult:
+    try:
+        return prepare_log(log, root, out, config, overwrite)
+    except Exception as e:  # a bug, not bad data: still never spoil the other logs
+        return LogResult(log.log_id, log.split, "failed", reason=f"log {log.log_id}: internal error: "
+                         f"{type(e).__name__}: {e}")
+
+
+def prepare(
+    root: Path,
+    out: Path,
+    config: PrepareConfig | None = None,
+    workers: int = 1,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> PrepareSummary:
+    """Convert every log under `root` into a prepared dataset at `out`.
+
+    Args:
+        root: a log folder, a split folder of logs, or a dataset root holding `train/ val/ test/`.
+        out: the dataset folder to write (`manifest.json`, `maps/`, `frames/`).
+        config: conversion settings; `PRESETS["exelmap"]` by default.
+        workers: processes working on logs in parallel.
+        overwrite: redo logs already converted with the same config.
+        progress: show a progress bar over logs.
+
+    Returns:
+        A summary with one result per log; failed logs are listed with their reason, the others are written.
+
+    Raises:
+        UsageError: `root` is missing or holds no log, or the config is invalid.
+    """
+    config = config or PRESETS["exelmap"]
+    config.validate()
+    root, out = Path(root).resolve(), Path(out)
+    logs = find_logs(root)
+    out.mkdir(parents=True, exist_ok=True)
+    start = perf_counter()
+    results: list[LogResult] = []
+    bar = tqdm(total=len(logs), desc="prepare", unit="log", disable=not progress)
+    if workers <= 1:
+        for log in logs:
+            results.append(_prepare_log_safe(log, root, out, config, overwrite))
+            bar.update()
+    else:
+        with ProcessPoolExecutor(max_workers=min(workers, len(logs), os.cpu_count() or 1)) as pool:
+            futures = [pool.submit(_prepare_log_safe, log, root, out, config, overwrite) for log in logs]
+            for future in as_completed(futures):
+                results.append(future.result())
+                bar.update()
+    bar.close()
+    results.sort(key=lambda r: r.log_id)
+    summary = PrepareSummary(out=out, config=config, results=results, seconds=perf_counter() - start)
+    schema.write_json_atomic(_manifest(root, summary), out / MANIFEST)
+    return summary
+
+
+def _manifest(root: Path, summary: PrepareSummary) -> dict[str, Any]:
+    logs = {}
+    for r in summary.results:
+        entry: dict[str, Any] = {"status": "failed" if r.status == "failed" else "ok", "split": r.split}
+        if r.status == "failed":
+            entry["reason"] = r.reason
+        else:
+            entry["counts"] = r.counts
+        if r.warnings:
+            entry["warnings"] = r.warnings
+        logs[r.log_id] = entry
+    keys = ("frames", "frame_elements", "elements", "lanes", "ped_crossings", "av2_lane_segments", "av2_ped_crossings")
+    return {
+        "kind": "exelmap.prepare",
+        "schema_version": schema.SCHEMA_VERSION,
+        "exelmap_version": __version__,
+        "root": str(root),
+        "config": summary.config.to_dict(),
+        "config_hash": summary.config.hash(),
+        "counts": {
+            "logs": len(summary.results),
+            "logs_ok": len(summary.results) - len(summary.failed),
+            "logs_failed": len(summary.failed),
+            **{k: summary.total(k) for k in keys},
+        },
+        "logs": logs,
+    }

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
 from av2.geometry.utm import CityName
 from av2.map.drivable_area import DrivableArea
 from av2.map.lane_segment import LaneMarkType, LaneSegment, LaneType
@@ -67,13 +68,14 @@ def city_from_map_path(path: Path) -> str | None:
     return match.group(1)
 
 
-def read_log_map(log_dir: Path, on_bad_element: BadElementPolicy = "fail") -> LogMap:
+def read_log_map(log_dir: Path, on_bad_element: BadElementPolicy = "fail", drivable_areas: bool = False) -> LogMap:
     """Read and validate the vector map of the log in `log_dir`.
 
     Args:
         log_dir: a log directory holding `map/log_map_archive_*.json` (or a static-map folder holding the JSON).
         on_bad_element: "fail" raises on the first bad lane segment or crossing; "drop" leaves it out and records
             a warning. Structural problems (invalid JSON, a missing top-level layer) always raise.
+        drivable_areas: also read the drivable-area layer (lane segments and crossings are always read).
 
     Returns:
         The validated map.
@@ -89,10 +91,12 @@ def read_log_map(log_dir: Path, on_bad_element: BadElementPolicy = "fail") -> Lo
         raise DataError(f"invalid JSON: {e.msg} at line {e.lineno} column {e.colno}", path=path) from None
     except (OSError, UnicodeDecodeError) as e:
         raise DataError(f"cannot read: {e}", path=path) from None
-    return parse_map_dict(raw, path, on_bad_element)
+    return parse_map_dict(raw, path, on_bad_element, drivable_areas)
 
 
-def parse_map_dict(raw: Any, path: Path, on_bad_element: BadElementPolicy = "fail") -> LogMap:
+def parse_map_dict(
+    raw: Any, path: Path, on_bad_element: BadElementPolicy = "fail", drivable_areas: bool = False
+) -> LogMap:
     """Validate a decoded map JSON document and build the av2 map (see `read_log_map`)."""
     if not isinstance(raw, dict):
         raise DataError(f"top level is {type(raw).__name__}, expected an object", path=path)
@@ -123,7 +127,7 @@ def parse_map_dict(raw: Any, path: Path, on_bad_element: BadElementPolicy = "fai
 
     lanes = layer("lane_segments", _parse_lane_segment, required=True)
     crossings = layer("pedestrian_crossings", _parse_crossing, required=False)
-    areas = layer("drivable_areas", _parse_drivable_area, required=False)
+    areas = layer("drivable_areas", _parse_drivable_area, required=False) if drivable_areas else {}
     log_id = path.stem.split("log_map_archive_")[-1]
     static_map = ArgoverseStaticMap(
         log_id=log_id,
@@ -180,21 +184,32 @@ def _polyline(entry: dict, key: str, where: str, min_points: int = 2) -> Polylin
         raise DataError(f"is {type(points).__name__}, expected a list of points", field=where)
     if len(points) < min_points:
         raise DataError(f"{len(points)} point(s), at least {min_points} needed", field=where)
-    waypoints = []
+    # Fast path for well-formed data; anything unusual is re-checked point by point to name the bad field.
+    try:
+        coords = [(p["x"], p["y"], p["z"]) for p in points]
+    except (KeyError, TypeError):
+        coords = None
+    if coords is None or not {type(c) for xyz in coords for c in xyz} <= {int, float}:
+        _locate_bad_point(points, where)
+    values = np.asarray(coords, dtype=np.float64)
+    if not (np.isfinite(values).all() and np.abs(values).max() <= MAX_ABS_COORDINATE_M):
+        _locate_bad_point(points, where)
+    return Polyline(waypoints=[Point(float(x), float(y), float(z)) for x, y, z in coords])
+
+
+def _locate_bad_point(points: list, where: str) -> None:
+    """Raise a `DataError` naming the first bad coordinate of a polyline."""
     for i, p in enumerate(points):
-        coords = []
         for axis in ("x", "y", "z"):
             value = _get(p, axis, f"{where}[{i}]")
+            field = f"{where}[{i}].{axis}"
             if isinstance(value, bool) or not isinstance(value, int | float):
-                raise DataError(f"{value!r} is not a number", field=f"{where}[{i}].{axis}")
+                raise DataError(f"{value!r} is not a number", field=field)
             if not math.isfinite(value):
-                raise DataError(f"non-finite coordinate {value}", field=f"{where}[{i}].{axis}")
+                raise DataError(f"non-finite coordinate {value}", field=field)
             if abs(value) > MAX_ABS_COORDINATE_M:
-                raise DataError(f"implausible coordinate {value} (|c| > {MAX_ABS_COORDINATE_M:g} m)",
-                                field=f"{where}[{i}].{axis}")
-            coords.append(float(value))
-        waypoints.append(Point(*coords))
-    return Polyline(waypoints=waypoints)
+                raise DataError(f"implausible coordinate {value} (|c| > {MAX_ABS_COORDINATE_M:g} m)", field=field)
+    raise AssertionError(f"{where}: no bad point found")  # pragma: no cover - the fast path rejected it
 
 
 def _parse_lane_segment(entry: Any, where: str) -> LaneSegment:

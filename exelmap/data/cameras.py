@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 from av2.datasets.sensor.constants import RingCameras
 from av2.geometry.camera.pinhole_camera import Intrinsics
-from av2.utils.io import read_ego_SE3_sensor, read_feather
+from av2.utils.io import read_ego_SE3_sensor
 from numpy.typing import NDArray
+from pyarrow import feather
 
 from exelmap.errors import DataError
 
@@ -58,26 +59,24 @@ def read_rig(log_dir: Path, cameras: tuple[str, ...] = RING_CAMERAS) -> list[Cam
         if not path.is_file():
             raise DataError("missing calibration file", path=path)
     try:
-        intrinsics = read_feather(intrinsics_path)
+        intrinsics = feather.read_table(intrinsics_path).to_pylist()
         extrinsics = read_ego_SE3_sensor(Path(log_dir))
     except KeyError as e:
         raise DataError("missing column", path=extrinsics_path, field=str(e)) from None
     except Exception as e:
         raise DataError(f"cannot read calibration: {e}", path=folder) from None
-    for column in _INTRINSIC_COLUMNS:
-        if column not in intrinsics.columns:
-            raise DataError("missing column", path=intrinsics_path, field=column)
-    rows = intrinsics.set_index("sensor_name")
+    rows = {row.get("sensor_name"): row for row in intrinsics}
     rig = []
     for name in cameras:
-        if name not in rows.index:
+        if name not in rows:
             raise DataError(f"no row for camera {name}", path=intrinsics_path, field="sensor_name")
         if name not in extrinsics:
             raise DataError(f"no row for camera {name}", path=extrinsics_path, field="sensor_name")
-        row = rows.loc[name]
-        values = row[list(_INTRINSIC_COLUMNS[1:])].to_numpy(dtype=np.float64)
-        if not np.all(np.isfinite(values)):
-            raise DataError(f"non-finite intrinsics for {name}", path=intrinsics_path)
+        row = rows[name]
+        for column in _INTRINSIC_COLUMNS[1:]:
+            value = row.get(column)
+            if not isinstance(value, int | float) or not np.isfinite(value):
+                raise DataError(f"{value!r} for camera {name}", path=intrinsics_path, field=column)
         ego_SE3_cam = extrinsics[name].transform_matrix
         if not np.all(np.isfinite(ego_SE3_cam)):
             raise DataError(f"non-finite pose for {name}", path=extrinsics_path)
@@ -95,7 +94,7 @@ def read_rig(log_dir: Path, cameras: tuple[str, ...] = RING_CAMERAS) -> list[Cam
                 width=intr.width_px,
                 height=intr.height_px,
                 K=intr.K,
-                distortion=row[["k1", "k2", "k3"]].to_numpy(dtype=np.float64),
+                distortion=np.asarray([row["k1"], row["k2"], row["k3"]], dtype=np.float64),
                 ego_SE3_cam=ego_SE3_cam,
             )
         )
@@ -114,4 +113,3 @@ def image_timestamps(log_dir: Path, camera: str) -> NDArray[np.int64]:
 def image_path(log_dir: Path, camera: str, timestamp_ns: int) -> Path:
     """Path of one camera image."""
     return Path(log_dir) / "sensors" / "cameras" / camera / f"{timestamp_ns}.jpg"
-

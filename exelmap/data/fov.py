@@ -83,22 +83,23 @@ def crop_to_fov(
     gap = np.maximum(np.maximum(bounds[None, :, :2] - ego_xy, ego_xy - bounds[None, :, 2:]), 0.0)
     pair_frame, pair_element = np.nonzero((gap**2).sum(-1) <= half_x**2 + half_y**2)  # frame-major order
 
-    # Rungs of every pair, in the ego frame: p_ego = R^T (p_city - t).
+    # Rungs of every pair, in the ego frame: p_ego = R^T (p_city - t). Pairs are frame-major, so each frame's
+    # rungs are one contiguous block: one (n, 2, 3) @ (3, 3) product per frame.
     counts = elements.num_rungs[pair_element]
     rung = ragged_indices(elements.offsets[:-1][pair_element], counts)
     rung_pair = np.repeat(np.arange(len(pair_frame)), counts)
-    rung_frame = pair_frame[rung_pair]
-    rot, trans = rotation[rung_frame], translation[rung_frame]
-    left = np.einsum("nji,nj->ni", rot, elements.left[rung] - trans)
-    right = np.einsum("nji,nj->ni", rot, elements.right[rung] - trans)
+    points = np.stack([elements.left.take(rung, axis=0), elements.right.take(rung, axis=0)], axis=1)  # (N, 2, 3)
+    block = np.searchsorted(pair_frame[rung_pair], np.arange(num_frames + 1))
+    for f in np.nonzero(np.diff(block))[0]:
+        points[block[f] : block[f + 1]] = (points[block[f] : block[f + 1]] - translation[f]) @ rotation[f]
 
-    # Rung-to-rung steps within a pair, and the parameter interval of each step inside the box.
+    # Rung-to-rung steps within a pair, and the parameter interval of each step where both boundaries are inside.
     step = np.nonzero(rung_pair[1:] == rung_pair[:-1])[0]
-    t0_l, t1_l = clip_segments_to_box(left[step], left[step + 1], half_x, half_y)
-    t0_r, t1_r = clip_segments_to_box(right[step], right[step + 1], half_x, half_y)
-    t0, t1 = np.maximum(t0_l, t0_r), np.minimum(t1_l, t1_r)
+    a, b = points.take(step, axis=0), points.take(step + 1, axis=0)
+    t0, t1 = clip_segments_to_box(a, b, half_x, half_y)  # (S, 2) each: left, right
+    t0, t1 = np.maximum(t0[:, 0], t0[:, 1]), np.minimum(t1[:, 0], t1[:, 1])
     keep = t1 > t0
-    step, t0, t1 = step[keep], t0[keep], t1[keep]
+    step, t0, t1, a, b = step[keep], t0[keep], t1[keep], a[keep], b[keep]
 
     # Pieces: maximal runs of consecutive steps that continue each other exactly at a rung.
     continues = np.zeros(len(step), dtype=bool)
@@ -109,33 +110,29 @@ def crop_to_fov(
     # Piece vertices: every step's entry point, plus the exit point of a piece's last step.
     vertex_count = 1 + ends_piece.astype(np.int64)
     position = np.cumsum(vertex_count) - vertex_count
-    num_vertices = int(vertex_count.sum())
-
-    def vertices(points: FloatArray) -> FloatArray:
-        a, b = points[step], points[step + 1]
-        out = np.empty((num_vertices, 3))
-        out[position] = a + t0[:, None] * (b - a)
-        out[position[ends_piece] + 1] = (a + t1[:, None] * (b - a))[ends_piece]
-        return out
-
-    left_v, right_v = vertices(left), vertices(right)
-    center_v = 0.5 * (left_v + right_v)
-    piece_offsets = np.append(position[starts_piece], num_vertices).astype(np.int64)
+    lr = np.empty((int(vertex_count.sum()), 2, 3))
+    lr[position] = a + t0[:, None, None] * (b - a)
+    lr[position[ends_piece] + 1] = (a + t1[:, None, None] * (b - a))[ends_piece]
+    center_v = 0.5 * (lr[:, 0] + lr[:, 1])
+    piece_offsets = np.append(position[starts_piece], len(lr)).astype(np.int64)
     long_enough = arc_length_2d(center_v, piece_offsets) >= min_length
 
-    def resample(points: FloatArray) -> FloatArray:
-        out = resample_polylines(points, piece_offsets, num_points)[long_enough]
-        # Interpolation may overshoot the box edge by a rounding error; points are inside by construction.
-        out[..., 0] = np.clip(out[..., 0], -half_x, half_x)
-        out[..., 1] = np.clip(out[..., 1], -half_y, half_y)
-        return out
+    # Resample centerlines, left and right boundaries of the kept pieces as one ragged batch of 3 M polylines.
+    num_vertices = len(lr)
+    batch = np.concatenate([center_v, lr[:, 0], lr[:, 1]])
+    batch_offsets = np.concatenate([piece_offsets[:-1] + k * num_vertices for k in range(3)] + [[3 * num_vertices]])
+    resampled = resample_polylines(batch, batch_offsets.astype(np.int64), num_points)
+    resampled = resampled.reshape(3, -1, num_points, 3)[:, long_enough]
+    # Interpolation may overshoot the box edge by a rounding error; points are inside by construction.
+    np.clip(resampled[..., 0], -half_x, half_x, out=resampled[..., 0])
+    np.clip(resampled[..., 1], -half_y, half_y, out=resampled[..., 1])
 
     piece_pair = rung_pair[step[starts_piece]][long_enough]
     frame_counts = np.bincount(pair_frame[piece_pair], minlength=num_frames)
     return FrameCrops(
         frame_offsets=np.concatenate([[0], np.cumsum(frame_counts)]).astype(np.int64),
         element_index=pair_element[piece_pair].astype(np.int64),
-        centerline=resample(center_v),
-        left=resample(left_v),
-        right=resample(right_v),
+        centerline=resampled[0],
+        left=resampled[1],
+        right=resampled[2],
     )

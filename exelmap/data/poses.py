@@ -9,9 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 from av2.geometry.geometry import quat_to_mat
-from av2.utils.io import read_feather
 from numpy.typing import NDArray
+from pyarrow import feather
 from scipy.spatial.transform import Rotation, Slerp
 
 from exelmap.errors import DataError
@@ -33,23 +34,27 @@ def read_poses(log_dir: Path) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
     if not path.is_file():
         raise DataError("missing ego poses", path=path)
     try:
-        table = read_feather(path)
+        table = feather.read_table(path)
     except Exception as e:  # pyarrow raises several types for a corrupt file
         raise DataError(f"cannot read feather: {e}", path=path) from None
     for column in _POSE_COLUMNS:
-        if column not in table.columns:
+        if column not in table.column_names:
             raise DataError("missing column", path=path, field=column)
-    if len(table) == 0:
+    if table.num_rows == 0:
         raise DataError("no poses", path=path)
-    timestamps = table["timestamp_ns"].to_numpy(dtype=np.int64)
-    quat_wxyz = table[["qw", "qx", "qy", "qz"]].to_numpy(dtype=np.float64)
-    t_xyz = table[["tx_m", "ty_m", "tz_m"]].to_numpy(dtype=np.float64)
-    for name, values in (("q", quat_wxyz), ("t", t_xyz)):
-        bad = ~np.isfinite(values)
-        if bad.any():
-            row, col = np.argwhere(bad)[0]
-            column = ("qw", "qx", "qy", "qz")[col] if name == "q" else ("tx_m", "ty_m", "tz_m")[col]
+    try:
+        columns = {
+            c: table[c].to_numpy().astype(np.float64 if c != "timestamp_ns" else np.int64) for c in _POSE_COLUMNS
+        }
+    except (pa.ArrowException, ValueError, TypeError) as e:
+        raise DataError(f"not numeric or has nulls: {e}", path=path) from None
+    for column, values in columns.items():
+        if column != "timestamp_ns" and not np.isfinite(values).all():
+            row = int(np.argmin(np.isfinite(values)))
             raise DataError(f"non-finite value in row {row}", path=path, field=column)
+    timestamps = columns["timestamp_ns"]
+    quat_wxyz = np.stack([columns[c] for c in ("qw", "qx", "qy", "qz")], axis=1)
+    t_xyz = np.stack([columns[c] for c in ("tx_m", "ty_m", "tz_m")], axis=1)
     norms = np.linalg.norm(quat_wxyz, axis=1)
     if np.any(np.abs(norms - 1.0) > 1e-3):
         row = int(np.argmax(np.abs(norms - 1.0)))

@@ -164,9 +164,13 @@ def prepare_log(log: LogRef, root: Path, out: Path, config: PrepareConfig, overw
     config_hash = config.hash()
     if not overwrite:
         metas = [schema.read_shard_metadata(p) for p in (maps_path, frames_path)]
-        if all(m and m.get("config_hash") == config_hash and m.get("schema_version") == schema.SCHEMA_VERSION
-               for m in metas):
-            return LogResult(log.log_id, log.split, "skipped", counts=metas[1]["counts"], seconds=perf_counter() - start)
+        if all(
+            m and m.get("config_hash") == config_hash and m.get("schema_version") == schema.SCHEMA_VERSION
+            for m in metas
+        ):
+            return LogResult(
+                log.log_id, log.split, "skipped", counts=metas[1]["counts"], seconds=perf_counter() - start
+            )
     try:
         log_map = read_log_map(log.path, config.on_bad_element)
         elements = resegment(log_map.static_map)
@@ -214,18 +218,25 @@ def prepare_log(log: LogRef, root: Path, out: Path, config: PrepareConfig, overw
     except DataError as e:
         for path in (frames_path, maps_path):
             path.unlink(missing_ok=True)
-        return LogResult(log.log_id, log.split, "failed", reason=str(e.with_context(log_id=log.log_id)),
-                         seconds=perf_counter() - start)
-    return LogResult(log.log_id, log.split, "ok", counts=counts, warnings=log_map.warnings,
-                     seconds=perf_counter() - start)
+        return LogResult(
+            log.log_id,
+            log.split,
+            "failed",
+            reason=str(e.with_context(log_id=log.log_id)),
+            seconds=perf_counter() - start,
+        )
+    return LogResult(
+        log.log_id, log.split, "ok", counts=counts, warnings=log_map.warnings, seconds=perf_counter() - start
+    )
 
 
 def _prepare_log_safe(log: LogRef, root: Path, out: Path, config: PrepareConfig, overwrite: bool) -> LogResult:
     try:
         return prepare_log(log, root, out, config, overwrite)
     except Exception as e:  # a bug, not bad data: still never spoil the other logs
-        return LogResult(log.log_id, log.split, "failed", reason=f"log {log.log_id}: internal error: "
-                         f"{type(e).__name__}: {e}")
+        return LogResult(
+            log.log_id, log.split, "failed", reason=f"log {log.log_id}: internal error: {type(e).__name__}: {e}"
+        )
 
 
 def prepare(

@@ -20,15 +20,25 @@ import networkx as nx
 import numpy as np
 from av2.map.lane_segment import LaneSegment
 from av2.map.map_api import ArgoverseStaticMap
+from av2.map.map_primitives import Polyline
 from av2.map.pedestrian_crossing import PedestrianCrossing
 
 from exelmap.data.elements import LANE, PED_CROSSING, MapElements
-from exelmap.data.geometry import FloatArray, normalized_arc_params
+from exelmap.data.geometry import (
+    FloatArray,
+    IntArray,
+    arc_params,
+    interp_ragged,
+    offsets_from_counts,
+    owners,
+)
 from exelmap.data.marks import boundary_type
 from exelmap.errors import DataError
 
 # Rungs closer than this (metres) at a junction of two merged AV2 segments are the same rung.
 _JUNCTION_TOL_M = 1e-6
+# Normalised arc-length parameters closer than this are one rung.
+_SAME_PARAM = 1e-9
 
 
 def lane_graph(static_map: ArgoverseStaticMap) -> nx.DiGraph:
@@ -74,14 +84,42 @@ def lane_chains(static_map: ArgoverseStaticMap) -> list[list[int]]:
     return chains
 
 
-def boundary_rungs(left: FloatArray, right: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Rung-align two boundaries of one segment: `(K, 3)` left and right points at the union of their vertices'
-    normalised 2D arc-length parameters, so that both are straight between consecutive rungs."""
-    u_left, u_right = normalized_arc_params(left), normalized_arc_params(right)
-    u = np.unique(np.round(np.concatenate([u_left, u_right]), 12))
-    left_r = np.stack([np.interp(u, u_left, left[:, k]) for k in range(3)], axis=1)
-    right_r = np.stack([np.interp(u, u_right, right[:, k]) for k in range(3)], axis=1)
-    return left_r, right_r
+def rung_align(
+    left: FloatArray, left_offsets: IntArray, right: FloatArray, right_offsets: IntArray
+) -> tuple[FloatArray, FloatArray, IntArray]:
+    """Rung-align P pairs of boundaries (two ragged batches of P polylines).
+
+    Each pair gets rungs at the union of its two boundaries' vertex parameters (normalised 2D arc length), so
+    both boundaries are straight between consecutive rungs and `left[i]`, `right[i]` correspond.
+
+    Returns:
+        `(R, 3)` left and right rung points and `(P + 1,)` rung offsets (at least 2 rungs per pair).
+    """
+    u_left = arc_params(left, left_offsets, normalized=True)
+    u_right = arc_params(right, right_offsets, normalized=True)
+    owner = np.concatenate([owners(left_offsets), owners(right_offsets)])
+    u = np.concatenate([u_left, u_right])
+    order = np.lexsort((u, owner))
+    owner, u = owner[order], u[order]
+    distinct = np.ones(len(u), dtype=bool)
+    distinct[1:] = (owner[1:] != owner[:-1]) | (u[1:] - u[:-1] > _SAME_PARAM)
+    owner, u = owner[distinct], u[distinct]
+    return (
+        interp_ragged(left, left_offsets, u_left, owner, u),
+        interp_ragged(right, right_offsets, u_right, owner, u),
+        offsets_from_counts(np.bincount(owner, minlength=len(left_offsets) - 1)),
+    )
+
+
+def _xyz(line: Polyline) -> FloatArray:
+    """`(N, 3)` array of an av2 polyline (faster than `Polyline.xyz`)."""
+    return np.asarray([(w.x, w.y, w.z) for w in line.waypoints], dtype=np.float64)
+
+
+def _ragged(polylines: list[FloatArray]) -> tuple[FloatArray, IntArray]:
+    """A ragged batch from a list of `(N_i, 3)` arrays."""
+    points = np.concatenate(polylines) if polylines else np.zeros((0, 3))
+    return points, offsets_from_counts(np.asarray([len(p) for p in polylines], dtype=np.int64))
 
 
 def crossing_boundaries(crossing: PedestrianCrossing) -> tuple[FloatArray, FloatArray]:
@@ -89,7 +127,7 @@ def crossing_boundaries(crossing: PedestrianCrossing) -> tuple[FloatArray, Float
 
     edge2 is reversed if it points against edge1; then the edge on the left of the common direction is `left`.
     """
-    e1, e2 = crossing.edge1.xyz, crossing.edge2.xyz
+    e1, e2 = _xyz(crossing.edge1), _xyz(crossing.edge2)
     d1 = e1[-1, :2] - e1[0, :2]
     if np.dot(d1, e2[-1, :2] - e2[0, :2]) < 0:
         e2 = e2[::-1]
@@ -105,66 +143,56 @@ def resegment(static_map: ArgoverseStaticMap) -> MapElements:
         static_map: the log's av2 map; only its vector layers are used.
 
     Returns:
-        The log's `MapElements`: one per mergeable lane chain, then one per crossing (sorted by id).
+        The log's `MapElements`: one per mergeable lane chain (ordered by first id), then one per crossing
+        (ordered by id).
     """
     lanes = static_map.vector_lane_segments
+    crossings = static_map.vector_pedestrian_crossings
     chains = lane_chains(static_map)
-    chain_of = {lane_id: chain[0] for chain in chains for lane_id in chain}
+    lane_order = [lane_id for chain in chains for lane_id in chain]
+    crossing_ids = sorted(crossings)
+    crossing_edges = [crossing_boundaries(crossings[i]) for i in crossing_ids]
 
-    lefts, rights, counts = [], [], []
-    element_id, kind, left_type, right_type, is_intersection, lane_type, source_ids, successors = (
-        [], [], [], [], [], [], [], []
+    # Rungs of every AV2 lane segment (in chain order) and every crossing, in one batch.
+    left, left_offsets = _ragged(
+        [_xyz(lanes[i].left_lane_boundary) for i in lane_order] + [e[0] for e in crossing_edges]
     )
-    for chain in chains:
-        chain_left, chain_right = [], []
-        for lane_id in chain:
-            lane = lanes[lane_id]
-            left, right = boundary_rungs(lane.left_lane_boundary.xyz, lane.right_lane_boundary.xyz)
-            if chain_left and np.allclose(chain_left[-1][-1], left[0], atol=_JUNCTION_TOL_M) and np.allclose(
-                chain_right[-1][-1], right[0], atol=_JUNCTION_TOL_M
-            ):
-                left, right = left[1:], right[1:]
-            chain_left.append(left)
-            chain_right.append(right)
-        lefts.append(np.concatenate(chain_left))
-        rights.append(np.concatenate(chain_right))
-        counts.append(len(lefts[-1]))
-        first, last = lanes[chain[0]], lanes[chain[-1]]
-        element_id.append(chain[0])
-        kind.append(LANE)
-        left_type.append(boundary_type(first.left_mark_type, "left"))
-        right_type.append(boundary_type(first.right_mark_type, "right"))
-        is_intersection.append(first.is_intersection)
-        lane_type.append(first.lane_type.value)
-        source_ids.append(list(chain))
-        successors.append(sorted({chain_of[s] for s in last.successors if s in lanes}))
+    right, right_offsets = _ragged(
+        [_xyz(lanes[i].right_lane_boundary) for i in lane_order] + [e[1] for e in crossing_edges]
+    )
+    rung_left, rung_right, rung_offsets = rung_align(left, left_offsets, right, right_offsets)
 
-    for crossing_id in sorted(static_map.vector_pedestrian_crossings):
-        left, right = boundary_rungs(*crossing_boundaries(static_map.vector_pedestrian_crossings[crossing_id]))
-        lefts.append(left)
-        rights.append(right)
-        counts.append(len(left))
-        element_id.append(crossing_id)
-        kind.append(PED_CROSSING)
-        left_type.append(0)
-        right_type.append(0)
-        is_intersection.append(False)
-        lane_type.append(None)
-        source_ids.append([crossing_id])
-        successors.append([])
+    # Merge the rungs of each chain, dropping a segment's first rung where it repeats its predecessor's last.
+    n_lanes, n_cross = len(chains), len(crossing_ids)
+    num_sources, num_elements = len(lane_order) + n_cross, n_lanes + n_cross
+    element_of_source = np.repeat(np.arange(num_elements), [len(c) for c in chains] + [1] * n_cross)
+    first_rung = rung_offsets[:-1]
+    continues = np.zeros(num_sources, dtype=bool)
+    continues[1:] = element_of_source[1:] == element_of_source[:-1]
+    junction = first_rung[continues]
+    same = (np.abs(rung_left[junction] - rung_left[junction - 1]).max(axis=1) <= _JUNCTION_TOL_M) & (
+        np.abs(rung_right[junction] - rung_right[junction - 1]).max(axis=1) <= _JUNCTION_TOL_M
+    )
+    keep = np.ones(len(rung_left), dtype=bool)
+    keep[junction[same]] = False
+    rung_element = np.repeat(element_of_source, np.diff(rung_offsets))[keep]
 
+    heads = [lanes[c[0]] for c in chains]
+    chain_of = {lane_id: chain[0] for chain in chains for lane_id in chain}
+    element_id = [c[0] for c in chains] + crossing_ids
     if len(set(element_id)) != len(element_id):
         raise DataError("a pedestrian crossing id equals a lane segment id", field="pedestrian_crossings")
     return MapElements(
         element_id=np.asarray(element_id, dtype=np.int64),
-        kind=np.asarray(kind, dtype=np.int8),
-        left_type=np.asarray(left_type, dtype=np.int8),
-        right_type=np.asarray(right_type, dtype=np.int8),
-        is_intersection=np.asarray(is_intersection, dtype=bool),
-        lane_type=np.asarray(lane_type, dtype=object),
-        source_ids=source_ids,
-        successors=successors,
-        offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
-        left=np.concatenate(lefts).reshape(-1, 3) if lefts else np.zeros((0, 3)),
-        right=np.concatenate(rights).reshape(-1, 3) if rights else np.zeros((0, 3)),
+        kind=np.asarray([LANE] * n_lanes + [PED_CROSSING] * n_cross, dtype=np.int8),
+        left_type=np.asarray([boundary_type(h.left_mark_type, "left") for h in heads] + [0] * n_cross, np.int8),
+        right_type=np.asarray([boundary_type(h.right_mark_type, "right") for h in heads] + [0] * n_cross, np.int8),
+        is_intersection=np.asarray([h.is_intersection for h in heads] + [False] * n_cross, dtype=bool),
+        lane_type=np.asarray([h.lane_type.value for h in heads] + [None] * n_cross, dtype=object),
+        source_ids=[list(c) for c in chains] + [[i] for i in crossing_ids],
+        successors=[sorted({chain_of[s] for s in lanes[c[-1]].successors if s in lanes}) for c in chains]
+        + [[] for _ in crossing_ids],
+        offsets=offsets_from_counts(np.bincount(rung_element, minlength=num_elements)),
+        left=rung_left[keep],
+        right=rung_right[keep],
     )

@@ -228,7 +228,8 @@ def write_parquet_atomic(table: pa.Table, path: Path, metadata: dict[str, str]) 
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     table = table.replace_schema_metadata({**(table.schema.metadata or {}), **metadata})
     try:
-        pq.write_table(table, tmp, compression="zstd")
+        # Dictionary encoding only for the repeated strings: on float geometry it costs time and space.
+        pq.write_table(table, tmp, compression="zstd", use_dictionary=["log_id", "city", "lane_type"])
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

@@ -1,5 +1,5 @@
 """`python -m exelmap` runs the command-line interface (also used by `torchrun -m exelmap`)."""
 
-from exelmap.cli import app
+from exelmap.cli import main
 
-app()
+main()

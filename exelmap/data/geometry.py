@@ -115,12 +115,15 @@ def clip_segments_to_box(a: FloatArray, b: FloatArray, half_x: float, half_y: fl
     """
     t0 = np.zeros(a.shape[:-1])
     t1 = np.ones(a.shape[:-1])
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         for axis, half in ((0, half_x), (1, half_y)):
             d = b[..., axis] - a[..., axis]
-            # Parameters where the segment's line meets the two edges; ±inf when parallel (fmin/fmax skip NaN).
-            ta = (-half - a[..., axis]) / d
-            tb = (half - a[..., axis]) / d
-            t0 = np.fmax(t0, np.fmin(ta, tb))
-            t1 = np.fmin(t1, np.fmax(ta, tb))
+            # Parameters where the segment's line meets the two edges. A segment parallel to the edges is inside
+            # for all t (-inf, inf) or for none (inf, inf).
+            parallel = d == 0
+            inside = np.abs(a[..., axis]) <= half
+            ta = np.where(parallel, np.where(inside, -np.inf, np.inf), (-half - a[..., axis]) / d)
+            tb = np.where(parallel, np.inf, (half - a[..., axis]) / d)
+            t0 = np.maximum(t0, np.minimum(ta, tb))
+            t1 = np.minimum(t1, np.maximum(ta, tb))
     return t0, t1

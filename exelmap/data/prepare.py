@@ -315,3 +315,32 @@ def _manifest(root: Path, summary: PrepareSummary) -> dict[str, Any]:
         },
         "logs": logs,
     }
+
+
+def format_summary(summary: PrepareSummary) -> str:
+    """A human-readable summary table of a `prepare` run, failed logs listed one per line."""
+    status = [r.status for r in summary.results]
+    frames = summary.total("frames")
+    rate = frames / summary.seconds if summary.seconds > 0 else 0.0
+    rows = [
+        (
+            "logs",
+            f"{len(summary.results)} ({status.count('ok')} converted, {status.count('skipped')} already done, "
+            f"{status.count('failed')} failed)",
+        ),
+        ("frames", f"{frames}"),
+        (
+            "map elements",
+            f"{summary.total('elements')} ({summary.total('lanes')} lanes, "
+            f"{summary.total('ped_crossings')} crossings) from {summary.total('av2_lane_segments')} AV2 "
+            f"lane segments",
+        ),
+        ("frame elements", f"{summary.total('frame_elements')}"),
+        ("time", f"{summary.seconds:.2f} s ({rate:.0f} frames/s)"),
+        ("output", f"{summary.out}"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    lines = [f"{k:<{width}}  {v}" for k, v in rows]
+    lines += [f"warning: {w}" for r in summary.results for w in r.warnings]
+    lines += [f"failed: {r.reason}" for r in summary.failed]
+    return "\n".join(lines)

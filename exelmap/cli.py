@@ -1,0 +1,98 @@
+"""The `exelmap` command line: parses options and calls one documented Python function per command."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from dataclasses import replace
+from functools import wraps
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from exelmap.errors import DataError, UsageError
+
+app = typer.Typer(
+    help="exelmap: explainable, element-based HD-map change detection and update (Argoverse 2 / TbV).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+@app.callback()
+def _root() -> None:
+    """exelmap: explainable, element-based HD-map change detection and update (Argoverse 2 / TbV).
+
+    Every command is a thin wrapper over a documented Python function; see `exelmap COMMAND --help`.
+    """
+
+
+def _handle_errors(command: Callable[..., Any]) -> Callable[..., Any]:
+    """Turn exelmap errors into one line on stderr and an exit code (2 usage, 1 data), never a traceback."""
+
+    @wraps(command)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return command(*args, **kwargs)
+        except UsageError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from None
+        except DataError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(1) from None
+
+    return wrapper
+
+
+@app.command()
+@_handle_errors
+def prepare(
+    root: Annotated[
+        Path,
+        typer.Option(
+            "--root",
+            help="A log folder, a split folder of logs, or a dataset root "
+            "holding train/ val/ test/ (AV2 sensor layout; TbV uses the same).",
+        ),
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Dataset folder to write: manifest.json, maps/, frames/.")],
+    preset: Annotated[
+        str, typer.Option(help="Config preset: exelmap (±25 m, 2 Hz) or lanesegnet (±51.2 × ±25.6 m).")
+    ] = "exelmap",
+    fov: Annotated[float | None, typer.Option(help="Half size of the square field of view, metres.")] = None,
+    rate: Annotated[float | None, typer.Option(help="Frames per second sampled from each log.")] = None,
+    min_length: Annotated[float | None, typer.Option(help="Drop cropped pieces shorter than this, metres.")] = None,
+    on_bad_element: Annotated[
+        str | None,
+        typer.Option(help="fail: a bad lane or crossing fails its log; drop: drop the element and record a warning."),
+    ] = None,
+    workers: Annotated[int, typer.Option(help="Processes working on logs in parallel.")] = 1,
+    overwrite: Annotated[bool, typer.Option(help="Redo logs already converted with the same config.")] = False,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Convert AV2/TbV logs into per-frame lane-segment shards (lanes and crossings, ego frame, cropped)."""
+    from exelmap.data.prepare import PRESETS, format_summary
+    from exelmap.data.prepare import prepare as run
+
+    if preset not in PRESETS:
+        raise UsageError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+    config = PRESETS[preset]
+    overrides: dict[str, Any] = {"rate_hz": rate, "min_piece_length": min_length, "on_bad_element": on_bad_element}
+    if fov is not None:
+        overrides |= {"fov_x": fov, "fov_y": fov}
+    config = replace(config, **{k: v for k, v in overrides.items() if v is not None})
+    summary = run(root, out, config, workers=workers, overwrite=overwrite, progress=not quiet)
+    typer.echo(format_summary(summary))
+    if summary.failed:
+        raise typer.Exit(1)
+
+
+def main() -> None:
+    """Entry point that also works as `python -m exelmap`."""
+    app(prog_name="exelmap")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -62,7 +62,7 @@ def test_leave_and_reenter_gives_two_pieces() -> None:
     lane = straight_lane(1, 0, 10)
     lane["left_lane_boundary"] = pts((-20, 10), (40, 10), (40, 14), (-20, 14))
     lane["right_lane_boundary"] = pts((-20, 8), (42, 8), (42, 16), (-20, 16))
-    els, c = crop([lane], [pose(0, 0)])
+    _els, c = crop([lane], [pose(0, 0)])
     assert len(c) == 2 and c.element_index.tolist() == [0, 0]
     assert np.all(np.abs(c.centerline[..., :2]) <= 25 + 1e-9)
 

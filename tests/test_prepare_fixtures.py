@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from pathlib import Path
@@ -69,7 +70,7 @@ def test_resegmentation_partitions_the_av2_lanes(av2_val: Path, shards: dict, lo
     assert len(sources) < len(lanes)
     assert kinds.count(1) == len(av2_map.vector_pedestrian_crossings)
     for chain in sources:
-        for a, b in zip(chain, chain[1:], strict=False):
+        for a, b in itertools.pairwise(chain):
             assert lanes[a].successors == [b]  # merged only along a 1-to-1 AV2 successor link
             for attr in ("left_mark_type", "right_mark_type", "is_intersection", "lane_type"):
                 assert getattr(lanes[a], attr) == getattr(lanes[b], attr)

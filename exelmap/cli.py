@@ -89,6 +89,29 @@ def prepare(
         raise typer.Exit(1)
 
 
+@app.command()
+@_handle_errors
+def demo(
+    out: Annotated[Path, typer.Option(help="Demo folder: generated logs/ and the prepared dataset/.")] = Path(
+        "exelmap-demo"
+    ),
+    logs: Annotated[int, typer.Option(help="Number of generated AV2-layout logs.")] = 6,
+    seed: Annotated[int, typer.Option(help="Seed of the whole demo (same seed, same output).")] = 0,
+    quiet: Annotated[bool, typer.Option(help="No progress bars.")] = False,
+) -> None:
+    """Run the pipeline on generated towns in AV2 layout (no dataset download needed)."""
+    from exelmap.data.prepare import format_summary
+    from exelmap.demo import run_demo
+
+    if logs < 1:
+        raise UsageError(f"--logs must be at least 1, got {logs}")
+    summary = run_demo(out, logs=logs, seed=seed, progress=not quiet)
+    typer.echo(format_summary(summary.prepare))
+    typer.echo(f"generated logs  {summary.logs_root}")
+    if summary.prepare.failed:
+        raise typer.Exit(1)
+
+
 def main() -> None:
     """Entry point that also works as `python -m exelmap`."""
     app(prog_name="exelmap")

@@ -1,0 +1,99 @@
+"""The generated AV2-layout world: readable by av2 and prepare, deterministic, and consistent like real maps."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import shapely
+from av2.geometry.camera.pinhole_camera import PinholeCamera
+from av2.map.map_api import ArgoverseStaticMap
+from typer.testing import CliRunner
+
+from exelmap.cli import app
+from exelmap.data.poses import read_poses
+from exelmap.data.prepare import prepare
+from exelmap.synth.world import generate_log
+
+
+def files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_same_seed_same_bytes_other_seed_other_town(tmp_path: Path) -> None:
+    a = generate_log(tmp_path / "a", seed=7)
+    b = generate_log(tmp_path / "b", seed=7)
+    c = generate_log(tmp_path / "c", seed=8)
+    assert a.name == b.name and files(a) == files(b)
+    assert c.name != a.name
+
+
+def test_av2_reads_the_map_with_raster_and_the_rig(tmp_path: Path) -> None:
+    log = generate_log(tmp_path, seed=1)
+    avm = ArgoverseStaticMap.from_map_dir(log / "map", build_raster=True)
+    assert len(avm.vector_lane_segments) > 50 and len(avm.vector_pedestrian_crossings) > 0
+    lane = next(iter(avm.vector_lane_segments.values()))
+    z = avm.raster_ground_height_layer.get_ground_height_at_xy(lane.left_lane_boundary.xyz)
+    assert np.allclose(z, lane.left_lane_boundary.xyz[:, 2], atol=0.1)  # vertices sit on the ground raster
+    for name in ("ring_front_center", "ring_side_left", "ring_rear_right"):
+        cam = PinholeCamera.from_feather(log, name)
+        # A point 20 m along the camera's optical axis, on the ground's level, projects into the image.
+        axis = cam.ego_SE3_cam.rotation[:, 2]
+        point = cam.ego_SE3_cam.translation + 20 * axis
+        uv, _, valid = cam.project_ego_to_img(point[None])
+        assert valid[0] and 0 <= uv[0, 0] < cam.width_px and 0 <= uv[0, 1] < cam.height_px
+
+
+def test_neighbour_boundaries_like_real_av2(tmp_path: Path) -> None:
+    avm = ArgoverseStaticMap.from_map_dir(generate_log(tmp_path, seed=2) / "map")
+    lanes = avm.vector_lane_segments
+    same, opposite = 0, 0
+    for lane in lanes.values():
+        if lane.right_neighbor_id is not None:
+            right = lanes[lane.right_neighbor_id]
+            assert np.array_equal(lane.right_lane_boundary.xyz, right.left_lane_boundary.xyz)  # stored twice
+            same += 1
+        if lane.left_neighbor_id is not None:
+            left = lanes[lane.left_neighbor_id]
+            if left.right_neighbor_id == lane.id:
+                assert np.array_equal(lane.left_lane_boundary.xyz, left.right_lane_boundary.xyz)
+            else:  # opposite direction: shared boundary reversed
+                assert left.left_neighbor_id == lane.id
+                ours, theirs = lane.left_lane_boundary.xyz, left.left_lane_boundary.xyz[::-1]
+                assert (
+                    shapely.hausdorff_distance(shapely.linestrings(ours[:, :2]), shapely.linestrings(theirs[:, :2])) < 1
+                )
+                opposite += 1
+        for s in lane.successors:
+            assert np.allclose(lane.left_lane_boundary.xyz[-1], lanes[s].left_lane_boundary.xyz[0])
+            assert np.allclose(lane.right_lane_boundary.xyz[-1], lanes[s].right_lane_boundary.xyz[0])
+    assert same > 0 and opposite > 0
+
+
+def test_trajectory_stays_on_lanes_and_crossings_on_drivable_area(tmp_path: Path) -> None:
+    log = generate_log(tmp_path, seed=3)
+    avm = ArgoverseStaticMap.from_map_dir(log / "map")
+    lanes = shapely.union_all([shapely.Polygon(ls.polygon_boundary[:, :2]) for ls in avm.vector_lane_segments.values()])
+    ts, poses = read_poses(log)
+    assert len(ts) >= 10 * 16 and np.all(np.diff(ts) > 0)
+    assert np.median(np.diff(ts)) <= 1e8  # at least 10 Hz
+    assert shapely.contains(lanes.buffer(0.05), shapely.points(poses[:, :2, 3])).all()
+    drivable = shapely.union_all([shapely.Polygon(a.xyz[:, :2]) for a in avm.vector_drivable_areas.values()])
+    for c in avm.vector_pedestrian_crossings.values():
+        assert drivable.buffer(1.0).contains(shapely.Polygon(c.polygon[:, :2]))
+
+
+def test_prepare_converts_generated_logs(tmp_path: Path) -> None:
+    for seed in range(3):
+        generate_log(tmp_path / "logs" / "val", seed)
+    summary = prepare(tmp_path / "logs", tmp_path / "ds", progress=False)
+    assert not summary.failed and summary.total("frames") == 3 * 33
+    assert summary.total("elements") < summary.total("av2_lane_segments") + summary.total("av2_ped_crossings")
+
+
+def test_demo_command(tmp_path: Path) -> None:
+    result = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "demo"), "--logs", "3", "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert "3 converted" in result.output
+    assert len(list((tmp_path / "demo" / "logs" / "val").iterdir())) == 1
+    assert len(list((tmp_path / "demo" / "dataset" / "frames").iterdir())) == 3

@@ -1,0 +1,1 @@
+"""Reading AV2 / TbV logs and converting them into exelmap datasets."""

@@ -1,0 +1,1 @@
+"""The change-detection evaluation strategies."""

@@ -1,0 +1,1 @@
+"""The ExelMap network, its losses and training."""

@@ -1,0 +1,1 @@
+"""Map changes, GeoJSON edits and the generated demo world."""

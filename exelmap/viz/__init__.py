@@ -1,0 +1,1 @@
+"""Pictures of priors, change maps and updated maps."""

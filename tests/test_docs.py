@@ -1,0 +1,50 @@
+"""The documentation matches the code it documents."""
+
+from __future__ import annotations
+
+import re
+
+import pyarrow as pa
+from typer.testing import CliRunner
+
+from exelmap.cli import app
+from exelmap.data import schema
+from tests.helpers import REPO
+
+
+def field_names(t: pa.DataType | pa.Schema) -> set[str]:
+    names = set()
+    fields = list(t) if isinstance(t, pa.Schema) else []
+    if isinstance(t, pa.StructType):
+        fields = list(t)
+    if isinstance(t, pa.ListType | pa.FixedSizeListType):
+        return field_names(t.value_type)
+    for f in fields:
+        names.add(f.name)
+        names |= field_names(f.type)
+    return names
+
+
+def test_format_doc_names_every_schema_field() -> None:
+    doc = (REPO / "docs" / "format.md").read_text()
+    for s in (schema.frames_schema(10), schema.maps_schema(10)):
+        for name in field_names(s):
+            assert f"`{name}`" in doc, name
+
+
+def test_readme_quickstart_has_exactly_two_commands() -> None:
+    readme = (REPO / "README.md").read_text()
+    block = re.search(r"## Quickstart\n\n```bash\n(.*?)```", readme, re.S)
+    assert block is not None
+    commands = [line for line in block.group(1).splitlines() if line.strip()]
+    assert len(commands) == 2
+    assert "pip install" in commands[0] and "exelmap demo" in commands[0] and "pytest" in commands[1]
+
+
+def test_help_lists_every_command() -> None:
+    result = CliRunner().invoke(app, ["--help"])
+    assert result.exit_code == 0
+    for command in ("prepare", "demo"):
+        assert command in result.output
+        sub = CliRunner().invoke(app, [command, "--help"])
+        assert sub.exit_code == 0 and "--out" in sub.output

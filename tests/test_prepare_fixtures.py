@@ -165,3 +165,70 @@ def test_parallel_workers_give_identical_shards(av2_val: Path, prepared: Path, t
             assert (tmp_path / folder / f"{log}.parquet").read_bytes() == (
                 prepared / folder / f"{log}.parquet"
             ).read_bytes()
+
+
+def test_frames_on_camera_timestamps_when_images_exist(av2_val: Path, tmp_path: Path) -> None:
+    """With images, frames sit on ring_front_center timestamps, each camera records its nearest image, and the
+    pose is interpolated at the frame time."""
+    import shutil
+
+    from exelmap.data.poses import interpolate_poses
+    from exelmap.data.prepare import prepare
+
+    log = tmp_path / "root" / CALIBRATED_LOG
+    shutil.copytree(av2_val / CALIBRATED_LOG, log)
+    ts, poses = read_poses(log)
+    stamps = {}
+    for k, cam in enumerate(("ring_front_center", "ring_front_left", "ring_side_right")):
+        folder = log / "sensors" / "cameras" / cam
+        folder.mkdir(parents=True)
+        # 20 Hz cameras, offset from each other and from the poses, starting 0.3 s into the log.
+        stamps[cam] = ts[0] + 300_000_000 + k * 7_000_000 + np.arange(0, 15_000_000_000, 50_000_000)
+        for t in stamps[cam]:
+            (folder / f"{t}.jpg").write_bytes(b"")
+    out = tmp_path / "ds"
+    summary = prepare(tmp_path / "root", out, progress=False)
+    assert not summary.failed, summary.failed
+    frames = pq.read_table(out / "frames" / f"{CALIBRATED_LOG}.parquet")
+    frame_ts = np.asarray(frames["timestamp_ns"].to_pylist())
+    front = stamps["ring_front_center"]
+    assert np.all(np.isin(frame_ts, front))
+    assert len(frame_ts) == math.floor((front[-1] - front[0]) / 1e9 * 2.0) + 1
+    expected = interpolate_poses(ts, poses, frame_ts)
+    assert np.allclose(np.asarray(frames["city_SE3_ego"].to_pylist()).reshape(-1, 4, 4), expected)
+    for f, cams in enumerate(frames["cameras"].to_pylist()):
+        by_name = {c["name"]: c for c in cams}
+        assert len(by_name) == 7
+        for cam, cam_ts in stamps.items():
+            record = by_name[cam]
+            nearest = cam_ts[np.argmin(np.abs(cam_ts - frame_ts[f]))]
+            assert record["timestamp_ns"] == nearest
+            assert record["image_path"] == f"{CALIBRATED_LOG}/sensors/cameras/{cam}/{nearest}.jpg"
+            assert (tmp_path / "root" / record["image_path"]).is_file()
+        assert by_name["ring_rear_left"]["image_path"] is None  # calibrated but no images
+
+
+def test_interpolated_pose_matches_av2_at_pose_timestamps(av2_val: Path) -> None:
+    from av2.utils.io import read_city_SE3_ego
+
+    from exelmap.data.poses import interpolate_poses
+
+    ts, poses = read_poses(av2_val / CALIBRATED_LOG)
+    reference = read_city_SE3_ego(av2_val / CALIBRATED_LOG)
+    for i in (0, 100, len(ts) - 1):
+        assert np.allclose(poses[i], reference[ts[i]].transform_matrix)
+    mid = (ts[10] + ts[11]) // 2
+    between = interpolate_poses(ts, poses, np.array([mid]))[0]
+    assert np.allclose(between[:3, 3], 0.5 * (poses[10][:3, 3] + poses[11][:3, 3]), atol=1e-3)
+
+
+@pytest.mark.parametrize("log", AV2_LOG_IDS)
+def test_maps_shard_round_trips_the_full_geometry(av2_val: Path, shards: dict, log: str) -> None:
+    from exelmap.data.resegment import resegment
+
+    stored = map_elements_from_table(shards[log][0])
+    fresh = resegment(read_log_map(av2_val / log).static_map)
+    assert np.array_equal(stored.element_id, fresh.element_id)
+    assert np.array_equal(stored.offsets, fresh.offsets)
+    assert np.array_equal(stored.left, fresh.left) and np.array_equal(stored.right, fresh.right)
+    assert stored.source_ids == fresh.source_ids and stored.successors == fresh.successors

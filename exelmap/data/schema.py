@@ -76,18 +76,10 @@ def frames_schema(num_points: int) -> pa.Schema:
 
 def maps_schema(num_points: int) -> pa.Schema:
     """Schema of `maps/<log_id>.parquet`: one row per element, city frame."""
-    points = polyline_type(num_points)
     return pa.schema(
         [
             pa.field("log_id", pa.string(), nullable=False),
-            pa.field("element_id", pa.int64(), nullable=False),
-            pa.field("kind", pa.int8(), nullable=False),
-            pa.field("centerline", points, nullable=False),
-            pa.field("left", points, nullable=False),
-            pa.field("right", points, nullable=False),
-            pa.field("left_type", pa.int8(), nullable=False),
-            pa.field("right_type", pa.int8(), nullable=False),
-            pa.field("is_intersection", pa.bool_(), nullable=False),
+            *element_fields(num_points),
             pa.field("lane_type", pa.string()),
             pa.field("source_ids", pa.list_(pa.int64()), nullable=False),
             pa.field("successors", pa.list_(pa.int64()), nullable=False),

@@ -15,16 +15,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from time import perf_counter
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
-from tqdm import tqdm
 
 from exelmap import __version__
 from exelmap.data import schema
@@ -36,6 +33,7 @@ from exelmap.data.logs import LogRef, find_logs
 from exelmap.data.poses import interpolate_poses, nearest_index, read_poses, sample_timestamps
 from exelmap.data.resegment import resegment
 from exelmap.errors import DataError, UsageError
+from exelmap.parallel import LogResult, map_logs
 
 MANIFEST = "manifest.json"
 
@@ -90,19 +88,6 @@ PRESETS: dict[str, PrepareConfig] = {
     "exelmap": PrepareConfig(),  # the ExelMap paper: ±25 m square, 2 Hz
     "lanesegnet": PrepareConfig(fov_x=51.2, fov_y=25.6),  # LaneSegNet / OpenLane-V2 range
 }
-
-
-@dataclass
-class LogResult:
-    """Outcome for one log: status "ok", "skipped" (already done with this config) or "failed"."""
-
-    log_id: str
-    split: str | None
-    status: str
-    reason: str | None = None
-    counts: dict[str, int] = field(default_factory=dict)
-    warnings: list[str] = field(default_factory=list)
-    seconds: float = 0.0
 
 
 @dataclass
@@ -230,15 +215,6 @@ def prepare_log(log: LogRef, root: Path, out: Path, config: PrepareConfig, overw
     )
 
 
-def _prepare_log_safe(log: LogRef, root: Path, out: Path, config: PrepareConfig, overwrite: bool) -> LogResult:
-    try:
-        return prepare_log(log, root, out, config, overwrite)
-    except Exception as e:  # a bug, not bad data: still never spoil the other logs
-        return LogResult(
-            log.log_id, log.split, "failed", reason=f"log {log.log_id}: internal error: {type(e).__name__}: {e}"
-        )
-
-
 def prepare(
     root: Path,
     out: Path,
@@ -269,29 +245,22 @@ def prepare(
     logs = find_logs(root)
     out.mkdir(parents=True, exist_ok=True)
     start = perf_counter()
-    results: list[LogResult] = []
-    bar = tqdm(total=len(logs), desc="prepare", unit="log", disable=not progress)
-    if workers <= 1:
-        for log in logs:
-            results.append(_prepare_log_safe(log, root, out, config, overwrite))
-            bar.update()
-    else:
-        with ProcessPoolExecutor(max_workers=min(workers, len(logs), os.cpu_count() or 1)) as pool:
-            futures = [pool.submit(_prepare_log_safe, log, root, out, config, overwrite) for log in logs]
-            for future in as_completed(futures):
-                results.append(future.result())
-                bar.update()
-    bar.close()
-    results.sort(key=lambda r: r.log_id)
+    jobs = [(log.log_id, log.split, (log, root, out, config, overwrite)) for log in logs]
+    results = map_logs(prepare_log, jobs, workers=workers, desc="prepare", progress=progress)
     summary = PrepareSummary(out=out, config=config, results=results, seconds=perf_counter() - start)
-    schema.write_json_atomic(_manifest(root, summary), out / MANIFEST)
+    schema.write_json_atomic(_manifest(root, logs, summary), out / MANIFEST)
     return summary
 
 
-def _manifest(root: Path, summary: PrepareSummary) -> dict[str, Any]:
+def _manifest(root: Path, logs_found: list[LogRef], summary: PrepareSummary) -> dict[str, Any]:
+    paths = {log.log_id: log.path.relative_to(root).as_posix() for log in logs_found}
     logs = {}
     for r in summary.results:
-        entry: dict[str, Any] = {"status": "failed" if r.status == "failed" else "ok", "split": r.split}
+        entry: dict[str, Any] = {
+            "status": "failed" if r.status == "failed" else "ok",
+            "split": r.split,
+            "path": paths[r.log_id],
+        }
         if r.status == "failed":
             entry["reason"] = r.reason
         else:

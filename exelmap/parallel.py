@@ -1,0 +1,65 @@
+"""Per-log work over a process pool: one bad log never spoils the others."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from typing import Any
+
+from tqdm import tqdm
+
+
+@dataclass
+class LogResult:
+    """Outcome for one log: status "ok", "skipped" (already done with this config) or "failed".
+
+    Args:
+        log_id: the log.
+        split: its split, if known.
+        status: "ok", "skipped" or "failed".
+        reason: for "failed", one line naming log, file and field.
+        counts: what was written (frames, elements, ...).
+        warnings: one line per recoverable problem.
+        seconds: wall time spent on the log.
+    """
+
+    log_id: str
+    split: str | None
+    status: str
+    reason: str | None = None
+    counts: dict[str, int] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def _safe(fn: Callable[..., LogResult], log_id: str, split: str | None, args: tuple) -> LogResult:
+    try:
+        return fn(*args)
+    except Exception as e:  # a bug, not bad data (that is a "failed" result already): still isolate the log
+        return LogResult(log_id, split, "failed", reason=f"log {log_id}: internal error: {type(e).__name__}: {e}")
+
+
+def map_logs(
+    fn: Callable[..., LogResult],
+    jobs: Sequence[tuple[str, str | None, tuple[Any, ...]]],
+    workers: int = 1,
+    desc: str = "logs",
+    progress: bool = True,
+) -> list[LogResult]:
+    """Run `fn(*args)` for each `(log_id, split, args)` job, in `workers` processes; results sorted by log id."""
+    results: list[LogResult] = []
+    bar = tqdm(total=len(jobs), desc=desc, unit="log", disable=not progress)
+    if workers <= 1 or len(jobs) <= 1:
+        for log_id, split, args in jobs:
+            results.append(_safe(fn, log_id, split, args))
+            bar.update()
+    else:
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs), os.cpu_count() or 1)) as pool:
+            futures = [pool.submit(_safe, fn, log_id, split, args) for log_id, split, args in jobs]
+            for future in as_completed(futures):
+                results.append(future.result())
+                bar.update()
+    bar.close()
+    return sorted(results, key=lambda r: r.log_id)

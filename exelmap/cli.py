@@ -89,6 +89,89 @@ def prepare(
         raise typer.Exit(1)
 
 
+synth_app = typer.Typer(
+    help="Make stale/current map pairs with element-level change labels (see `exelmap synth --help`).",
+    no_args_is_help=False,
+    invoke_without_command=True,
+)
+app.add_typer(synth_app, name="synth")
+
+
+@synth_app.callback()
+@_handle_errors
+def synth(
+    ctx: typer.Context,
+    data: Annotated[Path | None, typer.Option(help="A prepared dataset (the output of `exelmap prepare`).")] = None,
+    out: Annotated[Path | None, typer.Option(help="PAIRS folder to write.")] = None,
+    delete_rate: Annotated[
+        float | None, typer.Option(help="Delete each visible crossing with this probability.")
+    ] = None,
+    deletions_per_log: Annotated[
+        int | None,
+        typer.Option(help="Delete this many visible crossings per log (default 1 unless --delete-rate is given)."),
+    ] = None,
+    edits: Annotated[
+        list[Path] | None, typer.Option(help="GeoJSON file of manual crossing insertions (repeatable).")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the random changes (same seed, same bytes).")] = 0,
+    workers: Annotated[int, typer.Option(help="Processes working on logs in parallel.")] = 1,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Make stale/current pairs: random crossing deletions (insertions to detect) and GeoJSON crossing
+    insertions (deletions to detect). Subcommands: `propose` (candidate edits), `tbv` (the real TbV changes)."""
+    if ctx.invoked_subcommand is not None:
+        return
+    from exelmap.synth.pairs import SynthConfig, format_summary, synthesize
+
+    if data is None or out is None:
+        raise UsageError("synth needs --data and --out (or a subcommand: propose, tbv)")
+    if delete_rate is not None and deletions_per_log is not None:
+        raise UsageError("give --delete-rate or --deletions-per-log, not both")
+    config = SynthConfig(
+        seed=seed, delete_rate=delete_rate, deletions_per_log=deletions_per_log if delete_rate is None else None
+    )
+    if config.delete_rate is None and config.deletions_per_log is None:
+        config = SynthConfig(seed=seed)
+    summary = synthesize(data, out, config, edits=edits or [], workers=workers, progress=not quiet)
+    typer.echo(format_summary(summary))
+    if summary.failed:
+        raise typer.Exit(1)
+
+
+@synth_app.command("propose")
+@_handle_errors
+def synth_propose(
+    data: Annotated[Path, typer.Option(help="A prepared dataset.")],
+    out: Annotated[Path, typer.Option(help="GeoJSON file to write (WGS84).")],
+    per_log: Annotated[int, typer.Option(help="Proposals per log.")] = 3,
+    seed: Annotated[int, typer.Option(help="Seed (same seed, same proposals).")] = 0,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Propose crossing insertions for human review: edit them in a GIS, then pass the file to `synth --edits`."""
+    from exelmap.synth.propose import propose
+
+    proposals = propose(data, out, per_log=per_log, seed=seed, progress=not quiet)
+    typer.echo(f"{len(proposals)} proposals in {len({p.log_id for p in proposals})} logs written to {out}")
+
+
+@synth_app.command("tbv")
+@_handle_errors
+def synth_tbv(
+    data: Annotated[Path, typer.Option(help="A prepared dataset of TbV logs.")],
+    annotations: Annotated[Path, typer.Option(help="TbV labels, e.g. tbv_val_split_annotations.json.")],
+    out: Annotated[Path, typer.Option(help="PAIRS folder to write.")],
+    workers: Annotated[int, typer.Option(help="Processes working on logs in parallel.")] = 1,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Build the real-change evaluation set from TbV's labelled crosswalk insertions and deletions."""
+    from exelmap.synth.pairs import format_summary, synthesize_tbv
+
+    summary = synthesize_tbv(data, annotations, out, workers=workers, progress=not quiet)
+    typer.echo(format_summary(summary))
+    if summary.failed:
+        raise typer.Exit(1)
+
+
 @app.command()
 @_handle_errors
 def demo(

@@ -6,6 +6,7 @@ import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
@@ -23,6 +24,7 @@ class LogResult:
         counts: what was written (frames, elements, ...).
         warnings: one line per recoverable problem.
         seconds: wall time spent on the log.
+        records: rows the stage collects from all logs into one file (synth: changes and the TbV report).
     """
 
     log_id: str
@@ -32,6 +34,28 @@ class LogResult:
     counts: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    records: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+
+
+@dataclass
+class RunSummary:
+    """What a per-log stage did: one result per log."""
+
+    out: Path
+    results: list[LogResult]
+    seconds: float
+
+    @property
+    def failed(self) -> list[LogResult]:
+        return [r for r in self.results if r.status == "failed"]
+
+    def total(self, key: str) -> int:
+        """Sum of a count over the logs that were not failed."""
+        return sum(r.counts.get(key, 0) for r in self.results if r.status != "failed")
+
+    def collected(self, key: str) -> list[dict[str, Any]]:
+        """The `records[key]` rows of all logs, in log order."""
+        return [row for r in self.results for row in r.records.get(key, [])]
 
 
 def _safe(fn: Callable[..., LogResult], log_id: str, split: str | None, args: tuple) -> LogResult:

@@ -85,3 +85,9 @@ def test_rectangular_field_of_view() -> None:
     els = resegment(parse_map_dict(map_dict([straight_lane(1, -100, 100)]), Path("log_map_archive_t.json")).static_map)
     c = crop_to_fov(els, pose(0, 0)[None], 51.2, 25.6)
     assert np.allclose(c.centerline[0, [0, -1], 0], [-51.2, 51.2])
+
+
+def test_nothing_in_view_gives_empty_frames() -> None:
+    _, c = crop([straight_lane(1, 500, 600)], [pose(0, 0), pose(10, 0)])
+    assert len(c) == 0 and c.frame_offsets.tolist() == [0, 0, 0]
+    assert c.centerline.shape == (0, 10, 3)

@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 from numpy.typing import NDArray
 
 from exelmap.data.geometry import FloatArray, IntArray, ragged_indices, resample_polylines
@@ -73,6 +74,13 @@ class MapElements:
         lo = np.minimum.reduceat(np.minimum(self.left[:, :2], self.right[:, :2]), starts)
         hi = np.maximum.reduceat(np.maximum(self.left[:, :2], self.right[:, :2]), starts)
         return np.concatenate([lo, hi], axis=1)
+
+    def polygons(self) -> list[shapely.Polygon]:
+        """2D outline of each element: the left boundary followed by the reversed right boundary."""
+        return [
+            shapely.Polygon(np.concatenate([self.left[a:b, :2], self.right[a:b, :2][::-1]]))
+            for a, b in zip(self.offsets[:-1], self.offsets[1:], strict=True)
+        ]
 
     def fixed_polylines(self, num_points: int) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Resample whole elements: `(E, num_points, 3)` centerline, left and right, each at equal 2D arc length."""

@@ -51,6 +51,21 @@ class FrameCrops:
     def __len__(self) -> int:
         return len(self.element_index)
 
+    def frame_of_piece(self) -> IntArray:
+        """`(M,)` frame index of each piece."""
+        return np.repeat(np.arange(len(self.frame_offsets) - 1), np.diff(self.frame_offsets))
+
+    def select(self, mask: np.ndarray) -> FrameCrops:
+        """The pieces where `mask` is true, with frame offsets recomputed."""
+        counts = np.bincount(self.frame_of_piece()[mask], minlength=len(self.frame_offsets) - 1)
+        return FrameCrops(
+            frame_offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+            element_index=self.element_index[mask],
+            centerline=self.centerline[mask],
+            left=self.left[mask],
+            right=self.right[mask],
+        )
+
 
 def crop_to_fov(
     elements: MapElements,
@@ -105,7 +120,8 @@ def crop_to_fov(
     continues = np.zeros(len(step), dtype=bool)
     continues[1:] = (step[1:] == step[:-1] + 1) & (t0[1:] == 0.0) & (t1[:-1] == 1.0)
     starts_piece = ~continues
-    ends_piece = np.append(starts_piece[1:], True)
+    ends_piece = np.ones(len(step), dtype=bool)
+    ends_piece[:-1] = starts_piece[1:]
 
     # Piece vertices: every step's entry point, plus the exit point of a piece's last step.
     vertex_count = 1 + ends_piece.astype(np.int64)

@@ -33,7 +33,7 @@ from exelmap.data.logs import LogRef, find_logs
 from exelmap.data.poses import interpolate_poses, nearest_index, read_poses, sample_timestamps
 from exelmap.data.resegment import resegment
 from exelmap.errors import DataError, UsageError
-from exelmap.parallel import LogResult, map_logs
+from exelmap.parallel import LogResult, RunSummary, map_logs
 
 MANIFEST = "manifest.json"
 
@@ -91,20 +91,10 @@ PRESETS: dict[str, PrepareConfig] = {
 
 
 @dataclass
-class PrepareSummary:
-    """What `prepare` did."""
+class PrepareSummary(RunSummary):
+    """What `prepare` did, with the config it used."""
 
-    out: Path
-    config: PrepareConfig
-    results: list[LogResult]
-    seconds: float
-
-    @property
-    def failed(self) -> list[LogResult]:
-        return [r for r in self.results if r.status == "failed"]
-
-    def total(self, key: str) -> int:
-        return sum(r.counts.get(key, 0) for r in self.results if r.status != "failed")
+    config: PrepareConfig = PRESETS["exelmap"]
 
 
 def shard_paths(out: Path, log_id: str) -> tuple[Path, Path]:

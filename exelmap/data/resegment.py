@@ -16,6 +16,8 @@ and its `successors` (element ids) in the map.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import networkx as nx
 import numpy as np
 from av2.map.lane_segment import LaneSegment
@@ -146,30 +148,27 @@ def resegment(static_map: ArgoverseStaticMap) -> MapElements:
         The log's `MapElements`: one per mergeable lane chain (ordered by first id), then one per crossing
         (ordered by id).
     """
+    lanes = lane_elements(static_map)
+    crossings = crossing_elements(static_map.vector_pedestrian_crossings)
+    if np.isin(crossings.element_id, lanes.element_id).any():
+        raise DataError("a pedestrian crossing id equals a lane segment id", field="pedestrian_crossings")
+    return MapElements.concatenate([lanes, crossings])
+
+
+def lane_elements(static_map: ArgoverseStaticMap) -> MapElements:
+    """One element per mergeable chain of the map's lane segments, ordered by the chain's first id."""
     lanes = static_map.vector_lane_segments
-    crossings = static_map.vector_pedestrian_crossings
     chains = lane_chains(static_map)
     lane_order = [lane_id for chain in chains for lane_id in chain]
-    crossing_ids = sorted(crossings)
-    crossing_edges = [crossing_boundaries(crossings[i]) for i in crossing_ids]
-
-    # Rungs of every AV2 lane segment (in chain order) and every crossing, in one batch.
-    left, left_offsets = _ragged(
-        [_xyz(lanes[i].left_lane_boundary) for i in lane_order] + [e[0] for e in crossing_edges]
-    )
-    right, right_offsets = _ragged(
-        [_xyz(lanes[i].right_lane_boundary) for i in lane_order] + [e[1] for e in crossing_edges]
-    )
+    left, left_offsets = _ragged([_xyz(lanes[i].left_lane_boundary) for i in lane_order])
+    right, right_offsets = _ragged([_xyz(lanes[i].right_lane_boundary) for i in lane_order])
     rung_left, rung_right, rung_offsets = rung_align(left, left_offsets, right, right_offsets)
 
     # Merge the rungs of each chain, dropping a segment's first rung where it repeats its predecessor's last.
-    n_lanes, n_cross = len(chains), len(crossing_ids)
-    num_sources, num_elements = len(lane_order) + n_cross, n_lanes + n_cross
-    element_of_source = np.repeat(np.arange(num_elements), [len(c) for c in chains] + [1] * n_cross)
-    first_rung = rung_offsets[:-1]
-    continues = np.zeros(num_sources, dtype=bool)
+    element_of_source = np.repeat(np.arange(len(chains)), [len(c) for c in chains])
+    continues = np.zeros(len(lane_order), dtype=bool)
     continues[1:] = element_of_source[1:] == element_of_source[:-1]
-    junction = first_rung[continues]
+    junction = rung_offsets[:-1][continues]
     same = (np.abs(rung_left[junction] - rung_left[junction - 1]).max(axis=1) <= _JUNCTION_TOL_M) & (
         np.abs(rung_right[junction] - rung_right[junction - 1]).max(axis=1) <= _JUNCTION_TOL_M
     )
@@ -179,20 +178,39 @@ def resegment(static_map: ArgoverseStaticMap) -> MapElements:
 
     heads = [lanes[c[0]] for c in chains]
     chain_of = {lane_id: chain[0] for chain in chains for lane_id in chain}
-    element_id = [c[0] for c in chains] + crossing_ids
-    if len(set(element_id)) != len(element_id):
-        raise DataError("a pedestrian crossing id equals a lane segment id", field="pedestrian_crossings")
     return MapElements(
-        element_id=np.asarray(element_id, dtype=np.int64),
-        kind=np.asarray([LANE] * n_lanes + [PED_CROSSING] * n_cross, dtype=np.int8),
-        left_type=np.asarray([boundary_type(h.left_mark_type, "left") for h in heads] + [0] * n_cross, np.int8),
-        right_type=np.asarray([boundary_type(h.right_mark_type, "right") for h in heads] + [0] * n_cross, np.int8),
-        is_intersection=np.asarray([h.is_intersection for h in heads] + [False] * n_cross, dtype=bool),
-        lane_type=np.asarray([h.lane_type.value for h in heads] + [None] * n_cross, dtype=object),
-        source_ids=[list(c) for c in chains] + [[i] for i in crossing_ids],
-        successors=[sorted({chain_of[s] for s in lanes[c[-1]].successors if s in lanes}) for c in chains]
-        + [[] for _ in crossing_ids],
-        offsets=offsets_from_counts(np.bincount(rung_element, minlength=num_elements)),
+        element_id=np.asarray([c[0] for c in chains], dtype=np.int64),
+        kind=np.full(len(chains), LANE, dtype=np.int8),
+        left_type=np.asarray([boundary_type(h.left_mark_type, "left") for h in heads], np.int8),
+        right_type=np.asarray([boundary_type(h.right_mark_type, "right") for h in heads], np.int8),
+        is_intersection=np.asarray([h.is_intersection for h in heads], dtype=bool),
+        lane_type=np.asarray([h.lane_type.value for h in heads], dtype=object),
+        source_ids=[list(c) for c in chains],
+        successors=[sorted({chain_of[s] for s in lanes[c[-1]].successors if s in lanes}) for c in chains],
+        offsets=offsets_from_counts(np.bincount(rung_element, minlength=len(chains))),
         left=rung_left[keep],
         right=rung_right[keep],
+    )
+
+
+def crossing_elements(crossings: Mapping[int, PedestrianCrossing]) -> MapElements:
+    """One element per crossing (ordered by id): its edges as consistently oriented left/right boundaries."""
+    ids = sorted(crossings)
+    edges = [crossing_boundaries(crossings[i]) for i in ids]
+    left, left_offsets = _ragged([e[0] for e in edges])
+    right, right_offsets = _ragged([e[1] for e in edges])
+    rung_left, rung_right, rung_offsets = rung_align(left, left_offsets, right, right_offsets)
+    n = len(ids)
+    return MapElements(
+        element_id=np.asarray(ids, dtype=np.int64),
+        kind=np.full(n, PED_CROSSING, dtype=np.int8),
+        left_type=np.zeros(n, dtype=np.int8),
+        right_type=np.zeros(n, dtype=np.int8),
+        is_intersection=np.zeros(n, dtype=bool),
+        lane_type=np.full(n, None, dtype=object),
+        source_ids=[[i] for i in ids],
+        successors=[[] for _ in ids],
+        offsets=rung_offsets,
+        left=rung_left,
+        right=rung_right,
     )

@@ -1,0 +1,404 @@
+"""`exelmap synth`: stale/current map pairs with element-level change labels, written as `PAIRS/`.
+
+Per log: the prepared map M and its changes (`exelmap.synth.changes`) give the change map, the union of the stale
+and current maps with a label per element. It is cropped once per frame with the same field-of-view code and
+settings as `prepare` (`exelmap.data.fov`). The prior of a frame is the pieces of stale-map elements; the target is
+all pieces, each with its label, so an unchanged target element is identical to its prior element.
+
+    PAIRS/manifest.json
+    PAIRS/maps/<log_id>.parquet     the stale map, city frame (same schema as prepare's maps/)
+    PAIRS/frames/<log_id>.parquet   one row per frame: prior, target (with `change`), has_insertion, has_deletion
+    PAIRS/changes.parquet           one row per changed element
+    PAIRS/tbv_report.json           (synth tbv) what became of every TbV event
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from functools import partial
+from pathlib import Path
+from time import perf_counter
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from exelmap import __version__
+from exelmap.data import schema
+from exelmap.data.dataset import PreparedDataset
+from exelmap.data.elements import MapElements
+from exelmap.data.fov import crop_to_fov
+from exelmap.errors import DataError, UsageError
+from exelmap.parallel import LogResult, RunSummary, map_logs
+from exelmap.synth.changes import (
+    CHANGE_NAMES,
+    DELETED,
+    INSERTED,
+    LogChanges,
+    apply_changes,
+    choose_deletions,
+    log_rng,
+    new_element_ids,
+    polygon_crossing,
+)
+from exelmap.synth.edits import CrossingEdit, ground_heights, read_edits
+from exelmap.synth.tbv import CROSSWALK_EVENTS, TbvEvent, read_tbv_annotations, tbv_log_changes
+
+MANIFEST = "manifest.json"
+CHANGES = "changes.parquet"
+TBV_REPORT = "tbv_report.json"
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """Configuration of `synth`.
+
+    Args:
+        seed: seed of the random changes; each log draws from `(seed, log_id)`, so results do not depend on the
+            order or the number of workers.
+        delete_rate: each crossing visible in at least one frame is deleted with this probability.
+        deletions_per_log: or exactly this many visible crossings per log are deleted (default 1).
+        edits: SHA-256 of each GeoJSON edit file applied (their content is part of the configuration).
+        tbv_annotations: SHA-256 of the TbV annotation file (`synth tbv`), else None.
+    """
+
+    seed: int = 0
+    delete_rate: float | None = None
+    deletions_per_log: int | None = 1
+    edits: tuple[str, ...] = ()
+    tbv_annotations: str | None = None
+
+    def hash(self, data_config_hash: str) -> str:
+        """16-hex-digit hash of this config, the prepared data's config hash and the schema version."""
+        payload = json.dumps(
+            {"config": asdict(self), "data": data_config_hash, "schema_version": schema.SCHEMA_VERSION},
+            sort_keys=True,
+        )
+        return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+def frames_schema(num_points: int) -> pa.Schema:
+    """Schema of `PAIRS/frames/<log_id>.parquet`."""
+    element = pa.struct(schema.element_fields(num_points))
+    target = pa.struct([*schema.element_fields(num_points), pa.field("change", pa.int8(), nullable=False)])
+    return pa.schema(
+        [
+            *schema.frame_base_fields(),
+            pa.field("prior", pa.list_(element)),
+            pa.field("target", pa.list_(target)),
+            pa.field("has_insertion", pa.bool_(), nullable=False),
+            pa.field("has_deletion", pa.bool_(), nullable=False),
+        ]
+    )
+
+
+CHANGES_SCHEMA = pa.schema(
+    [
+        pa.field("log_id", pa.string(), nullable=False),
+        pa.field("element_id", pa.int64(), nullable=False),
+        pa.field("type", pa.string(), nullable=False),  # "insertion" or "deletion": the change to detect
+        pa.field("kind", pa.int8(), nullable=False),
+        # Element outline, city frame: left boundary then reversed right boundary, closed; flattened x, y, z.
+        pa.field("polygon", pa.list_(pa.float64()), nullable=False),
+        pa.field("source", pa.string(), nullable=False),  # "random", "manual" or "tbv"
+        pa.field("frames_visible", pa.int32(), nullable=False),
+    ]
+)
+
+ChangeBuilder = Callable[[PreparedDataset, str, MapElements, np.ndarray], tuple[LogChanges, list[dict[str, Any]]]]
+
+
+def synthetic_changes(
+    dataset: PreparedDataset,
+    log_id: str,
+    elements: MapElements,
+    visible_ids: np.ndarray,
+    *,
+    config: SynthConfig,
+    edits: list[CrossingEdit],
+) -> tuple[LogChanges, list[dict[str, Any]]]:
+    """Random crossing deletions plus the log's manual crossing insertions."""
+    rng = log_rng(config.seed, log_id)
+    changes = LogChanges()
+    for element_id in choose_deletions(elements, visible_ids, rng, config.delete_rate, config.deletions_per_log):
+        changes.remove_from_stale.append(element_id)
+        changes.source[element_id] = "random"
+    for element_id, edit in zip(new_element_ids(elements.element_id, len(edits)), edits, strict=True):
+        changes.add_to_stale.append(polygon_crossing(edit.corners, element_id))
+        changes.source[element_id] = "manual"
+    return changes, []
+
+
+def tbv_changes(
+    dataset: PreparedDataset, log_id: str, elements: MapElements, visible_ids: np.ndarray, *, events: list[TbvEvent]
+) -> tuple[LogChanges, list[dict[str, Any]]]:
+    """The log's labelled TbV crosswalk changes (the prepared map is the stale map)."""
+
+    def heights(xy: np.ndarray) -> np.ndarray:
+        return ground_heights(dataset, log_id, xy, f"{dataset.log_dir(log_id)}: TbV polygon")
+
+    return tbv_log_changes(events, elements, heights)
+
+
+def synth_log(data: Path, log_id: str, out: Path, config_hash: str, build: ChangeBuilder) -> LogResult:
+    """Write one log's stale map and frames; never raises for bad data (a "failed" result instead)."""
+    start = perf_counter()
+    dataset = PreparedDataset(data)
+    maps_path, frames_path = out / "maps" / f"{log_id}.parquet", out / "frames" / f"{log_id}.parquet"
+    try:
+        elements = dataset.map_elements(log_id)
+        base = dataset.frames(log_id, ["log_id", "timestamp_ns", "city", "city_SE3_ego", "cameras", "elements"])
+        visible = np.unique(base["elements"].combine_chunks().flatten().field("element_id").to_numpy())
+        changes, report = build(dataset, log_id, elements, visible)
+        change_map = apply_changes(elements, changes)
+        cfg = dataset.config
+        poses = base["city_SE3_ego"].combine_chunks().flatten().to_numpy().reshape(-1, 4, 4)
+        crops = crop_to_fov(change_map.elements, poses, cfg.fov_x, cfg.fov_y, cfg.num_points, cfg.min_piece_length)
+        label = change_map.change[crops.element_index]
+        prior = crops.select(label != INSERTED)
+        frame_of_piece = crops.frame_of_piece()
+        num_frames = base.num_rows
+        has = {c: np.bincount(frame_of_piece[label == c], minlength=num_frames) > 0 for c in (INSERTED, DELETED)}
+        frames = pa.Table.from_arrays(
+            [
+                *[base[c].combine_chunks() for c in ("log_id", "timestamp_ns", "city", "city_SE3_ego", "cameras")],
+                schema.list_per_frame(
+                    schema.element_struct_array(change_map.elements, prior, cfg.num_points), prior.frame_offsets
+                ),
+                schema.list_per_frame(
+                    schema.element_struct_array(
+                        change_map.elements, crops, cfg.num_points, extra={"change": pa.array(label, pa.int8())}
+                    ),
+                    crops.frame_offsets,
+                ),
+                pa.array(has[INSERTED]),
+                pa.array(has[DELETED]),
+            ],
+            schema=frames_schema(cfg.num_points),
+        )
+        changed = np.nonzero(change_map.change != 0)[0]
+        frames_visible = {int(e): len(np.unique(frame_of_piece[crops.element_index == e])) for e in changed.tolist()}
+        polygons = change_map.elements.take(changed)
+        rows = []
+        for k, e in enumerate(changed.tolist()):
+            a, b = polygons.offsets[k], polygons.offsets[k + 1]
+            ring = np.concatenate([polygons.left[a:b], polygons.right[a:b][::-1], polygons.left[a : a + 1]])
+            element_id = int(change_map.elements.element_id[e])
+            rows.append(
+                {
+                    "log_id": log_id,
+                    "element_id": element_id,
+                    "type": CHANGE_NAMES[change_map.change[e]],
+                    "kind": int(change_map.elements.kind[e]),
+                    "polygon": ring.reshape(-1).tolist(),
+                    "source": changes.source[element_id],
+                    "frames_visible": frames_visible[e],
+                }
+            )
+        counts = {
+            "frames": num_frames,
+            "insertions": int(np.sum(change_map.change == INSERTED)),
+            "deletions": int(np.sum(change_map.change == DELETED)),
+            "frames_with_insertion": int(has[INSERTED].sum()),
+            "frames_with_deletion": int(has[DELETED].sum()),
+            "prior_elements": len(prior),
+            "target_elements": len(crops),
+        }
+        metadata = schema.shard_metadata(config_hash, counts)
+        frames_path.unlink(missing_ok=True)
+        schema.write_parquet_atomic(
+            schema.maps_table(log_id, change_map.stale_map(), cfg.num_points), maps_path, metadata
+        )
+        schema.write_parquet_atomic(frames, frames_path, metadata)
+    except DataError as e:
+        for path in (frames_path, maps_path):
+            path.unlink(missing_ok=True)
+        return LogResult(
+            log_id, None, "failed", reason=str(e.with_context(log_id=log_id)), seconds=perf_counter() - start
+        )
+    return LogResult(
+        log_id,
+        dataset.split(log_id),
+        "ok",
+        counts=counts,
+        seconds=perf_counter() - start,
+        records={"changes": rows, "report": report},
+    )
+
+
+@dataclass
+class SynthSummary(RunSummary):
+    """What `synth` did; `report` lists what became of every TbV event (`synth tbv`)."""
+
+    report: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _sha256(path: Path) -> str:
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError as e:
+        raise UsageError(f"{path}: cannot read: {e}") from None
+
+
+def _run(
+    dataset: PreparedDataset,
+    out: Path,
+    config: SynthConfig,
+    builders: dict[str, ChangeBuilder],
+    workers: int,
+    progress: bool,
+    extra_report: list[dict[str, Any]] | None = None,
+) -> SynthSummary:
+    start = perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    config_hash = config.hash(dataset.config_hash)
+    jobs = [
+        (log_id, dataset.split(log_id), (dataset.path, log_id, out, config_hash, b)) for log_id, b in builders.items()
+    ]
+    results = map_logs(synth_log, jobs, workers=workers, desc="synth", progress=progress)
+    summary = SynthSummary(out=out, results=results, seconds=perf_counter() - start)
+    summary.report = summary.collected("report") + (extra_report or [])
+    rows = summary.collected("changes")
+    changes = pa.Table.from_pylist(rows, schema=CHANGES_SCHEMA)
+    schema.write_parquet_atomic(changes, out / CHANGES, schema.shard_metadata(config_hash, {"changes": len(rows)}))
+    if config.tbv_annotations is not None:
+        schema.write_json_atomic(summary.report, out / TBV_REPORT)
+    schema.write_json_atomic(_manifest(dataset, config, config_hash, summary), out / MANIFEST)
+    return summary
+
+
+def synthesize(
+    data: Path,
+    out: Path,
+    config: SynthConfig | None = None,
+    edits: list[Path] = (),
+    workers: int = 1,
+    progress: bool = True,
+) -> SynthSummary:
+    """Make stale/current pairs from a prepared dataset: random crossing deletions plus GeoJSON insertions.
+
+    Args:
+        data: a `prepare` output folder.
+        out: the `PAIRS` folder to write.
+        config: seed and deletion settings (`edits` hashes are filled in from `edits`).
+        edits: GeoJSON edit files (`exelmap.synth.edits`), validated before any log is written.
+        workers: processes working on logs in parallel.
+        progress: show a progress bar.
+
+    Raises:
+        UsageError: `data` is not a prepared dataset, or the options conflict.
+        DataError: an invalid edit, naming the file and the feature index.
+    """
+    config = config or SynthConfig()
+    if config.delete_rate is not None and config.deletions_per_log is not None:
+        raise UsageError("give either a delete rate or a number of deletions per log, not both")
+    if config.delete_rate is not None and not 0.0 <= config.delete_rate <= 1.0:
+        raise UsageError(f"delete rate must be within [0, 1], got {config.delete_rate}")
+    if config.deletions_per_log is not None and config.deletions_per_log < 0:
+        raise UsageError(f"deletions per log must be >= 0, got {config.deletions_per_log}")
+    dataset = PreparedDataset(data)
+    config = SynthConfig(**{**asdict(config), "edits": tuple(_sha256(p) for p in edits)})
+    all_edits = read_edits(list(edits), dataset)
+    builders: dict[str, ChangeBuilder] = {
+        log_id: partial(synthetic_changes, config=config, edits=[e for e in all_edits if e.log_id == log_id])
+        for log_id in dataset.log_ids()
+    }
+    return _run(dataset, out, config, builders, workers, progress)
+
+
+def synthesize_tbv(data: Path, annotations: Path, out: Path, workers: int = 1, progress: bool = True) -> SynthSummary:
+    """Build the real-change evaluation set from TbV's labelled crosswalk changes (`exelmap.synth.tbv`).
+
+    Logs of the dataset with at least one crosswalk event are written; every event is reported in
+    `tbv_report.json` (labelled, unmatched, not labelled, or its log not in the dataset).
+    """
+    dataset = PreparedDataset(data)
+    events = read_tbv_annotations(annotations)
+    config = SynthConfig(deletions_per_log=None, tbv_annotations=_sha256(annotations))
+    logs = set(dataset.log_ids())
+    by_log: dict[str, list[TbvEvent]] = {}
+    for event in events:
+        by_log.setdefault(event.log_id, []).append(event)
+    builders: dict[str, ChangeBuilder] = {
+        log_id: partial(tbv_changes, events=log_events)
+        for log_id, log_events in sorted(by_log.items())
+        if log_id in logs and any(e.change_type in CROSSWALK_EVENTS for e in log_events)
+    }
+    missing = [
+        {"log_id": e.log_id, "event": e.index, "change_type": e.change_type, "status": "log not in the dataset"}
+        for e in events
+        if e.log_id not in logs
+    ]
+    if not builders:
+        raise UsageError(f"{data}: none of the {len(by_log)} annotated TbV logs with crosswalk changes is in it")
+    return _run(dataset, out, config, builders, workers, progress, extra_report=missing)
+
+
+def _manifest(dataset: PreparedDataset, config: SynthConfig, config_hash: str, summary: SynthSummary) -> dict[str, Any]:
+    insertions, deletions = summary.total("insertions"), summary.total("deletions")
+    ratio = f"{insertions / deletions:.2f}:1" if deletions else ("inf" if insertions else "n/a")
+    logs: dict[str, Any] = {}
+    for r in summary.results:
+        entry: dict[str, Any] = {"status": "failed" if r.status == "failed" else "ok", "split": r.split}
+        entry |= {"reason": r.reason} if r.status == "failed" else {"counts": r.counts}
+        logs[r.log_id] = entry
+    keys = (
+        "frames",
+        "insertions",
+        "deletions",
+        "frames_with_insertion",
+        "frames_with_deletion",
+        "prior_elements",
+        "target_elements",
+    )
+    return {
+        "kind": "exelmap.pairs",
+        "schema_version": schema.SCHEMA_VERSION,
+        "exelmap_version": __version__,
+        "data": str(dataset.path.resolve()),
+        "data_config_hash": dataset.config_hash,
+        "prepare_config": dataset.manifest["config"],
+        "config": asdict(config),
+        "config_hash": config_hash,
+        "counts": {
+            "logs": len(summary.results),
+            "logs_ok": len(summary.results) - len(summary.failed),
+            "logs_failed": len(summary.failed),
+            **{k: summary.total(k) for k in keys},
+            "insertion_to_deletion": ratio,
+        },
+        "logs": logs,
+    }
+
+
+def format_summary(summary: SynthSummary) -> str:
+    """A human-readable summary of a `synth` run."""
+    ins, dels = summary.total("insertions"), summary.total("deletions")
+    frames = summary.total("frames")
+    rows = [
+        (
+            "logs",
+            f"{len(summary.results)} ({len(summary.results) - len(summary.failed)} written, "
+            f"{len(summary.failed)} failed)",
+        ),
+        (
+            "frames",
+            f"{frames} ({summary.total('frames_with_insertion')} with an insertion, "
+            f"{summary.total('frames_with_deletion')} with a deletion)",
+        ),
+        ("changes", f"{ins} insertions, {dels} deletions" + (f" (ratio {ins / dels:.1f}:1)" if dels else "")),
+        ("time", f"{summary.seconds:.2f} s ({frames / max(summary.seconds, 1e-9):.0f} frames/s)"),
+        ("output", str(summary.out)),
+    ]
+    if summary.report:
+        statuses: dict[str, int] = {}
+        for row in summary.report:
+            key = row["status"].split(":")[0]
+            statuses[key] = statuses.get(key, 0) + 1
+        rows.append(("TbV events", ", ".join(f"{v} {k}" for k, v in sorted(statuses.items()))))
+    width = max(len(k) for k, _ in rows)
+    return "\n".join([f"{k:<{width}}  {v}" for k, v in rows] + [f"failed: {r.reason}" for r in summary.failed])

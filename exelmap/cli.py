@@ -183,15 +183,17 @@ def demo(
     quiet: Annotated[bool, typer.Option(help="No progress bars.")] = False,
 ) -> None:
     """Run the pipeline on generated towns in AV2 layout (no dataset download needed)."""
-    from exelmap.data.prepare import format_summary
+    from exelmap.data.prepare import format_summary as prepare_summary
     from exelmap.demo import run_demo
+    from exelmap.synth.pairs import format_summary as synth_summary
 
     if logs < 1:
         raise UsageError(f"--logs must be at least 1, got {logs}")
     summary = run_demo(out, logs=logs, seed=seed, progress=not quiet)
-    typer.echo(format_summary(summary.prepare))
-    typer.echo(f"generated logs  {summary.logs_root}")
-    if summary.prepare.failed:
+    typer.echo(f"generated logs: {summary.logs_root}")
+    typer.echo("\nprepare\n" + prepare_summary(summary.prepare))
+    typer.echo("\nsynth\n" + synth_summary(summary.synth))
+    if summary.prepare.failed or summary.synth.failed:
         raise typer.Exit(1)
 
 

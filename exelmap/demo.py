@@ -1,7 +1,9 @@
 """`exelmap demo`: the pipeline on a generated town in AV2 layout, runnable on a laptop in minutes.
 
-Stages so far: generate AV2-layout logs (`exelmap.synth.world`) → `prepare`. Later stages (synth, train, predict,
-evaluate, show) join this function as they land, so the demo always runs everything exelmap can do.
+Stages so far: generate AV2-layout logs (`exelmap.synth.world`) → `prepare` → `synth propose` (crossing proposals,
+used as if a reviewer had accepted them) → `synth` (one random crossing deletion per log plus the proposals as manual
+insertions). Later stages (train, predict, evaluate, show) join this function as they land, so the demo always runs
+everything exelmap can do.
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ from pathlib import Path
 from tqdm import tqdm
 
 from exelmap.data.prepare import PrepareConfig, PrepareSummary, prepare
+from exelmap.synth.pairs import SynthConfig, SynthSummary, synthesize
+from exelmap.synth.propose import propose
 from exelmap.synth.world import WorldConfig, generate_log
 
 
@@ -21,7 +25,9 @@ class DemoSummary:
 
     logs_root: Path
     dataset: Path
+    pairs: Path
     prepare: PrepareSummary
+    synth: SynthSummary
 
 
 def run_demo(
@@ -30,7 +36,8 @@ def run_demo(
     """Generate `logs` towns (train/ and val/ split folders) and prepare them.
 
     Args:
-        out: demo folder; gets `logs/` (AV2 layout) and `dataset/` (prepared shards).
+        out: demo folder; gets `logs/` (AV2 layout), `dataset/` (prepared shards), `proposals.geojson` and
+            `pairs/` (stale/current pairs with change labels).
         logs: number of generated logs.
         seed: seed of the whole demo; log i uses seed `seed * 100003 + i`.
         val_fraction: share of the logs written to `val/` (held out), at least one when `logs >= 2`.
@@ -42,5 +49,13 @@ def run_demo(
     for i in tqdm(range(logs), desc="generate", unit="log", disable=not progress):
         split = "val" if i >= logs - num_val else "train"
         generate_log(logs_root / split, seed * 100003 + i, WorldConfig())
-    summary = prepare(logs_root, out / "dataset", PrepareConfig(), progress=progress)
-    return DemoSummary(logs_root=logs_root, dataset=out / "dataset", prepare=summary)
+    prepared = prepare(logs_root, out / "dataset", PrepareConfig(), progress=progress)
+    propose(out / "dataset", out / "proposals.geojson", per_log=1, seed=seed, progress=progress)
+    pairs = synthesize(
+        out / "dataset",
+        out / "pairs",
+        SynthConfig(seed=seed, deletions_per_log=1),
+        edits=[out / "proposals.geojson"],
+        progress=progress,
+    )
+    return DemoSummary(logs_root=logs_root, dataset=out / "dataset", pairs=out / "pairs", prepare=prepared, synth=pairs)

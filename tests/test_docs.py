@@ -27,7 +27,9 @@ def field_names(t: pa.DataType | pa.Schema) -> set[str]:
 
 def test_format_doc_names_every_schema_field() -> None:
     doc = (REPO / "docs" / "format.md").read_text()
-    for s in (schema.frames_schema(10), schema.maps_schema(10)):
+    from exelmap.synth.pairs import CHANGES_SCHEMA, frames_schema
+
+    for s in (schema.frames_schema(10), schema.maps_schema(10), frames_schema(10), CHANGES_SCHEMA):
         for name in field_names(s):
             assert f"`{name}`" in doc, name
 
@@ -44,7 +46,7 @@ def test_readme_quickstart_has_exactly_two_commands() -> None:
 def test_help_lists_every_command() -> None:
     result = CliRunner().invoke(app, ["--help"])
     assert result.exit_code == 0
-    for command in ("prepare", "demo"):
+    for command in ("prepare", "demo", "synth"):
         assert command in result.output
         sub = CliRunner().invoke(app, [command, "--help"])
         assert sub.exit_code == 0 and "--out" in sub.output

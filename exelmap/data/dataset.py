@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import json
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from av2.map.map_api import GroundHeightLayer
 
 from exelmap.data import schema
 from exelmap.data.elements import MapElements
@@ -107,3 +110,47 @@ class PreparedDataset:
     def frames(self, log_id: str, columns: list[str] | None = None) -> pa.Table:
         """The log's frames table (optionally only some columns)."""
         return read_checked_shard(self.path / "frames" / f"{log_id}.parquet", self.config_hash, log_id, columns)
+
+
+class LogView:
+    """One log of a prepared dataset, each part read once on first use.
+
+    Args:
+        dataset: the dataset.
+        log_id: one of its converted logs.
+    """
+
+    def __init__(self, dataset: PreparedDataset, log_id: str) -> None:
+        self.dataset = dataset
+        self.log_id = log_id
+
+    @cached_property
+    def elements(self) -> MapElements:
+        """The log's map (city frame, full resolution)."""
+        return self.dataset.map_elements(self.log_id)
+
+    @cached_property
+    def city_SE3_ego(self) -> np.ndarray:
+        """`(F, 4, 4)` frame poses."""
+        column = self.dataset.frames(self.log_id, ["city_SE3_ego"])["city_SE3_ego"].combine_chunks()
+        return column.flatten().to_numpy().reshape(-1, 4, 4)
+
+    @cached_property
+    def city(self) -> str | None:
+        return self.dataset.city(self.log_id)
+
+    @cached_property
+    def ground(self) -> GroundHeightLayer:
+        """The log's ground-height raster (from the raw log folder)."""
+        map_dir = self.dataset.log_dir(self.log_id) / "map"
+        try:
+            return GroundHeightLayer.from_file(map_dir)
+        except (RuntimeError, OSError, ValueError) as e:
+            raise DataError(f"cannot read the ground-height raster: {e}", log_id=self.log_id, path=map_dir) from None
+
+    def heights(self, xy: np.ndarray, where: str) -> np.ndarray:
+        """`(N,)` ground heights at `(N, 2)` city-frame points; `where` names the input in the error."""
+        z = self.ground.get_ground_height_at_xy(np.asarray(xy, dtype=float))
+        if not np.all(np.isfinite(z)):
+            raise DataError("outside the log's ground-height raster", path=where)
+        return z

@@ -25,12 +25,12 @@ from typing import Any
 import numpy as np
 import shapely
 from av2.geometry.utm import CITY_ORIGIN_LATLONG_DICT, CityName, convert_city_coords_to_wgs84, convert_gps_to_utm
-from av2.map.map_api import GroundHeightLayer
 from numpy.typing import NDArray
 
-from exelmap.data.dataset import PreparedDataset
+from exelmap.data.dataset import LogView, PreparedDataset
 from exelmap.data.elements import PED_CROSSING, MapElements
 from exelmap.data.fov import crop_to_fov
+from exelmap.data.prepare import PrepareConfig
 from exelmap.data.schema import write_json_atomic
 from exelmap.errors import DataError
 from exelmap.synth.changes import polygon_crossing, polygon_iou
@@ -70,19 +70,6 @@ def city_to_wgs84(xy: NDArray[np.float64], city: str) -> NDArray[np.float64]:
     return lat_lon[:, ::-1]
 
 
-def ground_heights(dataset: PreparedDataset, log_id: str, xy: NDArray[np.float64], where: str) -> NDArray[np.float64]:
-    """Ground height at city-frame points from the log's raster."""
-    map_dir = dataset.log_dir(log_id) / "map"
-    try:
-        layer = GroundHeightLayer.from_file(map_dir)
-    except (RuntimeError, OSError, ValueError) as e:
-        raise DataError(f"cannot read the ground-height raster: {e}", log_id=log_id, path=map_dir) from None
-    z = layer.get_ground_height_at_xy(np.asarray(xy, dtype=float))
-    if not np.all(np.isfinite(z)):
-        raise DataError("outside the log's ground-height raster", path=where)
-    return z
-
-
 def crossing_size(corners: NDArray[np.float64]) -> tuple[float, float]:
     """`(width, length)` of a 4-corner crossing: means of its shorter and its longer pair of opposite sides."""
     sides = np.linalg.norm(np.roll(corners[:, :2], -1, axis=0) - corners[:, :2], axis=1)
@@ -90,7 +77,7 @@ def crossing_size(corners: NDArray[np.float64]) -> tuple[float, float]:
     return float(pairs[0]), float(pairs[1])
 
 
-def visible_in_frames(element: MapElements, city_SE3_ego: NDArray[np.float64], config: Any) -> int:
+def visible_in_frames(element: MapElements, city_SE3_ego: NDArray[np.float64], config: PrepareConfig) -> int:
     """Number of frames in whose field of view the element appears (with the dataset's crop settings)."""
     crops = crop_to_fov(element, city_SE3_ego, config.fov_x, config.fov_y, config.num_points, config.min_piece_length)
     return int(np.count_nonzero(np.diff(crops.frame_offsets)))
@@ -133,7 +120,7 @@ def read_edits(paths: list[Path], dataset: PreparedDataset) -> list[CrossingEdit
     edits: list[CrossingEdit] = []
     polygons: dict[str, list[shapely.Polygon]] = {}
     logs = set(dataset.log_ids())
-    cache: dict[str, tuple[MapElements, NDArray[np.float64]]] = {}
+    views: dict[str, LogView] = {}
     for path in paths:
         try:
             doc = json.loads(Path(path).read_text())
@@ -158,10 +145,10 @@ def read_edits(paths: list[Path], dataset: PreparedDataset) -> list[CrossingEdit
                 raise DataError(f"unknown log_id {log_id!r} (not a converted log of {dataset.path})", path=where)
             if props.get("change") != INSERT_CROSSING:
                 raise DataError(f"change is {props.get('change')!r}, expected {INSERT_CROSSING!r}", path=where)
-            city = dataset.city(log_id)
-            if frame == "wgs84" and city is None:
+            log = views.setdefault(log_id, LogView(dataset, log_id))
+            if frame == "wgs84" and log.city is None:
                 raise DataError("the log's city is unknown, so WGS84 cannot be converted", path=where)
-            xy = _corners(feature, where, frame == "city", city)
+            xy = _corners(feature, where, frame == "city", log.city)
             width, length = crossing_size(xy)
             if not (WIDTH_RANGE_M[0] <= width <= WIDTH_RANGE_M[1] and LENGTH_RANGE_M[0] <= length <= LENGTH_RANGE_M[1]):
                 raise DataError(
@@ -169,20 +156,15 @@ def read_edits(paths: list[Path], dataset: PreparedDataset) -> list[CrossingEdit
                     f"{WIDTH_RANGE_M[1]:g} m, length {LENGTH_RANGE_M[0]:g}-{LENGTH_RANGE_M[1]:g} m)",
                     path=where,
                 )
-            if log_id not in cache:
-                poses = np.asarray(dataset.frames(log_id, ["city_SE3_ego"])["city_SE3_ego"].to_pylist()).reshape(
-                    -1, 4, 4
-                )
-                cache[log_id] = (dataset.map_elements(log_id), poses)
-            elements, poses = cache[log_id]
+            poses = log.city_SE3_ego
             # Visibility first (with the nearest ego height), so a far-off edit is reported as such.
             nearest = np.argmin(np.linalg.norm(poses[:, :2, 3] - xy.mean(axis=0), axis=1))
             provisional = np.concatenate([xy, np.full((4, 1), poses[nearest, 2, 3])], axis=1)
             if visible_in_frames(polygon_crossing(provisional, 0), poses, dataset.config) == 0:
                 raise DataError("not visible from any frame of the log", path=where)
-            corners = np.concatenate([xy, ground_heights(dataset, log_id, xy, where)[:, None]], axis=1)
+            corners = np.concatenate([xy, log.heights(xy, where)[:, None]], axis=1)
             if log_id not in polygons:
-                crossings = elements.take(np.nonzero(elements.kind == PED_CROSSING)[0])
+                crossings = log.elements.take(np.nonzero(log.elements.kind == PED_CROSSING)[0])
                 polygons[log_id] = crossings.polygons()
             polygon = shapely.Polygon(xy)
             worst = max((polygon_iou(polygon, p) for p in polygons[log_id]), default=0.0)

@@ -28,7 +28,7 @@ import pyarrow as pa
 
 from exelmap import __version__
 from exelmap.data import schema
-from exelmap.data.dataset import PreparedDataset
+from exelmap.data.dataset import LogView, PreparedDataset
 from exelmap.data.elements import MapElements
 from exelmap.data.fov import crop_to_fov
 from exelmap.errors import DataError, UsageError
@@ -44,7 +44,7 @@ from exelmap.synth.changes import (
     new_element_ids,
     polygon_crossing,
 )
-from exelmap.synth.edits import CrossingEdit, ground_heights, read_edits
+from exelmap.synth.edits import CrossingEdit, read_edits
 from exelmap.synth.tbv import CROSSWALK_EVENTS, TbvEvent, read_tbv_annotations, tbv_log_changes
 
 MANIFEST = "manifest.json"
@@ -136,11 +136,8 @@ def tbv_changes(
     dataset: PreparedDataset, log_id: str, elements: MapElements, visible_ids: np.ndarray, *, events: list[TbvEvent]
 ) -> tuple[LogChanges, list[dict[str, Any]]]:
     """The log's labelled TbV crosswalk changes (the prepared map is the stale map)."""
-
-    def heights(xy: np.ndarray) -> np.ndarray:
-        return ground_heights(dataset, log_id, xy, f"{dataset.log_dir(log_id)}: TbV polygon")
-
-    return tbv_log_changes(events, elements, heights)
+    log = LogView(dataset, log_id)
+    return tbv_log_changes(events, elements, lambda xy: log.heights(xy, f"{dataset.log_dir(log_id)}: TbV polygon"))
 
 
 def synth_log(data: Path, log_id: str, out: Path, config_hash: str, build: ChangeBuilder) -> LogResult:

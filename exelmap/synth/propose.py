@@ -25,7 +25,7 @@ import shapely
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from exelmap.data.dataset import PreparedDataset
+from exelmap.data.dataset import LogView, PreparedDataset
 from exelmap.data.elements import LANE, PED_CROSSING, MapElements
 from exelmap.data.geometry import arc_params, interp_ragged
 from exelmap.synth.changes import log_rng, polygon_crossing
@@ -70,8 +70,8 @@ def _waypoints(lanes: MapElements, successors_in_intersection: NDArray[np.bool_]
 def propose_log(dataset: PreparedDataset, log_id: str, per_log: int, seed: int, attempts: int = 200) -> list[Proposal]:
     """Up to `per_log` non-overlapping, visible crossing proposals for one log."""
     rng = log_rng(seed, log_id)
-    elements = dataset.map_elements(log_id)
-    poses = np.asarray(dataset.frames(log_id, ["city_SE3_ego"])["city_SE3_ego"].to_pylist()).reshape(-1, 4, 4)
+    log = LogView(dataset, log_id)
+    elements, poses = log.elements, log.city_SE3_ego
     is_lane = (elements.kind == LANE) & ~elements.is_intersection
     lanes = elements.take(np.nonzero(is_lane)[0])
     if len(lanes) == 0 or len(poses) == 0:

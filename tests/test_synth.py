@@ -340,3 +340,19 @@ def test_shards_of_another_config_are_refused(prepared: Path, av2_val: Path, tmp
     (failed,) = summary.failed
     assert failed.log_id == log and "shards of different configs cannot be mixed" in failed.reason
     assert len(summary.results) == 3 and not (tmp_path / "p" / "frames" / f"{log}.parquet").exists()
+
+
+def test_a_corrupt_shard_fails_its_log_only(prepared: Path, tmp_path: Path) -> None:
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(prepared, broken)
+    log = AV2_LOG_IDS[2]
+    shard = broken / "frames" / f"{log}.parquet"
+    shard.write_bytes(shard.read_bytes()[:1000])
+    result = CliRunner().invoke(app, ["synth", "--data", str(broken), "--out", str(tmp_path / "p"), "--quiet"])
+    assert result.exit_code == 1
+    failed = [line for line in result.output.splitlines() if line.startswith("failed: ")]
+    assert len(failed) == 1 and log in failed[0] and "unreadable shard" in failed[0]
+    assert sorted(p.stem for p in (tmp_path / "p" / "frames").iterdir()) == sorted(AV2_LOG_IDS[:2])
+    assert not list((tmp_path / "p").rglob(".*tmp"))

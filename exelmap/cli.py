@@ -174,6 +174,75 @@ def synth_tbv(
 
 @app.command()
 @_handle_errors
+def predict(
+    data: Annotated[Path, typer.Option(help="PAIRS folder (the output of `exelmap synth`).")],
+    out: Annotated[Path, typer.Option(help="predictions.parquet to write.")],
+    baseline: Annotated[
+        str | None, typer.Option(help="passthrough: the stale prior as the prediction, no change flagged.")
+    ] = None,
+) -> None:
+    """Write predictions in the interchange format (so far: the pass-through baseline)."""
+    from exelmap.eval.baselines import write_passthrough
+
+    if baseline != "passthrough":
+        raise UsageError("give --baseline passthrough (model checkpoints are not supported yet)")
+    frames = write_passthrough(data, out)
+    typer.echo(f"{frames} frames of pass-through predictions written to {out}")
+
+
+@app.command("evaluate")
+@_handle_errors
+def evaluate_command(
+    pairs: Annotated[Path, typer.Option(help="PAIRS folder with the change labels.")],
+    pred: Annotated[Path, typer.Option(help="predictions.parquet (interchange format, docs/format.md).")],
+    out: Annotated[Path, typer.Option(help="Folder for report.json and report.md.")],
+    epsilon: Annotated[
+        list[float] | None,
+        typer.Option(help="Score thresholds of strategies (a)-(d) (repeatable; default 0.2 0.3 0.4)."),
+    ] = None,
+    theta: Annotated[
+        list[float] | None, typer.Option(help="IoU thresholds of (e), (f) (repeatable; default 0.3 0.5 0.8).")
+    ] = None,
+    diff_prior: Annotated[
+        bool,
+        typer.Option(help="Derive change flags by matching prior-less predictions to the prior (post-hoc baseline)."),
+    ] = False,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Score predictions with the paper's nine change-detection strategies (a)-(i)."""
+    from exelmap.eval.evaluate import evaluate, format_report
+    from exelmap.eval.strategies import EvalConfig
+
+    config = EvalConfig()
+    if epsilon:
+        config = replace(config, epsilons=tuple(epsilon))
+    if theta:
+        config = replace(config, thetas=tuple(theta))
+    report = evaluate(pairs, pred, out, config, diff_prior=diff_prior, progress=not quiet)
+    typer.echo(format_report(report))
+    typer.echo(f"\nreport written to {out / 'report.md'} and {out / 'report.json'}")
+
+
+export_app = typer.Typer(help="Export exelmap data to other tools' formats.", no_args_is_help=True)
+app.add_typer(export_app, name="export")
+
+
+@export_app.command("openlanev2")
+@_handle_errors
+def export_openlanev2(
+    pairs: Annotated[Path, typer.Option(help="PAIRS folder.")],
+    out: Annotated[Path, typer.Option(help="Pickle to write: {'ground_truth': ..., 'predictions': ...}.")],
+    pred: Annotated[Path | None, typer.Option(help="predictions.parquet to export too.")] = None,
+) -> None:
+    """Write the current map (and the predicted updated map) in the OpenLane-V2 devkit's dict format."""
+    from exelmap.eval.export import export_openlanev2 as run
+
+    frames = run(pairs, out, pred)
+    typer.echo(f"{frames} frames exported to {out}")
+
+
+@app.command()
+@_handle_errors
 def demo(
     out: Annotated[Path, typer.Option(help="Demo folder: generated logs/ and the prepared dataset/.")] = Path(
         "exelmap-demo"

@@ -154,3 +154,33 @@ class LogView:
         if not np.all(np.isfinite(z)):
             raise DataError("outside the log's ground-height raster", path=where)
         return z
+
+
+class PairsDataset:
+    """A `synth` output folder (`PAIRS/`).
+
+    Args:
+        path: the folder holding `manifest.json`, `maps/`, `frames/` and `changes.parquet`.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.manifest = read_manifest(self.path, "exelmap.pairs")
+        self.config_hash: str = self.manifest["config_hash"]
+        self.num_points: int = int(self.manifest["prepare_config"]["num_points"])
+
+    def log_ids(self) -> list[str]:
+        """Ids of the logs written successfully, sorted."""
+        return sorted(k for k, v in self.manifest["logs"].items() if v["status"] == "ok")
+
+    def split(self, log_id: str) -> str | None:
+        return self.manifest["logs"][log_id].get("split")
+
+    def frames(self, log_id: str, columns: list[str] | None = None) -> pa.Table:
+        """The log's frames table (optionally only some columns)."""
+        return read_checked_shard(self.path / "frames" / f"{log_id}.parquet", self.config_hash, log_id, columns)
+
+    def stale_map(self, log_id: str) -> MapElements:
+        """The log's stale map (city frame)."""
+        table = read_checked_shard(self.path / "maps" / f"{log_id}.parquet", self.config_hash, log_id)
+        return schema.map_elements_from_table(table)

@@ -1,0 +1,122 @@
+"""Baselines that show what a model adds: the pass-through prior, and post-hoc diffing against the prior.
+
+- Pass-through: the stale prior is the prediction (score 1), no change flagged. It scores the prior map itself.
+- Diff against the prior (`evaluate --diff-prior`): a prior-less prediction (a plain online mapper) is turned into a
+  change map after the fact. Per frame and class, predictions with score ≥ `min_score` are matched one-to-one to the
+  prior elements by the Hungarian algorithm on the lane-segment distance (crossings: Chamfer), the prior playing
+  the ground truth's part; a pair counts as matched below `match_m` (lanes 2 m, crossings 1 m: the middle devkit
+  thresholds). Unmatched confident predictions are flagged inserted; unmatched prior elements are added, with
+  score 1, flagged deleted. This is the alternative the paper argues against.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from exelmap.data.elements import LANE, PED_CROSSING
+from exelmap.eval.distance import FAR, pair_distances
+from exelmap.eval.predictions import FrameElements
+
+MATCH_M = {LANE: 2.0, PED_CROSSING: 1.0}
+MIN_SCORE = 0.3
+
+
+def passthrough(prior: FrameElements) -> FrameElements:
+    """The prior as the prediction: score 1, no change flagged."""
+    n = len(prior)
+    return FrameElements(
+        frame_offsets=prior.frame_offsets,
+        kind=prior.kind,
+        points=prior.points,
+        left_type=prior.left_type,
+        right_type=prior.right_type,
+        score=np.ones(n, np.float32),
+        p_insert=np.zeros(n, np.float32),
+        p_delete=np.zeros(n, np.float32),
+    )
+
+
+def diff_against_prior(pred: FrameElements, prior: FrameElements, min_score: float = MIN_SCORE) -> FrameElements:
+    """Change flags for a prior-less prediction by Hungarian matching against the prior (see module docstring)."""
+    p_insert = np.zeros(len(pred), np.float32)
+    deleted = np.zeros(len(prior), dtype=bool)
+    pred_frames, prior_frames = pred.frame_index(), prior.frame_index()
+    for kind, match_m in MATCH_M.items():
+        cand = np.nonzero((pred.kind == kind) & (pred.score >= min_score))[0]
+        ref = np.nonzero(prior.kind == kind)[0]
+        pairs = pair_distances(
+            prior.points[ref],
+            prior_frames[ref],
+            pred.points[cand],
+            pred_frames[cand],
+            lanes=kind == LANE,
+            max_threshold=match_m,
+        )
+        matched_pred = np.zeros(len(cand), dtype=bool)
+        matched_ref = np.zeros(len(ref), dtype=bool)
+        by_frame = np.argsort(pairs.frame, kind="stable")
+        frame_of_pair = pairs.frame[by_frame]
+        bounds = np.searchsorted(frame_of_pair, np.arange(pred.num_frames + 1))
+        for f in np.nonzero(np.diff(bounds))[0]:
+            sel = by_frame[bounds[f] : bounds[f + 1]]
+            rows, rinv = np.unique(pairs.gt[sel], return_inverse=True)
+            cols, cinv = np.unique(pairs.pred[sel], return_inverse=True)
+            cost = np.full((len(rows), len(cols)), FAR)
+            cost[rinv, cinv] = pairs.distance[sel]
+            r, c = linear_sum_assignment(cost)
+            ok = cost[r, c] < match_m
+            matched_ref[rows[r[ok]]] = True
+            matched_pred[cols[c[ok]]] = True
+        p_insert[cand[~matched_pred]] = 1.0
+        deleted[ref[~matched_ref]] = True
+    flagged = FrameElements(
+        frame_offsets=pred.frame_offsets,
+        kind=pred.kind,
+        points=pred.points,
+        left_type=pred.left_type,
+        right_type=pred.right_type,
+        score=pred.score,
+        p_insert=p_insert,
+        p_delete=np.zeros(len(pred), np.float32),
+    )
+    extra = prior.select(deleted)
+    extra = FrameElements(
+        frame_offsets=extra.frame_offsets,
+        kind=extra.kind,
+        points=extra.points,
+        left_type=extra.left_type,
+        right_type=extra.right_type,
+        score=np.ones(len(extra), np.float32),
+        p_insert=np.zeros(len(extra), np.float32),
+        p_delete=np.ones(len(extra), np.float32),
+    )
+    return merge_frames(flagged, extra)
+
+
+def merge_frames(a: FrameElements, b: FrameElements) -> FrameElements:
+    """Per frame, the elements of `a` followed by those of `b` (same frames)."""
+    fa, fb = a.frame_index(), b.frame_index()
+    frame = np.concatenate([fa, fb])
+    order = np.argsort(frame, kind="stable")
+    counts = np.bincount(frame, minlength=a.num_frames)
+
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([getattr(a, name), getattr(b, name)])[order]
+
+    return FrameElements(
+        frame_offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+        **{n: cat(n) for n in ("kind", "points", "left_type", "right_type", "score", "p_insert", "p_delete")},
+    )
+
+
+def write_passthrough(pairs: Path, out: Path) -> int:
+    """`exelmap predict --baseline passthrough`: write the prior of every frame as predictions; returns frames."""
+    from exelmap.eval.evaluate import load_pairs
+    from exelmap.eval.predictions import write_predictions
+
+    data = load_pairs(pairs)
+    write_predictions(out, data.frames, passthrough(data.prior), {"exelmap.baseline": "passthrough"})
+    return len(data.frames)

@@ -1,0 +1,196 @@
+"""`exelmap evaluate`: score predictions against the change labels of a `PAIRS` folder, strategies (a)–(i).
+
+Writes `report.json` (metric version, config, counts and one object per table row) and `report.md` (the table laid
+out like the paper's Table 2), and returns the same rows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from exelmap import __version__
+from exelmap.data.dataset import PairsDataset
+from exelmap.data.schema import write_json_atomic
+from exelmap.eval.baselines import diff_against_prior
+from exelmap.eval.predictions import FrameElements, frame_elements_from_lists, read_predictions
+from exelmap.eval.strategies import EvalConfig, all_strategies, frame_has
+
+METRIC_VERSION = "1.0"
+
+
+@dataclass(frozen=True)
+class PairsFrames:
+    """Every frame of a `PAIRS` folder as flat arrays.
+
+    Args:
+        frames: `(log_id, timestamp_ns)` of each frame, logs sorted, frames in time order.
+        log_of_frame: `(F,)` index of each frame's log.
+        log_ids: the logs.
+        target: the change map (ground truth): current elements plus deleted stale elements, labels as flags.
+        prior: the stale map's elements.
+    """
+
+    frames: list[tuple[str, int]]
+    log_of_frame: NDArray[np.int64]
+    log_ids: list[str]
+    target: FrameElements
+    prior: FrameElements
+    num_points: int
+
+
+def load_pairs(path: Path, progress: bool = False) -> PairsFrames:
+    """Read all frames of a `PAIRS` folder."""
+    pairs = PairsDataset(path)
+    frames, logs, targets, priors = [], [], [], []
+    log_ids = pairs.log_ids()
+    for i, log_id in enumerate(tqdm(log_ids, desc="read pairs", unit="log", disable=not progress)):
+        table = pairs.frames(log_id, ["log_id", "timestamp_ns", "prior", "target"])
+        frames += list(zip(table["log_id"].to_pylist(), table["timestamp_ns"].to_pylist(), strict=True))
+        logs.append(np.full(table.num_rows, i, dtype=np.int64))
+        where = str(pairs.path / "frames" / f"{log_id}.parquet")
+        targets.append(frame_elements_from_lists(table["target"], pairs.num_points, where, truth=True))
+        priors.append(frame_elements_from_lists(table["prior"], pairs.num_points, where, truth=True))
+    return PairsFrames(
+        frames=frames,
+        log_of_frame=np.concatenate(logs) if logs else np.zeros(0, np.int64),
+        log_ids=log_ids,
+        target=FrameElements.concatenate_frames(targets),
+        prior=FrameElements.concatenate_frames(priors),
+        num_points=pairs.num_points,
+    )
+
+
+@dataclass
+class Report:
+    """An evaluation: its rows (`strategy`, `modality`, `change`, `object`, `epsilon`, `theta`, `metrics`)."""
+
+    rows: list[dict[str, Any]]
+    counts: dict[str, Any]
+    config: dict[str, Any]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "metric_version": METRIC_VERSION,
+            "exelmap_version": __version__,
+            "config": self.config,
+            "counts": self.counts,
+            "rows": self.rows,
+        }
+
+
+def evaluate(
+    pairs: Path,
+    predictions: Path,
+    out: Path | None = None,
+    config: EvalConfig | None = None,
+    diff_prior: bool = False,
+    progress: bool = True,
+) -> Report:
+    """Score `predictions.parquet` against the pairs' change labels with strategies (a)–(i).
+
+    Args:
+        pairs: a `synth` output folder.
+        predictions: predictions in the interchange format (`exelmap.eval.predictions`).
+        out: folder for `report.json` and `report.md` (nothing written when None).
+        config: thresholds ε and θ.
+        diff_prior: first turn the (prior-less) predictions into a change map by matching them to the prior
+            (`exelmap.eval.baselines.diff_against_prior`).
+        progress: show progress.
+
+    Raises:
+        DataError: unreadable or invalid predictions, or predictions for frames the pairs do not have.
+    """
+    config = config or EvalConfig()
+    data = load_pairs(pairs, progress)
+    read = read_predictions(predictions, data.frames, data.num_points)
+    pred = diff_against_prior(read.elements, data.prior) if diff_prior else read.elements
+    rows = all_strategies(data.target, pred, data.log_of_frame, config)
+    counts = {
+        "logs": len(data.log_ids),
+        "frames": len(data.frames),
+        "frames_without_predictions": len(read.missing),
+        "frames_with_insertion": int(np.count_nonzero(frame_has(data.target, data.target.flagged_insert))),
+        "frames_with_deletion": int(np.count_nonzero(frame_has(data.target, data.target.flagged_delete))),
+        "gt_insertions": int(data.target.flagged_insert.sum()),
+        "gt_deletions": int(data.target.flagged_delete.sum()),
+        "predicted_elements": len(pred),
+    }
+    report = Report(
+        rows=rows,
+        counts=counts,
+        config={**asdict(config), "diff_prior": diff_prior, "pairs": str(pairs), "predictions": str(predictions)},
+    )
+    if out is not None:
+        out = Path(out)
+        write_json_atomic(report.to_json(), out / "report.json")
+        (out / "report.md").write_text(format_report(report) + "\n")
+    return report
+
+
+def _fmt(value: float | None) -> str:
+    return "–" if value is None else f"{100 * value:.1f}"
+
+
+def format_report(report: Report) -> str:
+    """The report as Markdown tables (values in %), laid out like the paper's Table 2."""
+    rows = report.rows
+    c = report.counts
+    lines = [
+        f"# exelmap evaluation (metric version {METRIC_VERSION})",
+        "",
+        f"{c['frames']} frames in {c['logs']} logs ({c['frames_with_insertion']} with an insertion, "
+        f"{c['frames_with_deletion']} with a deletion; {c['gt_insertions']} inserted and {c['gt_deletions']} "
+        f"deleted elements); {c['frames_without_predictions']} frames without predictions.",
+        "",
+        "## Change detection accuracy (a)–(d): Acc⁺ / Acc⁻ / mAcc",
+        "",
+    ]
+    epsilons = sorted({r["epsilon"] for r in rows if r["strategy"] in "abcd"})
+    lines.append("| strategy | modality | change | " + " | ".join(f"ε = {e:g}" for e in epsilons) + " |")
+    lines.append("|---|---|---|" + "---|" * len(epsilons))
+    for strategy in "abcd":
+        for change in ("all", "insertion", "deletion"):
+            sel = [r for r in rows if r["strategy"] == strategy and r["change"] == change]
+            if not sel:
+                continue
+            cells = []
+            for e in epsilons:
+                m = next(r["metrics"] for r in sel if r["epsilon"] == e)
+                cells.append(f"{_fmt(m['acc_pos'])} / {_fmt(m['acc_neg'])} / **{_fmt(m['macc'])}**")
+            lines.append(f"| ({strategy}) | {sel[0]['modality']} | {change} | " + " | ".join(cells) + " |")
+    loc = [r for r in rows if r["strategy"] in "ef"]
+    thetas = sorted({r["theta"] for r in loc})
+    lines += ["", f"## Change localisation (e), (f) at ε = {loc[0]['epsilon']:g}: Acc_loca / Acc_loca^c", ""]
+    lines.append("| strategy | change | " + " | ".join(f"θ = {t:g}" for t in thetas) + " |")
+    lines.append("|---|---|" + "---|" * len(thetas))
+    for strategy, change in (("e", "all"), ("f", "insertion"), ("f", "deletion")):
+        cells = []
+        for t in thetas:
+            m = next(
+                r["metrics"] for r in loc if r["strategy"] == strategy and r["change"] == change and r["theta"] == t
+            )
+            cells.append(f"{_fmt(m['acc_loca'])} / {_fmt(m['acc_loca_c'])}")
+        lines.append(f"| ({strategy}) | {change} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "## Average precision (g)–(i), OpenLane-V2 lane-segment AP",
+        "",
+        "| strategy | what | lane | ped_crossing |",
+        "|---|---|---|---|",
+    ]
+    what = {
+        ("g", "all"): "changed elements",
+        ("h", "insertion"): "inserted elements",
+        ("h", "deletion"): "deleted elements",
+        ("i", None): "updated map vs current map",
+    }
+    for (strategy, change), label in what.items():
+        ap = {r["object"]: r["metrics"]["ap"] for r in rows if r["strategy"] == strategy and r["change"] == change}
+        lines.append(f"| ({strategy}) | {label} | {_fmt(ap['lane'])} | {_fmt(ap['ped_crossing'])} |")
+    return "\n".join(lines)

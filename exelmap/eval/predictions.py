@@ -1,0 +1,306 @@
+"""The predictions interchange format (`predictions.parquet`): any model's output, scored by `exelmap evaluate`.
+
+One row per frame: `log_id` (string), `timestamp_ns` (int64) and `elements`, a list of structs
+{`kind` int8 (0 lane, 1 ped_crossing), `centerline`, `left`, `right` (each `3 · num_points` float32, ego frame),
+`left_type`, `right_type` int8, `score` float32 (element confidence), `p_insert`, `p_delete` float32 (change-head
+probabilities)}. An element is flagged inserted (deleted) when `p_insert` (`p_delete`) ≥ 0.5. The updated map is
+the predicted elements not flagged deleted. A frame of the pairs without a row has no predictions (reported).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from numpy.typing import NDArray
+
+from exelmap.data.schema import polyline_type
+from exelmap.errors import DataError
+
+FLAG_THRESHOLD = 0.5
+PREDICTION_FIELDS = ("kind", "centerline", "left", "right", "left_type", "right_type", "score", "p_insert", "p_delete")
+
+
+def predictions_schema(num_points: int = 10) -> pa.Schema:
+    """Schema of `predictions.parquet`."""
+    points = polyline_type(num_points)
+    element = pa.struct(
+        [
+            pa.field("kind", pa.int8(), nullable=False),
+            pa.field("centerline", points, nullable=False),
+            pa.field("left", points, nullable=False),
+            pa.field("right", points, nullable=False),
+            pa.field("left_type", pa.int8(), nullable=False),
+            pa.field("right_type", pa.int8(), nullable=False),
+            pa.field("score", pa.float32(), nullable=False),
+            pa.field("p_insert", pa.float32(), nullable=False),
+            pa.field("p_delete", pa.float32(), nullable=False),
+        ]
+    )
+    return pa.schema(
+        [
+            pa.field("log_id", pa.string(), nullable=False),
+            pa.field("timestamp_ns", pa.int64(), nullable=False),
+            pa.field("elements", pa.list_(element), nullable=False),
+        ]
+    )
+
+
+@dataclass(frozen=True)
+class FrameElements:
+    """Elements of many frames as flat arrays (predictions, or the pairs' prior / target).
+
+    Args:
+        frame_offsets: `(F + 1,)` frame f owns elements `frame_offsets[f]:frame_offsets[f + 1]`.
+        kind: `(N,)` int8.
+        points: `(N, 3, P, 3)` float64 polylines: centerline, left, right; ego frame.
+        left_type, right_type: `(N,)` int8.
+        score: `(N,)` float32 confidence (1 for ground truth).
+        p_insert, p_delete: `(N,)` float32 change probabilities (0/1 for ground truth).
+    """
+
+    frame_offsets: NDArray[np.int64]
+    kind: NDArray[np.int8]
+    points: NDArray[np.float64]
+    left_type: NDArray[np.int8]
+    right_type: NDArray[np.int8]
+    score: NDArray[np.float32]
+    p_insert: NDArray[np.float32]
+    p_delete: NDArray[np.float32]
+
+    def __len__(self) -> int:
+        return len(self.kind)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.frame_offsets) - 1
+
+    def frame_index(self) -> NDArray[np.int64]:
+        """`(N,)` frame of each element."""
+        return np.repeat(np.arange(self.num_frames), np.diff(self.frame_offsets))
+
+    @property
+    def flagged_insert(self) -> NDArray[np.bool_]:
+        return self.p_insert >= FLAG_THRESHOLD
+
+    @property
+    def flagged_delete(self) -> NDArray[np.bool_]:
+        return self.p_delete >= FLAG_THRESHOLD
+
+    def select(self, mask: NDArray[np.bool_]) -> FrameElements:
+        """The elements where `mask` is true, frames kept."""
+        counts = np.bincount(self.frame_index()[mask], minlength=self.num_frames)
+        return FrameElements(
+            frame_offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+            kind=self.kind[mask],
+            points=self.points[mask],
+            left_type=self.left_type[mask],
+            right_type=self.right_type[mask],
+            score=self.score[mask],
+            p_insert=self.p_insert[mask],
+            p_delete=self.p_delete[mask],
+        )
+
+    @staticmethod
+    def concatenate_frames(parts: list[FrameElements]) -> FrameElements:
+        """Frames of `parts` one after the other."""
+        offsets = [np.zeros(1, np.int64)]
+        total = 0
+        for p in parts:
+            offsets.append(p.frame_offsets[1:] + total)
+            total += len(p)
+        return FrameElements(
+            frame_offsets=np.concatenate(offsets),
+            **{
+                name: np.concatenate([getattr(p, name) for p in parts])
+                for name in ("kind", "points", "left_type", "right_type", "score", "p_insert", "p_delete")
+            },
+        )
+
+
+def _polylines(struct: pa.StructArray, name: str, width: int, where: str) -> NDArray[np.float64]:
+    column = struct.field(name)
+    if not isinstance(column.type, pa.ListType | pa.FixedSizeListType | pa.LargeListType):
+        raise DataError(f"is {column.type}, expected a list of {width} floats", path=where, field=f"elements.{name}")
+    lengths = np.diff(column.offsets.to_numpy()) if not isinstance(column.type, pa.FixedSizeListType) else None
+    if lengths is not None and np.any(lengths != width):
+        bad = int(np.argmax(lengths != width))
+        raise DataError(
+            f"element {bad} (flat index) has {lengths[bad]} values, expected {width}",
+            path=where,
+            field=f"elements.{name}",
+        )
+    if isinstance(column.type, pa.FixedSizeListType) and column.type.list_size != width:
+        raise DataError(
+            f"has {column.type.list_size} values per element, expected {width}", path=where, field=f"elements.{name}"
+        )
+    return column.flatten().to_numpy(zero_copy_only=False).astype(np.float64).reshape(-1, width // 3, 3)
+
+
+def frame_elements_from_lists(elements: pa.ListArray, num_points: int, where: str, truth: bool) -> FrameElements:
+    """Flatten a `list<element struct>` column into `FrameElements`.
+
+    Args:
+        elements: one list of element structs per frame (prediction structs, or pairs' prior / target structs).
+        num_points: points per polyline.
+        where: file name for messages.
+        truth: the structs are ground truth (no score; `change` gives the p_insert / p_delete flags).
+    """
+    elements = elements.combine_chunks() if isinstance(elements, pa.ChunkedArray) else elements
+    struct = elements.flatten()
+    offsets = elements.offsets.to_numpy().astype(np.int64)
+    offsets = offsets - offsets[0]
+    width = 3 * num_points
+    points = np.stack([_polylines(struct, n, width, where) for n in ("centerline", "left", "right")], axis=1)
+    n = len(struct)
+    if truth:
+        change = struct.field("change").to_numpy() if "change" in struct.type.names else np.zeros(n, np.int8)
+        score = np.ones(n, np.float32)
+        p_insert, p_delete = (change == 1).astype(np.float32), (change == 2).astype(np.float32)
+    else:
+        score, p_insert, p_delete = (
+            struct.field(k).to_numpy(zero_copy_only=False).astype(np.float32) for k in ("score", "p_insert", "p_delete")
+        )
+    return FrameElements(
+        frame_offsets=offsets,
+        kind=struct.field("kind").to_numpy(zero_copy_only=False).astype(np.int8),
+        points=points,
+        left_type=struct.field("left_type").to_numpy(zero_copy_only=False).astype(np.int8),
+        right_type=struct.field("right_type").to_numpy(zero_copy_only=False).astype(np.int8),
+        score=score,
+        p_insert=p_insert,
+        p_delete=p_delete,
+    )
+
+
+@dataclass(frozen=True)
+class Predictions:
+    """Predictions aligned to a list of frames.
+
+    Args:
+        elements: the predicted elements of every frame, in the order of the frames asked for.
+        missing: `(log_id, timestamp_ns)` of frames without a prediction row (they get no elements).
+    """
+
+    elements: FrameElements
+    missing: list[tuple[str, int]]
+
+
+def read_predictions(path: Path, frames: list[tuple[str, int]], num_points: int = 10) -> Predictions:
+    """Read `predictions.parquet` and align it to `frames` (`(log_id, timestamp_ns)` pairs, in order).
+
+    Raises:
+        DataError: unreadable file, missing columns, predictions for frames not in `frames`, duplicate frames,
+            polylines of the wrong length, non-finite coordinates or scores, probabilities outside [0, 1], unknown
+            kinds or boundary types — each naming the file, the frame and the field.
+    """
+    path = Path(path)
+    try:
+        table = pq.read_table(path)
+    except (OSError, pa.ArrowInvalid) as e:
+        raise DataError(f"cannot read predictions: {e}", path=path) from None
+    for name in ("log_id", "timestamp_ns", "elements"):
+        if name not in table.column_names:
+            raise DataError("missing column", path=path, field=name)
+    struct_type = table.schema.field("elements").type.value_type
+    for name in PREDICTION_FIELDS:
+        if name not in struct_type.names:
+            raise DataError("missing element field", path=path, field=f"elements.{name}")
+    keys = list(zip(table["log_id"].to_pylist(), table["timestamp_ns"].to_pylist(), strict=True))
+    if len(set(keys)) != len(keys):
+        dup = next(k for k in keys if keys.count(k) > 1)
+        raise DataError(f"frame {dup[0]} @ {dup[1]} appears more than once", path=path)
+    wanted = {k: i for i, k in enumerate(frames)}
+    unknown = [k for k in keys if k not in wanted]
+    if unknown:
+        raise DataError(
+            f"{len(unknown)} prediction rows for frames not in the pairs, e.g. log {unknown[0][0]} "
+            f"timestamp {unknown[0][1]}",
+            path=path,
+        )
+    read = frame_elements_from_lists(table["elements"], num_points, str(path), truth=False)
+    row_of_element = read.frame_index()
+    _check_values(read, row_of_element, keys, path)
+    # Reorder rows to the frames' order; frames without a row get no elements.
+    position = np.array([wanted[k] for k in keys], dtype=np.int64)
+    counts = np.zeros(len(frames), dtype=np.int64)
+    counts[position] = np.diff(read.frame_offsets)
+    order = np.argsort(position[row_of_element], kind="stable")
+    aligned = FrameElements(
+        frame_offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+        kind=read.kind[order],
+        points=read.points[order],
+        left_type=read.left_type[order],
+        right_type=read.right_type[order],
+        score=read.score[order],
+        p_insert=read.p_insert[order],
+        p_delete=read.p_delete[order],
+    )
+    present = set(keys)
+    return Predictions(elements=aligned, missing=[k for k in frames if k not in present])
+
+
+def _check_values(e: FrameElements, row: NDArray[np.int64], keys: list[tuple[str, int]], path: Path) -> None:
+    def fail(mask: NDArray[np.bool_], field: str, problem: str) -> None:
+        i = int(np.argmax(mask))
+        first = e.frame_offsets[row[i]]
+        log_id, ts = keys[row[i]]
+        raise DataError(
+            f"{problem} (log {log_id}, timestamp {ts}, element {i - first})", path=path, field=f"elements.{field}"
+        )
+
+    for k, name in enumerate(("centerline", "left", "right")):
+        bad = ~np.isfinite(e.points[:, k]).all(axis=(1, 2))
+        if bad.any():
+            fail(bad, name, "non-finite coordinate")
+    for name in ("score", "p_insert", "p_delete"):
+        values = getattr(e, name)
+        bad = ~np.isfinite(values) | (values < 0) | (values > 1)
+        if bad.any():
+            fail(bad, name, "not a probability in [0, 1]")
+    if (bad := ~np.isin(e.kind, (0, 1))).any():
+        fail(bad, "kind", "kind not 0 (lane) or 1 (ped_crossing)")
+    for name in ("left_type", "right_type"):
+        if (bad := ~np.isin(getattr(e, name), (0, 1, 2))).any():
+            fail(bad, name, "boundary type not 0, 1 or 2")
+
+
+def write_predictions(
+    path: Path, frames: list[tuple[str, int]], elements: FrameElements, metadata: dict[str, str] | None = None
+) -> None:
+    """Write `elements` (aligned to `frames`) as `predictions.parquet`, atomically."""
+    from exelmap.data.schema import write_parquet_atomic
+
+    num_points = elements.points.shape[2]
+    width = 3 * num_points
+
+    def fixed(values: NDArray) -> pa.Array:
+        return pa.FixedSizeListArray.from_arrays(pa.array(values.astype(np.float32).reshape(-1), pa.float32()), width)
+
+    schema = predictions_schema(num_points)
+    struct = pa.StructArray.from_arrays(
+        [
+            pa.array(elements.kind, pa.int8()),
+            fixed(elements.points[:, 0]),
+            fixed(elements.points[:, 1]),
+            fixed(elements.points[:, 2]),
+            pa.array(elements.left_type, pa.int8()),
+            pa.array(elements.right_type, pa.int8()),
+            pa.array(elements.score, pa.float32()),
+            pa.array(elements.p_insert, pa.float32()),
+            pa.array(elements.p_delete, pa.float32()),
+        ],
+        fields=list(schema.field("elements").type.value_type),
+    )
+    table = pa.Table.from_arrays(
+        [
+            pa.array([f[0] for f in frames], pa.string()),
+            pa.array([f[1] for f in frames], pa.int64()),
+            pa.ListArray.from_arrays(pa.array(elements.frame_offsets.astype(np.int32)), struct),
+        ],
+        schema=schema,
+    )
+    write_parquet_atomic(table, Path(path), metadata or {})

@@ -1,0 +1,189 @@
+"""The paper's nine change-detection evaluation strategies (a)–(i); formulas in `docs/metrics.md`.
+
+Inputs are flat per-element arrays over all frames (`FrameElements`): the pairs' targets (ground-truth change
+map; `p_insert` / `p_delete` are the 0/1 labels) and the predictions. An element is flagged inserted (deleted) when
+its `p_insert` (`p_delete`) ≥ 0.5.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import shapely
+from numpy.typing import NDArray
+
+from exelmap.data.elements import KIND_NAMES, LANE, PED_CROSSING
+from exelmap.eval.ap import THRESHOLDS, average_precision
+from exelmap.eval.distance import pair_distances
+from exelmap.eval.predictions import FrameElements
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Configuration of the evaluation.
+
+    Args:
+        epsilons: element-score thresholds ε of the frame- and sequence-level accuracies (a)–(d).
+        loc_epsilon: the score threshold of the localisation strategies (e), (f).
+        thetas: polygon-IoU thresholds θ of (e), (f).
+    """
+
+    epsilons: tuple[float, ...] = (0.2, 0.3, 0.4)
+    loc_epsilon: float = 0.3
+    thetas: tuple[float, ...] = (0.3, 0.5, 0.8)
+
+
+def _flags(e: FrameElements, change: str) -> NDArray[np.bool_]:
+    if change == "insertion":
+        return e.flagged_insert
+    if change == "deletion":
+        return e.flagged_delete
+    return e.flagged_insert | e.flagged_delete
+
+
+def frame_has(e: FrameElements, mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """`(F,)` whether each frame has an element where `mask` holds."""
+    return np.bincount(e.frame_index()[mask], minlength=e.num_frames) > 0
+
+
+def accuracies(predicted: NDArray[np.bool_], truth: NDArray[np.bool_]) -> dict[str, float | None]:
+    """Acc⁺ over truly changed units, Acc⁻ over truly unchanged units, mAcc their mean (None when undefined)."""
+    pos = float(np.mean(predicted[truth])) if truth.any() else None
+    neg = float(np.mean(~predicted[~truth])) if (~truth).any() else None
+    macc = None if pos is None or neg is None else (pos + neg) / 2
+    return {"acc_pos": pos, "acc_neg": neg, "macc": macc}
+
+
+def outlines(points: NDArray[np.float64]) -> NDArray[np.object_]:
+    """Element polygons (left boundary + reversed right boundary) from `(N, 3, P, 3)` polylines, made valid."""
+    rings = np.concatenate([points[:, 1, :, :2], points[:, 2, ::-1, :2], points[:, 1, :1, :2]], axis=1)
+    return shapely.make_valid(shapely.polygons(rings)) if len(rings) else np.zeros(0, dtype=object)
+
+
+def localisation(
+    target: FrameElements, pred: FrameElements, change: str, epsilon: float, thetas: tuple[float, ...]
+) -> dict[float, dict[str, float | None]]:
+    """(e)/(f): share of detected changed elements that overlap a ground-truth changed element of the frame.
+
+    A detection is a predicted element with score ≥ ε flagged with the change; it is localised at θ if its polygon
+    IoU with a ground-truth changed element of the same frame and class reaches θ.
+    """
+    det = np.nonzero((pred.score >= epsilon) & _flags(pred, change))[0]
+    gt = np.nonzero(_flags(target, change))[0]
+    det_frame, gt_frame = pred.frame_index()[det], target.frame_index()[gt]
+    # All (detection, gt) pairs of the same frame and class.
+    pairs_det, pairs_gt = [], []
+    for f in np.intersect1d(det_frame, gt_frame):
+        d, g = det[det_frame == f], gt[gt_frame == f]
+        dd, gg = np.meshgrid(d, g, indexing="ij")
+        same = pred.kind[dd] == target.kind[gg]
+        pairs_det.append(dd[same])
+        pairs_gt.append(gg[same])
+    best = np.zeros(len(pred))
+    if pairs_det:
+        pd_, pg = np.concatenate(pairs_det), np.concatenate(pairs_gt)
+        a, b = outlines(pred.points[pd_]), outlines(target.points[pg])
+        union = shapely.area(shapely.union(a, b))
+        iou = np.where(union > 0, shapely.area(shapely.intersection(a, b)) / np.maximum(union, 1e-12), 0.0)
+        np.maximum.at(best, pd_, iou)
+    changed_frames = frame_has(target, _flags(target, change))
+    in_changed = changed_frames[det_frame]
+    out = {}
+    for theta in thetas:
+        hit = best[det] >= theta
+        out[theta] = {
+            "acc_loca": float(hit.mean()) if len(det) else None,
+            "acc_loca_c": float(hit[in_changed].mean()) if in_changed.any() else None,
+        }
+    return out
+
+
+class DetectionAP:
+    """AP of selected predictions against selected ground truth, per class; pair distances computed once."""
+
+    def __init__(self, target: FrameElements, pred: FrameElements) -> None:
+        self.target, self.pred = target, pred
+        self.index = {}
+        for kind in (LANE, PED_CROSSING):
+            gt_idx, pred_idx = np.nonzero(target.kind == kind)[0], np.nonzero(pred.kind == kind)[0]
+            gt_frames, pred_frames = target.frame_index()[gt_idx], pred.frame_index()[pred_idx]
+            pairs = pair_distances(
+                target.points[gt_idx],
+                gt_frames,
+                pred.points[pred_idx],
+                pred_frames,
+                lanes=kind == LANE,
+                max_threshold=max(THRESHOLDS[kind]),
+            )
+            self.index[kind] = (gt_idx, pred_idx, gt_frames, pred_frames, pairs)
+
+    def __call__(self, gt_select: NDArray[np.bool_], pred_select: NDArray[np.bool_]) -> dict[str, float]:
+        """Mean AP over each class's thresholds, keyed by class name."""
+        out = {}
+        for kind, (gt_idx, pred_idx, gt_frames, pred_frames, pairs) in self.index.items():
+            ap = average_precision(
+                pairs,
+                gt_frames,
+                gt_select[gt_idx],
+                pred_frames,
+                pred_select[pred_idx],
+                self.pred.score[pred_idx],
+                THRESHOLDS[kind],
+                self.target.num_frames,
+            )
+            out[KIND_NAMES[kind]] = float(ap.mean())
+        return out
+
+
+def row(
+    strategy: str,
+    modality: str | None,
+    change: str | None,
+    obj: str | None,
+    epsilon: float | None,
+    theta: float | None,
+    metrics: dict[str, Any],
+) -> dict[str, Any]:
+    return {
+        "strategy": strategy,
+        "modality": modality,
+        "change": change,
+        "object": obj,
+        "epsilon": epsilon,
+        "theta": theta,
+        "metrics": metrics,
+    }
+
+
+def all_strategies(
+    target: FrameElements, pred: FrameElements, log_of_frame: NDArray[np.int64], config: EvalConfig
+) -> list[dict[str, Any]]:
+    """Every row of the report: strategies (a)–(i)."""
+    rows = []
+    num_logs = int(log_of_frame.max(initial=-1)) + 1
+
+    def per_log(frame_flags: NDArray[np.bool_]) -> NDArray[np.bool_]:
+        return np.bincount(log_of_frame[frame_flags], minlength=num_logs) > 0
+
+    for change, sf, mf in (("all", "a", "b"), ("insertion", "c", "d"), ("deletion", "c", "d")):
+        truth = frame_has(target, _flags(target, change))
+        for eps in config.epsilons:
+            predicted = frame_has(pred, (pred.score >= eps) & _flags(pred, change))
+            rows.append(row(sf, "SF", change, None, eps, None, accuracies(predicted, truth)))
+            rows.append(row(mf, "MF", change, None, eps, None, accuracies(per_log(predicted), per_log(truth))))
+    for change, strategy in (("all", "e"), ("insertion", "f"), ("deletion", "f")):
+        for theta, metrics in localisation(target, pred, change, config.loc_epsilon, config.thetas).items():
+            rows.append(row(strategy, "SF", change, None, config.loc_epsilon, theta, metrics))
+    variants = [
+        ("g", "all", _flags(target, "all"), _flags(pred, "all")),
+        ("h", "insertion", target.flagged_insert, pred.flagged_insert),
+        ("h", "deletion", target.flagged_delete, pred.flagged_delete),
+        ("i", None, ~target.flagged_delete, ~pred.flagged_delete),  # updated map against the current map
+    ]
+    detection_ap = DetectionAP(target, pred)
+    for strategy, change, gt_select, pred_select in variants:
+        for obj, ap in detection_ap(gt_select, pred_select).items():
+            rows.append(row(strategy, "SF", change, obj, None, None, {"ap": ap}))
+    return rows

@@ -1,0 +1,237 @@
+"""Strategies (a)–(f) on a hand-made case with known answers; predictions validation; baselines; the command."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from exelmap.cli import app
+from exelmap.data.elements import LANE, PED_CROSSING
+from exelmap.errors import DataError
+from exelmap.eval.baselines import diff_against_prior, passthrough
+from exelmap.eval.predictions import FrameElements, read_predictions, write_predictions
+from exelmap.eval.strategies import EvalConfig, accuracies, all_strategies
+
+
+def crossing(x0: float, y0: float = 0.0) -> np.ndarray:
+    """A 3 m wide, 10 m long crossing: edges along y at x0 ± 1.5."""
+    y = np.linspace(y0 - 5, y0 + 5, 10)
+    left = np.stack([np.full(10, x0 - 1.5), y, np.zeros(10)], axis=1)
+    right = np.stack([np.full(10, x0 + 1.5), y, np.zeros(10)], axis=1)
+    return np.stack([(left + right) / 2, left, right])
+
+
+def lane(y0: float) -> np.ndarray:
+    x = np.linspace(-20, 20, 10)
+    c = np.stack([x, np.full(10, y0), np.zeros(10)], axis=1)
+    return np.stack([c, c + [0, 1.75, 0], c - [0, 1.75, 0]])
+
+
+def frames(items: list[list[tuple]]) -> FrameElements:
+    """Per frame: (kind, points, score, p_insert, p_delete)."""
+    flat = [e for f in items for e in f]
+    n = len(flat)
+    return FrameElements(
+        frame_offsets=np.concatenate([[0], np.cumsum([len(f) for f in items])]).astype(np.int64),
+        kind=np.asarray([e[0] for e in flat], np.int8),
+        points=np.asarray([e[1] for e in flat], np.float64).reshape(n, 3, 10, 3),
+        left_type=np.zeros(n, np.int8),
+        right_type=np.zeros(n, np.int8),
+        score=np.asarray([e[2] for e in flat], np.float32),
+        p_insert=np.asarray([e[3] for e in flat], np.float32),
+        p_delete=np.asarray([e[4] for e in flat], np.float32),
+    )
+
+
+L, X, Y, Z = lane(-5), crossing(5), crossing(-8), crossing(12)
+TARGET = frames(
+    [
+        [(PED_CROSSING, X, 1, 1, 0), (LANE, L, 1, 0, 0)],  # frame 0: an insertion
+        [(PED_CROSSING, Y, 1, 0, 1)],  # frame 1: a deletion
+        [(LANE, L, 1, 0, 0)],  # frame 2: unchanged
+        [(LANE, L, 1, 0, 0)],  # frame 3 (log B): unchanged
+        [(LANE, L, 1, 0, 0)],  # frame 4 (log B): unchanged
+    ]
+)
+PRED = frames(
+    [
+        [(PED_CROSSING, crossing(5.75), 0.9, 0.8, 0.0), (LANE, L, 0.9, 0.0, 0.0)],  # IoU 0.6 with X
+        [(PED_CROSSING, Y, 0.35, 0.0, 0.7)],
+        [(LANE, L, 0.9, 0.0, 0.0), (PED_CROSSING, Z, 0.25, 0.9, 0.0)],  # a weak false insertion
+        [(LANE, L, 0.9, 0.0, 0.0)],
+        [(LANE, L, 0.5, 0.0, 0.6)],  # a false deletion
+    ]
+)
+LOG_OF_FRAME = np.array([0, 0, 0, 1, 1])
+
+
+@pytest.fixture(scope="module")
+def rows() -> list[dict]:
+    return all_strategies(TARGET, PRED, LOG_OF_FRAME, EvalConfig())
+
+
+def pick(rows: list[dict], strategy: str, change: str | None, **keys: float | str) -> dict:
+    (row,) = [
+        r
+        for r in rows
+        if r["strategy"] == strategy and r["change"] == change and all(r[k] == v for k, v in keys.items())
+    ]
+    return row["metrics"]
+
+
+def test_single_frame_type_agnostic(rows: list[dict]) -> None:
+    assert pick(rows, "a", "all", epsilon=0.2) == pytest.approx({"acc_pos": 1, "acc_neg": 1 / 3, "macc": 2 / 3})
+    assert pick(rows, "a", "all", epsilon=0.3) == pytest.approx({"acc_pos": 1, "acc_neg": 2 / 3, "macc": 5 / 6})
+    assert pick(rows, "a", "all", epsilon=0.4) == pytest.approx({"acc_pos": 0.5, "acc_neg": 2 / 3, "macc": 7 / 12})
+
+
+def test_multi_frame(rows: list[dict]) -> None:
+    assert pick(rows, "b", "all", epsilon=0.3) == pytest.approx({"acc_pos": 1, "acc_neg": 0, "macc": 0.5})
+    assert pick(rows, "d", "insertion", epsilon=0.3) == pytest.approx({"acc_pos": 1, "acc_neg": 1, "macc": 1})
+
+
+def test_single_frame_type_aware(rows: list[dict]) -> None:
+    assert pick(rows, "c", "insertion", epsilon=0.3) == pytest.approx({"acc_pos": 1, "acc_neg": 1, "macc": 1})
+    assert pick(rows, "c", "deletion", epsilon=0.3) == pytest.approx({"acc_pos": 1, "acc_neg": 0.75, "macc": 0.875})
+    assert pick(rows, "c", "insertion", epsilon=0.2)["acc_neg"] == pytest.approx(0.75)
+
+
+def test_localisation(rows: list[dict]) -> None:
+    assert pick(rows, "e", "all", theta=0.5) == pytest.approx({"acc_loca": 2 / 3, "acc_loca_c": 1.0})
+    assert pick(rows, "e", "all", theta=0.8) == pytest.approx({"acc_loca": 1 / 3, "acc_loca_c": 0.5})
+    assert pick(rows, "f", "insertion", theta=0.5) == pytest.approx({"acc_loca": 1.0, "acc_loca_c": 1.0})
+    assert pick(rows, "f", "insertion", theta=0.8) == pytest.approx({"acc_loca": 0.0, "acc_loca_c": 0.0})
+    assert pick(rows, "f", "deletion", theta=0.5) == pytest.approx({"acc_loca": 0.5, "acc_loca_c": 1.0})
+
+
+def test_row_layout(rows: list[dict]) -> None:
+    assert {r["strategy"] for r in rows} == set("abcdefghi")
+    assert len([r for r in rows if r["strategy"] in "abcd"]) == 3 * 2 * 3
+    ap_rows = [r for r in rows if r["strategy"] in "ghi"]
+    assert {(r["strategy"], r["change"], r["object"]) for r in ap_rows} == {
+        (s, c, o)
+        for s, c in (("g", "all"), ("h", "insertion"), ("h", "deletion"), ("i", None))
+        for o in ("lane", "ped_crossing")
+    }
+    assert all(set(r) == {"strategy", "modality", "change", "object", "epsilon", "theta", "metrics"} for r in rows)
+    # (h) insertion on crossings: one inserted gt, found with the 0.75 m offset (Chamfer 0.75): AP over
+    # thresholds 0.5 (miss), 1.0 and 1.5 (hits; the weak false insertion Z ranks last).
+    assert pick(rows, "h", "insertion", object="ped_crossing")["ap"] == pytest.approx(2 / 3, abs=1e-6)
+
+
+def test_accuracies_undefined_when_a_set_is_empty() -> None:
+    assert accuracies(np.array([True]), np.array([True])) == {"acc_pos": 1.0, "acc_neg": None, "macc": None}
+
+
+def test_passthrough_and_diff_prior() -> None:
+    prior = frames([[(LANE, L, 1, 0, 0), (PED_CROSSING, Y, 1, 0, 0)]])
+    assert passthrough(prior).p_insert.sum() == 0 and np.all(passthrough(prior).score == 1)
+    plain = frames([[(LANE, L + [0, 0.2, 0], 0.9, 0, 0), (PED_CROSSING, X, 0.8, 0, 0), (LANE, lane(8), 0.1, 0, 0)]])
+    diffed = diff_against_prior(plain, prior)
+    assert diffed.frame_offsets.tolist() == [0, 4]
+    assert diffed.p_insert.tolist() == [0, 1, 0, 0]  # the new crossing; the weak lane is not confident enough
+    assert diffed.p_delete.tolist() == [0, 0, 0, 1]  # the prior crossing nobody predicted
+    assert np.array_equal(diffed.points[3], Y)
+
+
+def test_predictions_round_trip_and_validation(tmp_path: Path) -> None:
+    keys = [("log-a", 1), ("log-a", 2), ("log-b", 3), ("log-b", 4), ("log-b", 5)]
+    path = tmp_path / "pred.parquet"
+    write_predictions(path, keys, PRED)
+    back = read_predictions(path, keys)
+    assert back.missing == [] and np.allclose(back.elements.points, PRED.points.astype(np.float32))
+    # Frames without rows get no predictions and are reported; rows come back in the frames' order.
+    partial = tmp_path / "partial.parquet"
+    table = pq.read_table(path)
+    pq.write_table(table.take([3, 0]), partial)
+    got = read_predictions(partial, keys)
+    assert got.missing == [("log-a", 2), ("log-b", 3), ("log-b", 5)]
+    assert np.diff(got.elements.frame_offsets).tolist() == [2, 0, 0, 1, 0]
+
+    with pytest.raises(DataError, match="prediction rows for frames not in the pairs"):
+        read_predictions(path, keys[:2])
+
+    def broken(mutate) -> Path:
+        rows = table.to_pylist()
+        mutate(rows)
+        out = tmp_path / "broken.parquet"
+        pq.write_table(pa.Table.from_pylist(rows), out)
+        return out
+
+    def nan(rows):
+        rows[1]["elements"][0]["left"][4] = float("nan")
+
+    def short(rows):
+        rows[0]["elements"][0]["centerline"] = rows[0]["elements"][0]["centerline"][:27]
+
+    def prob(rows):
+        rows[2]["elements"][0]["p_delete"] = 1.5
+
+    def dup(rows):
+        rows.append(rows[0])
+
+    for mutate, message in (
+        (nan, "non-finite coordinate .log log-a, timestamp 2, element 0"),
+        (short, "has 27 values, expected 30"),
+        (prob, "not a probability"),
+        (dup, "appears more than once"),
+    ):
+        with pytest.raises(DataError, match=message):
+            read_predictions(broken(mutate), keys)
+
+
+def test_evaluate_command_on_the_demo(tmp_path: Path) -> None:
+    from exelmap.demo import run_demo
+
+    demo = run_demo(tmp_path / "demo", logs=3, progress=False)
+    runner = CliRunner()
+    result = runner.invoke(
+        app, ["predict", "--baseline", "passthrough", "--data", str(demo.pairs), "--out", str(tmp_path / "p.parquet")]
+    )
+    assert result.exit_code == 0, result.output
+    result = runner.invoke(
+        app,
+        [
+            "evaluate",
+            "--pairs",
+            str(demo.pairs),
+            "--pred",
+            str(tmp_path / "p.parquet"),
+            "--out",
+            str(tmp_path / "report"),
+            "--quiet",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    assert "(a) | SF | all | 0.0 / 100.0 / **50.0**" in result.output  # the prior flags nothing
+    report = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert report["metric_version"] == "1.0" and report["counts"]["frames"] == 99
+    assert (tmp_path / "report" / "report.md").read_text().startswith("# exelmap evaluation")
+    # The post-hoc baseline on the same predictions: the prior matched against itself flags nothing either.
+    result = runner.invoke(
+        app,
+        [
+            "evaluate",
+            "--pairs",
+            str(demo.pairs),
+            "--pred",
+            str(tmp_path / "p.parquet"),
+            "--out",
+            str(tmp_path / "r2"),
+            "--diff-prior",
+            "--quiet",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    bad = tmp_path / "bad.parquet"
+    bad.write_bytes(b"not parquet")
+    result = runner.invoke(
+        app, ["evaluate", "--pairs", str(demo.pairs), "--pred", str(bad), "--out", str(tmp_path / "r3"), "--quiet"]
+    )
+    assert result.exit_code == 1 and result.output.startswith("error: ") and "Traceback" not in result.output

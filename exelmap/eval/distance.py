@@ -26,14 +26,48 @@ FloatArray = NDArray[np.float64]
 
 
 def point_distances(a: FloatArray, b: FloatArray) -> FloatArray:
-    """`(K, Na, Nb)` Euclidean distances between the points of `(K, Na, 3)` and `(K, Nb, 3)`."""
-    return np.sqrt(((a[:, :, None, :] - b[:, None, :, :]) ** 2).sum(-1))
+    """`(K, Na, Nb)` Euclidean distances between the points of `(K, Na, 3)` and `(K, Nb, 3)`.
+
+    Computed as `sqrt((dx² + dy²) + dz²)` on coordinate differences, in the order scipy's `cdist` sums, so that
+    distances exactly at a threshold stay exact (no |a|² + |b|² − 2ab cancellation).
+    """
+    d2 = np.zeros((a.shape[0], a.shape[1], b.shape[1]))
+    for k in range(3):
+        diff = a[:, :, None, k] - b[:, None, :, k]
+        d2 += diff * diff
+    return np.sqrt(d2)
 
 
-def chamfer(gt: FloatArray, pred: FloatArray) -> FloatArray:
-    """`(K,)` devkit Chamfer distance of `(K, N, 3)` gt and `(K, M, 3)` pred polylines."""
-    d = point_distances(pred, gt)  # (K, M, N): cdist(pred, gt)
+def _norm(v: FloatArray) -> FloatArray:
+    """Euclidean norm over the last axis of size 3, summed in order (x² + y²) + z² (faster than a reduce)."""
+    return np.sqrt(v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1] + v[..., 2] * v[..., 2])
+
+
+def _min_last(d: FloatArray) -> FloatArray:
+    """`d.min(axis=2)` for a short last axis, as a running minimum (faster than a strided reduce)."""
+    m = d[:, :, 0].copy()
+    for j in range(1, d.shape[2]):
+        np.minimum(m, d[:, :, j], out=m)
+    return m
+
+
+def _min_middle(d: FloatArray) -> FloatArray:
+    """`d.min(axis=1)` as a running minimum."""
+    m = d[:, 0, :].copy()
+    for i in range(1, d.shape[1]):
+        np.minimum(m, d[:, i, :], out=m)
+    return m
+
+
+def chamfer(gt: FloatArray, pred: FloatArray, d: FloatArray | None = None) -> FloatArray:
+    """`(K,)` devkit Chamfer distance of `(K, N, 3)` gt and `(K, M, 3)` pred polylines.
+
+    `d` may pass in `point_distances(pred, gt)` when it is already known.
+    """
+    d = point_distances(pred, gt) if d is None else d  # (K, M, N): cdist(pred, gt)
     closed = np.all(gt[:, 0] == gt[:, -1], axis=-1)  # the devkit drops a closed gt's repeated last point
+    if not closed.any():
+        return (_min_last(d).mean(axis=1) + _min_middle(d).mean(axis=1)) / 2
     valid = np.ones(gt.shape[:2], dtype=bool)
     valid[closed, -1] = False
     to_gt = np.where(valid[:, None, :], d, np.inf).min(axis=2).mean(axis=1)
@@ -41,9 +75,12 @@ def chamfer(gt: FloatArray, pred: FloatArray) -> FloatArray:
     return (to_gt + to_pred) / 2
 
 
-def frechet(gt: FloatArray, pred: FloatArray) -> FloatArray:
-    """`(K,)` discrete Fréchet distance of `(K, N, 3)` and `(K, M, 3)` polylines (dynamic programme over K)."""
-    c = point_distances(pred, gt)  # (K, M, N)
+def frechet(gt: FloatArray, pred: FloatArray, c: FloatArray | None = None) -> FloatArray:
+    """`(K,)` discrete Fréchet distance of `(K, N, 3)` and `(K, M, 3)` polylines (dynamic programme over K).
+
+    `c` may pass in `point_distances(pred, gt)` when it is already known.
+    """
+    c = point_distances(pred, gt) if c is None else c  # (K, M, N)
     m, n = c.shape[1:]
     ca = np.empty_like(c)
     ca[:, 0, 0] = c[:, 0, 0]
@@ -60,19 +97,24 @@ def frechet(gt: FloatArray, pred: FloatArray) -> FloatArray:
 
 def relaxation(gt_centerline: FloatArray) -> FloatArray:
     """`(G,)` the devkit's distance relaxation of each gt lane from its `(G, N, 3)` centerline."""
-    ego_distance = np.sqrt((gt_centerline**2).sum(-1)).min(axis=1)
+    ego_distance = _norm(gt_centerline).min(axis=1)
     return np.maximum(0.5, 1 - 5e-3 * ego_distance)
 
 
-def lane_distance(gt: FloatArray, pred: FloatArray) -> FloatArray:
-    """`(K,)` relaxed lane-segment distance of `(K, 3, N, 3)` gt and pred (centerline, left, right)."""
-    r = relaxation(gt[:, 0])
-    center = chamfer(gt[:, 0], pred[:, 0]) * r
+def lane_distance(gt: FloatArray, pred: FloatArray, r: FloatArray | None = None) -> FloatArray:
+    """`(K,)` relaxed lane-segment distance of `(K, 3, N, 3)` gt and pred (centerline, left, right).
+
+    `r` may pass in the gts' `relaxation` when it is already known.
+    """
+    r = relaxation(gt[:, 0]) if r is None else r
+    d_center = point_distances(pred[:, 0], gt[:, 0])
+    center = chamfer(gt[:, 0], pred[:, 0], d_center) * r
     out = np.full(len(gt), FAR)
     keep = center < LANE_MASK_M
     if keep.any():
         g, p = gt[keep], pred[keep]
-        out[keep] = 0.5 * (frechet(g[:, 0], p[:, 0]) + chamfer(g[:, 1], p[:, 1]) + chamfer(g[:, 2], p[:, 2])) * r[keep]
+        fd = frechet(g[:, 0], p[:, 0], d_center[keep])
+        out[keep] = 0.5 * (fd + chamfer(g[:, 1], p[:, 1]) + chamfer(g[:, 2], p[:, 2])) * r[keep]
     return out
 
 
@@ -103,10 +145,23 @@ class PairDistances:
     distance: FloatArray
 
 
-def _bbox_gap(a: FloatArray, b: FloatArray) -> FloatArray:
-    """Lower bound of any point-to-point distance: the gap between axis-aligned boxes of `(K, N, 3)` point sets."""
-    gap = np.maximum(a.min(1) - b.max(1), 0) + np.maximum(b.min(1) - a.max(1), 0)
-    return np.sqrt((gap**2).sum(-1))
+def _boxes(points: FloatArray) -> FloatArray:
+    """`(K, 2, 3)` axis-aligned bounds (min, max) of `(K, N, 3)` point sets."""
+    return np.stack([points.min(axis=1), points.max(axis=1)], axis=1)
+
+
+def _gap(a: FloatArray, b: FloatArray) -> FloatArray:
+    """`(K,)` distance between `(K, 2, 3)` boxes: a lower bound of every point-to-point distance."""
+    return _norm(np.maximum(a[:, 0] - b[:, 1], 0) + np.maximum(b[:, 0] - a[:, 1], 0))
+
+
+def _chamfer_lower_bound(a: FloatArray, box_a: FloatArray, b: FloatArray, box_b: FloatArray) -> FloatArray:
+    """`(K,)` lower bound of Chamfer(a, b): each point's distance to the other set's box instead of its points."""
+
+    def to_box(points: FloatArray, box: FloatArray) -> FloatArray:
+        return _norm(np.maximum(box[:, None, 0] - points, 0) + np.maximum(points - box[:, None, 1], 0)).mean(axis=1)
+
+    return (to_box(a, box_b) + to_box(b, box_a)) / 2
 
 
 def pair_distances(
@@ -125,33 +180,40 @@ def pair_distances(
         pred_points: `(P, 3, N, 3)` predicted polylines; `pred_frames` `(P,)` their frames (sorted).
         lanes: lane-segment distance (else crossing Chamfer).
         max_threshold: the largest matching threshold; pairs proven farther are left out.
+        chunk: pairs examined at a time (bounds memory).
     """
+    # What the bounds need, per element: the points that decide (centerline / area points) and their boxes.
+    gt_key = gt_points[:, 0] if lanes else area_points(gt_points)
+    pred_key = pred_points[:, 0] if lanes else area_points(pred_points)
+    gt_box, pred_box = _boxes(gt_key), _boxes(pred_key)
+    r = relaxation(gt_points[:, 0]) if lanes else np.ones(len(gt_points))
+    limit = LANE_MASK_M if lanes else max_threshold
+
     num_frames = int(max(gt_frames.max(initial=-1), pred_frames.max(initial=-1))) + 1
     g_start = np.searchsorted(gt_frames, np.arange(num_frames))
     g_count = np.bincount(gt_frames, minlength=num_frames)
     p_start = np.searchsorted(pred_frames, np.arange(num_frames))
     p_count = np.bincount(pred_frames, minlength=num_frames)
     per_frame = g_count * p_count
-    out: list[tuple[np.ndarray, ...]] = []
     frame_ends = np.cumsum(per_frame)
+    out: list[tuple[np.ndarray, ...]] = []
     first = 0
     while first < num_frames:
-        # Frames whose pairs fit in one chunk (at least one frame).
         base = frame_ends[first - 1] if first else 0
         last = max(first + 1, int(np.searchsorted(frame_ends, base + chunk, side="right")))
         frames = np.arange(first, min(last, num_frames))
         counts = per_frame[frames]
         k_frame = np.repeat(frames, counts)
         local = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
-        gi = g_start[k_frame] + local // np.maximum(p_count[k_frame], 1)
-        pj = p_start[k_frame] + local % np.maximum(p_count[k_frame], 1)
-        if lanes:
-            r = relaxation(gt_points[gi, 0])
-            possible = _bbox_gap(gt_points[gi, 0], pred_points[pj, 0]) * r < LANE_MASK_M
-        else:
-            possible = _bbox_gap(area_points(gt_points[gi]), area_points(pred_points[pj])) < max_threshold
+        width = np.maximum(p_count[k_frame], 1)
+        gi = g_start[k_frame] + local // width
+        pj = p_start[k_frame] + local % width
+        # Bounds, cheapest first: box gap, then point-to-box Chamfer bound (both scaled like the distance).
+        possible = _gap(gt_box[gi], pred_box[pj]) * r[gi] < limit
         gi, pj, k_frame = gi[possible], pj[possible], k_frame[possible]
-        dist = lane_distance(gt_points[gi], pred_points[pj]) if lanes else area_distance(gt_points[gi], pred_points[pj])
+        possible = _chamfer_lower_bound(gt_key[gi], gt_box[gi], pred_key[pj], pred_box[pj]) * r[gi] < limit
+        gi, pj, k_frame = gi[possible], pj[possible], k_frame[possible]
+        dist = lane_distance(gt_points[gi], pred_points[pj], r[gi]) if lanes else chamfer(gt_key[gi], pred_key[pj])
         out.append((k_frame, gi, pj, dist))
         first = int(frames[-1]) + 1
     if not out:

@@ -254,6 +254,7 @@ def demo(
     """Run the pipeline on generated towns in AV2 layout (no dataset download needed)."""
     from exelmap.data.prepare import format_summary as prepare_summary
     from exelmap.demo import run_demo
+    from exelmap.eval.evaluate import format_report
     from exelmap.synth.pairs import format_summary as synth_summary
 
     if logs < 1:
@@ -262,6 +263,8 @@ def demo(
     typer.echo(f"generated logs: {summary.logs_root}")
     typer.echo("\nprepare\n" + prepare_summary(summary.prepare))
     typer.echo("\nsynth\n" + synth_summary(summary.synth))
+    typer.echo("\nevaluate: the pass-through baseline (the stale prior, nothing flagged)\n")
+    typer.echo(format_report(summary.report))
     if summary.prepare.failed or summary.synth.failed:
         raise typer.Exit(1)
 

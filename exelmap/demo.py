@@ -2,8 +2,8 @@
 
 Stages so far: generate AV2-layout logs (`exelmap.synth.world`) → `prepare` → `synth propose` (crossing proposals,
 used as if a reviewer had accepted them) → `synth` (one random crossing deletion per log plus the proposals as manual
-insertions). Later stages (train, predict, evaluate, show) join this function as they land, so the demo always runs
-everything exelmap can do.
+insertions) → the pass-through baseline's predictions → `evaluate` (strategies (a)–(i)). Later stages (train, the
+model's predictions, show) join this function as they land, so the demo always runs everything exelmap can do.
 """
 
 from __future__ import annotations
@@ -14,6 +14,8 @@ from pathlib import Path
 from tqdm import tqdm
 
 from exelmap.data.prepare import PrepareConfig, PrepareSummary, prepare
+from exelmap.eval.baselines import write_passthrough
+from exelmap.eval.evaluate import Report, evaluate
 from exelmap.synth.pairs import SynthConfig, SynthSummary, synthesize
 from exelmap.synth.propose import propose
 from exelmap.synth.world import WorldConfig, generate_log
@@ -28,6 +30,7 @@ class DemoSummary:
     pairs: Path
     prepare: PrepareSummary
     synth: SynthSummary
+    report: Report
 
 
 def run_demo(
@@ -37,7 +40,7 @@ def run_demo(
 
     Args:
         out: demo folder; gets `logs/` (AV2 layout), `dataset/` (prepared shards), `proposals.geojson` and
-            `pairs/` (stale/current pairs with change labels).
+            `pairs/` (stale/current pairs with change labels), `baseline/` (pass-through predictions and report).
         logs: number of generated logs.
         seed: seed of the whole demo; log i uses seed `seed * 100003 + i`.
         val_fraction: share of the logs written to `val/` (held out), at least one when `logs >= 2`.
@@ -58,4 +61,8 @@ def run_demo(
         edits=[out / "proposals.geojson"],
         progress=progress,
     )
-    return DemoSummary(logs_root=logs_root, dataset=out / "dataset", pairs=out / "pairs", prepare=prepared, synth=pairs)
+    write_passthrough(out / "pairs", out / "baseline" / "predictions.parquet")
+    report = evaluate(out / "pairs", out / "baseline" / "predictions.parquet", out / "baseline", progress=progress)
+    return DemoSummary(
+        logs_root=logs_root, dataset=out / "dataset", pairs=out / "pairs", prepare=prepared, synth=pairs, report=report
+    )

@@ -27,9 +27,17 @@ def field_names(t: pa.DataType | pa.Schema) -> set[str]:
 
 def test_format_doc_names_every_schema_field() -> None:
     doc = (REPO / "docs" / "format.md").read_text()
+    from exelmap.eval.predictions import predictions_schema
     from exelmap.synth.pairs import CHANGES_SCHEMA, frames_schema
 
-    for s in (schema.frames_schema(10), schema.maps_schema(10), frames_schema(10), CHANGES_SCHEMA):
+    schemas = (
+        schema.frames_schema(10),
+        schema.maps_schema(10),
+        frames_schema(10),
+        CHANGES_SCHEMA,
+        predictions_schema(),
+    )
+    for s in schemas:
         for name in field_names(s):
             assert f"`{name}`" in doc, name
 
@@ -46,7 +54,7 @@ def test_readme_quickstart_has_exactly_two_commands() -> None:
 def test_help_lists_every_command() -> None:
     result = CliRunner().invoke(app, ["--help"])
     assert result.exit_code == 0
-    for command in ("prepare", "demo", "synth"):
+    for command in ("prepare", "demo", "synth", "predict", "evaluate", "export"):
         assert command in result.output
         sub = CliRunner().invoke(app, [command, "--help"])
-        assert sub.exit_code == 0 and "--out" in sub.output
+        assert sub.exit_code == 0 and ("--out" in sub.output or command == "export")

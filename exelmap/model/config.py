@@ -1,0 +1,154 @@
+"""`ModelConfig`: every constant of the ExelMap network, with presets `paper` and `tiny`.
+
+`paper` follows LaneSegNet (ResNet-50 + FPN 256 × 4 levels, 3 BEV encoder and 6 decoder layers, 200 queries,
+8 heads, lane attention with 32 points) and SMERF (stale-map tokens: 8 sine + 8 cosine frequencies per
+coordinate, 6-layer Transformer encoder with 4 heads), over ExelMap's ±25 m field of view on a 100 × 100 BEV grid.
+`tiny` is the same architecture, small enough to train on a laptop CPU in minutes (tests and the demo).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Literal
+
+PriorMode = Literal["none", "cross_attention", "queries"]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Configuration of the network.
+
+    Args:
+        backbone: "resnet50" (torchvision, FPN on C3–C5 plus one extra level), "resnet18", or "tiny" (a 4-stage
+            conv net for tests and the demo).
+        fpn_channels: channels of every FPN level.
+        fpn_levels: number of FPN levels used by the spatial cross-attention.
+        image_size: `(height, width)` every camera image is resized to (K scaled accordingly).
+        fov_x, fov_y: half extents of the field of view, metres (ego x forward, y left).
+        z_range: `(min, max)` height range of the geometry normalisation, metres.
+        pillar_heights: heights (metres, ego frame) of the pillar reference points of each BEV cell.
+        bev_h, bev_w: BEV grid size along ego x and ego y.
+        dim: width of BEV features, queries and prior tokens.
+        ffn_dim: hidden width of the feed-forward blocks.
+        heads: attention heads (BEV self-attention, spatial cross-attention, decoder).
+        sca_points: sampling points per pillar reference point and level in the spatial cross-attention.
+        bev_self_points: sampling points of the BEV deformable self-attention.
+        encoder_layers: BEV encoder layers.
+        decoder_layers: map decoder layers.
+        num_queries: learnable lane-segment queries.
+        lane_ref_points: reference points per boundary for lane attention.
+        lane_points_per_ref: sampling points per reference point and head (LaneSegNet: 16 refs × 2 = 32).
+        num_points: points per polyline.
+        num_classes: element classes (lane, ped_crossing).
+        num_boundary_types: boundary types (none, solid, dashed).
+        prior_mode: "cross_attention" (ExelMap), "queries" (prior elements initialise decoder queries, as
+            Mind-the-Map / M3TR), or "none" (a prior-less LaneSegNet-like model).
+        double_cross_attention: prior cross-attention in the decoder too (ExelMap); else only in the BEV
+            encoder (SMERF). Only for `prior_mode = "cross_attention"`.
+        prior_layers: layers of the stale-map Transformer encoder.
+        prior_heads: heads of the stale-map encoder and of the prior cross-attentions.
+        prior_frequencies: sine/cosine frequencies per coordinate (half sines, half cosines).
+        max_prior_elements: prior elements kept per frame (the nearest beyond this are dropped).
+        change_hidden: hidden width of the insertion / deletion heads.
+        dropout: dropout in attention blocks and change heads.
+        loss weights: `w_cls` (focal class), `w_reg` (L1 on 90 values), `w_type` (each boundary type),
+            `w_topo` (topology), `w_change` (each change head); `focal_alpha`, `focal_gamma`.
+        match_cls, match_reg: Hungarian matching cost weights (focal class cost, L1 geometry cost).
+    """
+
+    backbone: str = "resnet50"
+    fpn_channels: int = 256
+    fpn_levels: int = 4
+    image_size: tuple[int, int] = (768, 1024)
+    fov_x: float = 25.0
+    fov_y: float = 25.0
+    z_range: tuple[float, float] = (-5.0, 3.0)
+    pillar_heights: tuple[float, ...] = (-2.0, -0.5, 1.0, 2.5)
+    bev_h: int = 100
+    bev_w: int = 100
+    dim: int = 256
+    ffn_dim: int = 512
+    heads: int = 8
+    sca_points: int = 2
+    bev_self_points: int = 4
+    encoder_layers: int = 3
+    decoder_layers: int = 6
+    num_queries: int = 200
+    lane_ref_points: int = 8
+    lane_points_per_ref: int = 2
+    num_points: int = 10
+    num_classes: int = 2
+    num_boundary_types: int = 3
+    prior_mode: PriorMode = "cross_attention"
+    double_cross_attention: bool = True
+    prior_layers: int = 6
+    prior_heads: int = 4
+    prior_frequencies: int = 16
+    max_prior_elements: int = 200
+    change_hidden: int = 256
+    dropout: float = 0.1
+    w_cls: float = 1.5
+    w_reg: float = 0.025
+    w_type: float = 0.1
+    w_topo: float = 5.0
+    w_change: float = 1.5
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    match_cls: float = 1.5
+    match_reg: float = 0.025
+
+    def validate(self) -> None:
+        if self.prior_mode not in ("none", "cross_attention", "queries"):
+            raise ValueError(f"prior_mode must be none, cross_attention or queries, got {self.prior_mode!r}")
+        if self.backbone not in ("resnet50", "resnet18", "tiny"):
+            raise ValueError(f"unknown backbone {self.backbone!r}")
+        if self.fpn_channels != self.dim:
+            raise ValueError(f"fpn_channels ({self.fpn_channels}) must equal dim ({self.dim})")
+        if self.dim % self.heads or self.dim % self.prior_heads:
+            raise ValueError(f"dim {self.dim} must be divisible by heads {self.heads} and prior_heads")
+        if self.prior_mode == "queries" and self.max_prior_elements > self.num_queries:
+            raise ValueError("prior_mode 'queries' needs max_prior_elements <= num_queries")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+        """Rebuild from `to_dict` output (lists become tuples); unknown keys are an error."""
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown model config keys: {sorted(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+    def hash(self) -> str:
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+PRESETS: dict[str, ModelConfig] = {
+    "paper": ModelConfig(),
+    "tiny": ModelConfig(
+        backbone="tiny",
+        fpn_channels=64,
+        fpn_levels=2,
+        image_size=(96, 128),
+        bev_h=25,
+        bev_w=25,
+        dim=64,
+        ffn_dim=128,
+        heads=4,
+        sca_points=2,
+        bev_self_points=4,
+        encoder_layers=2,
+        decoder_layers=2,
+        num_queries=30,
+        lane_ref_points=4,
+        lane_points_per_ref=2,
+        prior_layers=2,
+        prior_heads=4,
+        max_prior_elements=30,
+        change_hidden=64,
+    ),
+}

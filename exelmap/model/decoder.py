@@ -1,0 +1,184 @@
+"""LaneSegNet-style map decoder with prior cross-attention ("double cross-attention") and the output heads.
+
+`num_queries` learnable lane-segment queries. Each layer: self-attention; lane attention (deformable attention on the
+BEV around reference points on the current left and right boundaries, `lane_ref_points` each); cross-attention to
+the stale map (with `double_cross_attention`); feed-forward. After each layer the heads read the queries:
+
+- class logits (lane, ped_crossing);
+- geometry by iterative refinement: the centerline (10 points × xyz, normalised, refined in inverse-sigmoid space
+  from the previous layer's) and an offset o (metres): left = c + o, right = c − o;
+- left / right boundary type (3-way each);
+- lane-segment topology (successor logits between queries);
+- the change heads: insertion and deletion, each Linear-ReLU-Dropout layers to one logit.
+
+With `prior_mode = "queries"` the prior elements instead initialise the first decoder queries (content from their
+tokens, reference centerline from their geometry), as Mind-the-Map / M3TR do.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from exelmap.model.attention import DeformableAttention
+from exelmap.model.bev_encoder import FeedForward, PriorCrossAttention
+from exelmap.model.config import ModelConfig
+from exelmap.model.geometry import bev_location, denormalize, normalize
+
+
+def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
+    x = x.clamp(eps, 1 - eps)
+    return torch.log(x / (1 - x))
+
+
+def resample_polyline(points: Tensor, n: int) -> Tensor:
+    """`(..., P, C)` polylines → `(..., n, C)` by linear interpolation at evenly spaced point indices."""
+    p = points.shape[-2]
+    t = torch.linspace(0, p - 1, n, device=points.device)
+    lo = t.floor().long().clamp(max=p - 2)
+    frac = (t - lo)[:, None]
+    return points[..., lo, :] * (1 - frac) + points[..., lo + 1, :] * frac
+
+
+class ChangeHead(nn.Sequential):
+    """Linear-ReLU-Dropout, Linear-ReLU-Dropout, Linear → one logit."""
+
+    def __init__(self, dim: int, hidden: int, dropout: float) -> None:
+        super().__init__(
+            nn.Linear(dim, hidden),
+            nn.ReLU(inplace=True),
+            nn.Dropout(dropout),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(inplace=True),
+            nn.Dropout(dropout),
+            nn.Linear(hidden, 1),
+        )
+
+
+class Heads(nn.Module):
+    """Per-layer output heads (one set per decoder layer, as DETR-style auxiliary outputs)."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        d, p = config.dim, config.num_points
+        self.cls = nn.Linear(d, config.num_classes)
+        self.reg = nn.Sequential(
+            nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, 2 * p * 3)
+        )
+        self.types = nn.Linear(d, 2 * config.num_boundary_types)
+        self.topo_src = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, d))
+        self.topo_dst = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, d))
+        self.insert = ChangeHead(d, config.change_hidden, config.dropout)
+        self.delete = ChangeHead(d, config.change_hidden, config.dropout)
+        nn.init.constant_(self.cls.bias, -4.6)  # prior probability 0.01 (focal-loss initialisation)
+        nn.init.zeros_(self.reg[-1].weight)
+        nn.init.zeros_(self.reg[-1].bias)
+
+
+class DecoderLayer(nn.Module):
+    def __init__(self, config: ModelConfig, with_prior: bool) -> None:
+        super().__init__()
+        d = config.dim
+        self.self_attn = nn.MultiheadAttention(d, config.heads, dropout=config.dropout, batch_first=True)
+        self.lane_attn = DeformableAttention(
+            d, config.heads, 1, config.lane_points_per_ref, 2 * config.lane_ref_points, config.dropout
+        )
+        self.prior = PriorCrossAttention(config) if with_prior else None
+        self.ffn = FeedForward(d, config.ffn_dim, config.dropout)
+        self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+
+    def forward(
+        self, x: Tensor, pos: Tensor, bev_map: Tensor, ref: Tensor, prior: tuple[Tensor, Tensor] | None, cell: Tensor
+    ) -> Tensor:
+        q = x + pos
+        x = self.norm1(x + self.self_attn(q, q, x, need_weights=False)[0])
+        x = self.norm2(x + self.lane_attn(x + pos, [bev_map], ref, cell))
+        if self.prior is not None and prior is not None:
+            x = self.prior(x, pos, *prior)
+        return self.norm3(x + self.ffn(x))
+
+
+class MapDecoder(nn.Module):
+    """BEV features (+ prior tokens) → per-layer outputs (see module docstring)."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        d, p = config.dim, config.num_points
+        self.query = nn.Embedding(config.num_queries, 2 * d)
+        self.init_ref = nn.Linear(d, p * 3)
+        with_prior = config.prior_mode == "cross_attention" and config.double_cross_attention
+        self.layers = nn.ModuleList(DecoderLayer(config, with_prior) for _ in range(config.decoder_layers))
+        self.heads = nn.ModuleList(Heads(config) for _ in range(config.decoder_layers))
+        if config.prior_mode == "queries":
+            self.prior_query = nn.Linear(d, 2 * d)
+
+    def forward(
+        self,
+        bev: Tensor,
+        prior: tuple[Tensor, Tensor] | None,
+        prior_points: Tensor | None = None,
+        prior_mask: Tensor | None = None,
+    ) -> list[dict[str, Tensor]]:
+        """Decode.
+
+        Args:
+            bev: `(B, bev_h · bev_w, D)` BEV features.
+            prior: `(tokens (B, M+1, D), valid (B, M+1))` for the prior cross-attention, or None.
+            prior_points, prior_mask: `(B, M, 3, P, 3)` and `(B, M)`: for `prior_mode = "queries"` only.
+
+        Returns:
+            One dict per layer: `logits (B, Q, C)`, `points (B, Q, 3, P, 3)` (centerline, left, right; metres),
+            `types (B, Q, 2, T)`, `topology (B, Q, Q)`, `insert (B, Q)`, `delete (B, Q)`.
+        """
+        cfg = self.config
+        b = bev.shape[0]
+        bev_map = bev.transpose(1, 2).reshape(b, cfg.dim, cfg.bev_h, cfg.bev_w)
+        embed = self.query.weight[None].expand(b, -1, -1)
+        x, pos = embed.split(cfg.dim, -1)
+        center = self.init_ref(pos).sigmoid().view(b, -1, cfg.num_points, 3)  # normalised centerline
+        offset = torch.zeros_like(center)
+        if cfg.prior_mode == "queries" and prior is not None:
+            x, pos, center = self._prior_queries(prior, prior_points, prior_mask, x, pos, center)
+        cross = prior if cfg.prior_mode == "cross_attention" and cfg.double_cross_attention else None
+        cell = bev.new_tensor([[1.0 / cfg.bev_w, 1.0 / cfg.bev_h]])
+        outputs = []
+        for layer, heads in zip(self.layers, self.heads, strict=True):
+            ref = self._boundary_refs(center, offset)
+            x = layer(x, pos, bev_map, ref, cross, cell)
+            reg = heads.reg(x).view(b, -1, 2, cfg.num_points, 3)
+            center = (inverse_sigmoid(center.detach()) + reg[:, :, 0]).sigmoid()
+            offset = reg[:, :, 1]  # metres
+            c = denormalize(center, cfg)
+            outputs.append(
+                {
+                    "logits": heads.cls(x),
+                    "points": torch.stack([c, c + offset, c - offset], 2),
+                    "types": heads.types(x).view(b, -1, 2, cfg.num_boundary_types),
+                    "topology": heads.topo_src(x) @ heads.topo_dst(x).transpose(1, 2) / cfg.dim**0.5,
+                    "insert": heads.insert(x)[..., 0],
+                    "delete": heads.delete(x)[..., 0],
+                }
+            )
+            offset = offset.detach()
+        return outputs
+
+    def _boundary_refs(self, center: Tensor, offset: Tensor) -> Tensor:
+        """`(B, Q, 2R, 2)` BEV reference locations on the left and right boundaries."""
+        c = denormalize(center, self.config)
+        left = resample_polyline(c + offset, self.config.lane_ref_points)[..., :2]
+        right = resample_polyline(c - offset, self.config.lane_ref_points)[..., :2]
+        return bev_location(torch.cat([left, right], 2), self.config).clamp(0, 1)
+
+    def _prior_queries(
+        self, prior: tuple[Tensor, Tensor], points: Tensor, mask: Tensor, x: Tensor, pos: Tensor, center: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        tokens = prior[0][:, 1:]  # without the null token
+        m = tokens.shape[1]
+        px, ppos = self.prior_query(tokens).split(self.config.dim, -1)
+        keep = mask[..., None]
+        x = torch.cat([torch.where(keep, px, x[:, :m]), x[:, m:]], 1)
+        pos = torch.cat([torch.where(keep, ppos, pos[:, :m]), pos[:, m:]], 1)
+        prior_center = normalize(points[:, :, 0], self.config).clamp(0, 1)
+        center = torch.cat([torch.where(keep[..., None], prior_center, center[:, :m]), center[:, m:]], 1)
+        return x, pos, center

@@ -1,0 +1,75 @@
+"""Frames and normalisations of the network.
+
+- Ego frame (x forward, y left, z up, metres) ↔ normalised geometry: x, y to `[0, 1]` over the field of view, z over
+  `z_range`.
+- BEV grid: `bev_h` rows along ego x, `bev_w` columns along ego y. A BEV sampling location is `(column, row)`
+  normalised to `[0, 1]`, i.e. `((y + fov_y) / 2 fov_y, (x + fov_x) / 2 fov_x)`, as `grid_sample` expects.
+- Cameras: `cam_SE3_ego = inverse(ego_SE3_cam)`; a point projects to `K @ p_cam / z_cam` (pixels of the resized
+  image), in front of the camera and inside the image; normalised by the image size.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from exelmap.model.config import ModelConfig
+
+
+def normalize(points: Tensor, config: ModelConfig) -> Tensor:
+    """Ego-frame metres `(..., 3)` → `[0, 1]` (x, y over the field of view, z over `z_range`)."""
+    lo = points.new_tensor([-config.fov_x, -config.fov_y, config.z_range[0]])
+    hi = points.new_tensor([config.fov_x, config.fov_y, config.z_range[1]])
+    return (points - lo) / (hi - lo)
+
+
+def denormalize(points: Tensor, config: ModelConfig) -> Tensor:
+    """Inverse of `normalize`."""
+    lo = points.new_tensor([-config.fov_x, -config.fov_y, config.z_range[0]])
+    hi = points.new_tensor([config.fov_x, config.fov_y, config.z_range[1]])
+    return points * (hi - lo) + lo
+
+
+def bev_location(xy: Tensor, config: ModelConfig) -> Tensor:
+    """Ego-frame `(..., 2)` x, y metres → BEV sampling locations `(..., 2)` = (column, row) in `[0, 1]`."""
+    return torch.stack(
+        [(xy[..., 1] + config.fov_y) / (2 * config.fov_y), (xy[..., 0] + config.fov_x) / (2 * config.fov_x)], -1
+    )
+
+
+def bev_cell_centers(config: ModelConfig, device: torch.device | None = None) -> Tensor:
+    """`(bev_h · bev_w, 2)` ego-frame x, y of the BEV cell centres, row-major (row = x index)."""
+    i = (torch.arange(config.bev_h, device=device) + 0.5) / config.bev_h
+    j = (torch.arange(config.bev_w, device=device) + 0.5) / config.bev_w
+    x = i * 2 * config.fov_x - config.fov_x
+    y = j * 2 * config.fov_y - config.fov_y
+    gx, gy = torch.meshgrid(x, y, indexing="ij")
+    return torch.stack([gx, gy], -1).reshape(-1, 2)
+
+
+def project_to_cameras(
+    points: Tensor, K: Tensor, ego_SE3_cam: Tensor, image_size: tuple[int, int]
+) -> tuple[Tensor, Tensor]:
+    """Project ego-frame points into every camera.
+
+    Args:
+        points: `(Q, Z, 3)` ego-frame points (e.g. BEV pillars: Z heights per cell).
+        K: `(B, N, 3, 3)` intrinsics in pixels of the `image_size` images.
+        ego_SE3_cam: `(B, N, 4, 4)` camera poses.
+        image_size: `(height, width)`.
+
+    Returns:
+        `(B, N, Q, Z, 2)` locations normalised to `[0, 1]` (u / width, v / height) and `(B, N, Q, Z)` validity
+        (in front of the camera, inside the image).
+    """
+    cam_SE3_ego = torch.linalg.inv(ego_SE3_cam)
+    p = points.reshape(-1, 3)
+    p_cam = torch.einsum("bnij,qj->bnqi", cam_SE3_ego[..., :3, :3], p) + cam_SE3_ego[..., None, :3, 3]
+    depth = p_cam[..., 2]
+    uvw = torch.einsum("bnij,bnqj->bnqi", K, p_cam)
+    uv = uvw[..., :2] / depth.clamp(min=1e-5)[..., None]
+    h, w = image_size
+    norm = uv / uv.new_tensor([w, h])
+    valid = (depth > 0.1) & (norm >= 0).all(-1) & (norm <= 1).all(-1)
+    shape = (*K.shape[:2], *points.shape[:2])
+    return norm.reshape(*shape, 2), valid.reshape(shape)

@@ -1,0 +1,124 @@
+"""Hungarian matching and the training losses (LaneSegNet's weights, plus ExelMap's change heads).
+
+Matching, per sample: cost = `match_cls` · focal class cost + `match_reg` · L1 on the 90 geometry values
+(centerline, left, right; metres), solved by `scipy.optimize.linear_sum_assignment` on a detached cost with NaN and
+infinities replaced (the solver raises on them).
+
+Losses, for every decoder layer (auxiliary outputs) and summed:
+
+- class: sigmoid focal loss (α 0.25, γ 2) over all queries and classes, summed and divided by max(1, matched);
+- geometry: L1 over the 90 values of matched queries / max(1, matched);
+- boundary types: cross-entropy of left and right types of matched queries (each weighted `w_type`);
+- topology: sigmoid focal loss on the successor logits between matched queries, averaged over those pairs;
+- insertion / deletion: sigmoid focal loss over all queries (matched ones take the target's `change` label,
+  unmatched ones "no change"), summed and divided by max(1, matched).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy.optimize import linear_sum_assignment
+from torch import Tensor
+
+from exelmap.model.config import ModelConfig
+
+
+@dataclass
+class Target:
+    """Ground truth of one sample.
+
+    Args:
+        points: `(T, 3, P, 3)` centerline, left, right; ego frame, metres.
+        kind: `(T,)` long class (0 lane, 1 ped_crossing).
+        types: `(T, 2)` long left / right boundary types.
+        change: `(T,)` long, 0 unchanged, 1 inserted, 2 deleted.
+        topology: `(T, T)` float successor adjacency (`[i, j] = 1`: j succeeds i), or None.
+    """
+
+    points: Tensor
+    kind: Tensor
+    types: Tensor
+    change: Tensor
+    topology: Tensor | None = None
+
+
+def sigmoid_focal(logits: Tensor, targets: Tensor, alpha: float, gamma: float) -> Tensor:
+    """Element-wise sigmoid focal loss (not reduced)."""
+    p = logits.sigmoid()
+    ce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    p_t = p * targets + (1 - p) * (1 - targets)
+    loss = ce * (1 - p_t) ** gamma
+    return loss * (alpha * targets + (1 - alpha) * (1 - targets))
+
+
+def match(logits: Tensor, points: Tensor, target: Target, config: ModelConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Hungarian matching of one sample's queries to its targets: `(query indices, target indices)`."""
+    if len(target.kind) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    with torch.no_grad():
+        p = logits.float().sigmoid()[:, target.kind]  # (Q, T)
+        a, g = config.focal_alpha, config.focal_gamma
+        pos = a * (1 - p) ** g * -(p + 1e-8).log()
+        neg = (1 - a) * p**g * -(1 - p + 1e-8).log()
+        reg = torch.cdist(points.float().flatten(1), target.points.float().flatten(1), p=1)
+        cost = config.match_cls * (pos - neg) + config.match_reg * reg
+        cost = torch.nan_to_num(cost, nan=1e6, posinf=1e6, neginf=-1e6).clamp(-1e6, 1e6)
+    rows, cols = linear_sum_assignment(cost.cpu().numpy())
+    return rows.astype(np.int64), cols.astype(np.int64)
+
+
+def layer_losses(out: dict[str, Tensor], targets: list[Target], config: ModelConfig) -> dict[str, Tensor]:
+    """Losses of one decoder layer's outputs over the batch (see module docstring)."""
+    cfg = config
+    b, q, c = out["logits"].shape
+    device = out["logits"].device
+    cls_target = torch.zeros(b, q, c, device=device)
+    ins_target = torch.zeros(b, q, device=device)
+    del_target = torch.zeros(b, q, device=device)
+    reg, types, topo = [], [], []
+    num_matched = 0
+    for i, t in enumerate(targets):
+        rows, cols = match(out["logits"][i], out["points"][i], t, cfg)
+        if len(rows) == 0:
+            continue
+        r, k = torch.as_tensor(rows, device=device), torch.as_tensor(cols, device=device)
+        num_matched += len(rows)
+        cls_target[i, r, t.kind[k]] = 1
+        ins_target[i, r] = (t.change[k] == 1).float()
+        del_target[i, r] = (t.change[k] == 2).float()
+        reg.append((out["points"][i, r] - t.points[k]).abs().sum())
+        types.append(
+            F.cross_entropy(
+                out["types"][i, r].reshape(-1, cfg.num_boundary_types), t.types[k].reshape(-1), reduction="sum"
+            )
+        )
+        if t.topology is not None and len(rows) > 1:
+            pred = out["topology"][i][r][:, r]
+            topo.append(sigmoid_focal(pred, t.topology[k][:, k].float(), cfg.focal_alpha, cfg.focal_gamma).mean())
+    norm = max(1, num_matched)
+    zero = out["logits"].sum() * 0
+    return {
+        "cls": cfg.w_cls * sigmoid_focal(out["logits"], cls_target, cfg.focal_alpha, cfg.focal_gamma).sum() / norm,
+        "reg": cfg.w_reg * (torch.stack(reg).sum() if reg else zero) / norm,
+        "types": cfg.w_type * (torch.stack(types).sum() if types else zero) / norm,
+        "topology": cfg.w_topo * (torch.stack(topo).mean() if topo else zero + out["topology"].sum() * 0),
+        "insert": cfg.w_change
+        * sigmoid_focal(out["insert"], ins_target, cfg.focal_alpha, cfg.focal_gamma).sum()
+        / norm,
+        "delete": cfg.w_change
+        * sigmoid_focal(out["delete"], del_target, cfg.focal_alpha, cfg.focal_gamma).sum()
+        / norm,
+    }
+
+
+def total_loss(
+    outputs: list[dict[str, Tensor]], targets: list[Target], config: ModelConfig
+) -> tuple[Tensor, dict[str, float]]:
+    """Sum of all layers' losses, and the last layer's terms (floats) for logging."""
+    per_layer = [layer_losses(out, targets, config) for out in outputs]
+    total = sum(sum(terms.values()) for terms in per_layer)
+    return total, {k: float(v.detach()) for k, v in per_layer[-1].items()}

@@ -1,0 +1,130 @@
+"""The ExelMap network (the paper's Fig. 2): camera BEV encoder + stale-map encoder + map decoder + change heads.
+
+    images ─ Backbone+FPN ─┐
+    K, ego_SE3_cam ────────┼─ BEVEncoder (spatial cross-attn → prior cross-attn) ─ MapDecoder (lane attn →
+    prior ─ PriorEncoder ──┘                                                        prior cross-attn) ─ heads
+
+`build_model(config)` is the one builder; `save_model` / `load_model` write and read checkpoints of weights and
+config only (loaded with `torch.load(weights_only=True)`: nothing is unpickled).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from exelmap import __version__
+from exelmap.eval.predictions import FrameElements
+from exelmap.model.backbone import Backbone
+from exelmap.model.bev_encoder import BEVEncoder
+from exelmap.model.config import ModelConfig
+from exelmap.model.decoder import MapDecoder
+from exelmap.model.prior_encoder import PriorEncoder
+
+
+@dataclass
+class ModelInputs:
+    """A batch of B frames with N cameras and up to M prior elements.
+
+    Args:
+        images: `(B, N, 3, H, W)` normalised images at the config's `image_size`.
+        K: `(B, N, 3, 3)` intrinsics for those image sizes.
+        ego_SE3_cam: `(B, N, 4, 4)` camera poses in the ego frame.
+        cam_mask: `(B, N)` bool, cameras present.
+        prior_points: `(B, M, 3, P, 3)` stale-map elements (centerline, left, right), ego frame, metres.
+        prior_types: `(B, M, 2)` long left / right boundary types.
+        prior_mask: `(B, M)` bool, real prior elements.
+    """
+
+    images: Tensor
+    K: Tensor
+    ego_SE3_cam: Tensor
+    cam_mask: Tensor
+    prior_points: Tensor
+    prior_types: Tensor
+    prior_mask: Tensor
+
+    def to(self, device: torch.device | str) -> ModelInputs:
+        return ModelInputs(**{k: v.to(device) for k, v in self.__dict__.items()})
+
+
+class ExelMap(nn.Module):
+    """See module docstring; `forward` returns one output dict per decoder layer (the last is the prediction)."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        config.validate()
+        self.config = config
+        self.backbone = Backbone(config)
+        self.bev_encoder = BEVEncoder(config)
+        self.prior_encoder = PriorEncoder(config) if config.prior_mode != "none" else None
+        self.decoder = MapDecoder(config)
+
+    def forward(self, inputs: ModelInputs) -> list[dict[str, Tensor]]:
+        feats = self.backbone(inputs.images.flatten(0, 1))
+        prior = None
+        if self.prior_encoder is not None:
+            prior = self.prior_encoder(inputs.prior_points, inputs.prior_types, inputs.prior_mask)
+        bev_prior = prior if self.config.prior_mode == "cross_attention" else None
+        bev = self.bev_encoder(feats, inputs.K, inputs.ego_SE3_cam, inputs.cam_mask, bev_prior)
+        return self.decoder(bev, prior, inputs.prior_points, inputs.prior_mask)
+
+
+def build_model(config: ModelConfig, backbone_weights: Path | None = None) -> ExelMap:
+    """The network for `config`, with a torchvision ResNet state dict loaded into the backbone if given."""
+    model = ExelMap(config)
+    if backbone_weights is not None:
+        model.backbone.load_resnet_weights(backbone_weights)
+    return model
+
+
+def outputs_to_elements(output: dict[str, Tensor]) -> FrameElements:
+    """The last layer's outputs → predicted elements of the B frames (the evaluate interchange format).
+
+    Every query is an element: kind = the most likely class, score = its probability, p_insert / p_delete = the
+    change heads' probabilities, boundary types = the most likely types.
+    """
+    probs = output["logits"].detach().float().sigmoid()
+    score, kind = probs.max(-1)
+    b, q = score.shape
+    types = output["types"].detach().argmax(-1)
+    return FrameElements(
+        frame_offsets=np.arange(b + 1, dtype=np.int64) * q,
+        kind=kind.reshape(-1).cpu().numpy().astype(np.int8),
+        points=output["points"].detach().float().reshape(b * q, 3, -1, 3).cpu().numpy().astype(np.float64),
+        left_type=types[..., 0].reshape(-1).cpu().numpy().astype(np.int8),
+        right_type=types[..., 1].reshape(-1).cpu().numpy().astype(np.int8),
+        score=score.reshape(-1).cpu().numpy().astype(np.float32),
+        p_insert=output["insert"].detach().float().sigmoid().reshape(-1).cpu().numpy().astype(np.float32),
+        p_delete=output["delete"].detach().float().sigmoid().reshape(-1).cpu().numpy().astype(np.float32),
+    )
+
+
+def save_model(path: Path, model: ExelMap, extra: dict[str, Any] | None = None) -> None:
+    """Write weights and config (plain types only) atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(
+        {
+            "exelmap_version": __version__,
+            "config": model.config.to_dict(),
+            "model": model.state_dict(),
+            **(extra or {}),
+        },
+        tmp,
+    )
+    tmp.replace(path)
+
+
+def load_model(path: Path, map_location: str | torch.device = "cpu") -> tuple[ExelMap, dict[str, Any]]:
+    """Read a checkpoint with `weights_only=True`; returns the model and the whole checkpoint dict."""
+    checkpoint = torch.load(Path(path), map_location=map_location, weights_only=True)
+    model = ExelMap(ModelConfig.from_dict(checkpoint["config"]))
+    model.load_state_dict(checkpoint["model"])
+    return model, checkpoint

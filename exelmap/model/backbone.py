@@ -3,7 +3,7 @@
 `resnet50` is torchvision's ResNet-50 with stage 1 (stem and layer1) frozen and every BatchNorm frozen (eval mode,
 no gradient), as LaneSegNet; an FPN maps C3–C5 to `fpn_channels` and one extra stride-2 conv on the top output
 adds a fourth level. Pretrained weights are a torchvision ResNet-50 state dict loaded from a user-given path;
-nothing is downloaded. `tiny` is a small 4-stage conv net with the same interface, for tests and the demo.
+nothing is downloaded. `tiny` is a small 3-stage conv net with the same interface (2 levels), for tests and the demo.
 """
 
 from __future__ import annotations
@@ -32,9 +32,9 @@ class _ExtraConv(ExtraFPNBlock):
 
 
 class _TinyNet(nn.Module):
-    """Four conv stages at strides 4, 8, 16, 32 (channels 16, 32, 64, 128)."""
+    """Three conv stages at strides 4, 8, 16 (channels 16, 32, 64); features of the last two."""
 
-    channels = (32, 64, 128)
+    channels = (32, 64)
 
     def __init__(self) -> None:
         super().__init__()
@@ -52,13 +52,10 @@ class _TinyNet(nn.Module):
         self.stem = stage(3, 16, 4)
         self.layer2 = stage(16, 32, 2)
         self.layer3 = stage(32, 64, 2)
-        self.layer4 = stage(64, 128, 2)
 
     def forward(self, x: Tensor) -> list[Tensor]:
-        c2 = self.stem(x)
-        c3 = self.layer2(c2)
-        c4 = self.layer3(c3)
-        return [c3, c4, self.layer4(c4)]
+        c3 = self.layer2(self.stem(x))
+        return [c3, self.layer3(c3)]
 
 
 class Backbone(nn.Module):
@@ -86,9 +83,13 @@ class Backbone(nn.Module):
             if isinstance(m, nn.BatchNorm2d):
                 for p in m.parameters():
                     p.requires_grad_(False)
+        if config.fpn_levels not in (len(in_channels), len(in_channels) + 1):
+            raise ValueError(
+                f"{config.backbone} gives {len(in_channels)} or {len(in_channels) + 1} FPN levels, "
+                f"not {config.fpn_levels}"
+            )
         extra = _ExtraConv(config.fpn_channels) if config.fpn_levels > len(in_channels) else None
         self.fpn = FeaturePyramidNetwork(in_channels, config.fpn_channels, extra_blocks=extra)
-        self.levels = config.fpn_levels
 
     def train(self, mode: bool = True) -> Backbone:
         super().train(mode)
@@ -107,8 +108,7 @@ class Backbone(nn.Module):
             c3 = b["layer2"](c2)
             c4 = b["layer3"](c3)
             feats = [c3, c4, b["layer4"](c4)]
-        out = self.fpn(OrderedDict((str(i), f) for i, f in enumerate(feats)))
-        return list(out.values())[: self.levels]
+        return list(self.fpn(OrderedDict((str(i), f) for i, f in enumerate(feats))).values())
 
     def load_resnet_weights(self, path: Path) -> None:
         """Load a torchvision ResNet state dict (e.g. `resnet50-*.pth`) into the backbone; `fc.*` is ignored."""

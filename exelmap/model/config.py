@@ -21,10 +21,11 @@ class ModelConfig:
     """Configuration of the network.
 
     Args:
-        backbone: "resnet50" (torchvision, FPN on C3–C5 plus one extra level), "resnet18", or "tiny" (a 4-stage
-            conv net for tests and the demo).
+        backbone: "resnet50" (torchvision, FPN on C3–C5 plus one extra level), "resnet18", or "tiny" (a 3-stage
+            conv net for tests and the demo, 2 levels).
         fpn_channels: channels of every FPN level.
-        fpn_levels: number of FPN levels used by the spatial cross-attention.
+        fpn_levels: FPN levels used by the spatial cross-attention: 3 or 4 for the ResNets (4 adds a stride-2
+            conv on the top level), 2 or 3 for `tiny`.
         image_size: `(height, width)` every camera image is resized to (K scaled accordingly).
         fov_x, fov_y: half extents of the field of view, metres (ego x forward, y left).
         z_range: `(min, max)` height range of the geometry normalisation, metres.

@@ -52,13 +52,13 @@ class PriorEncoder(nn.Module):
             `(B, M + 1, D)` tokens (null token first) and `(B, M + 1)` validity.
         """
         cfg = self.config
-        b, m = mask.shape
+        b = mask.shape[0]
         ordered = torch.cat([points[:, :, 1], points[:, :, 2], points[:, :, 0]], dim=2)  # 10 left, 10 right, 10 centre
         x = (ordered[..., 0] + cfg.fov_x) / (2 * cfg.fov_x) * 2 * math.pi
         y = (ordered[..., 1] + cfg.fov_y) / (2 * cfg.fov_y) * 2 * math.pi
         enc = torch.cat([sinusoidal(x, cfg.prior_frequencies), sinusoidal(y, cfg.prior_frequencies)], -1)
         one_hot = nn.functional.one_hot(types.long().clamp(0, cfg.num_boundary_types - 1), cfg.num_boundary_types)
-        feats = torch.cat([enc.reshape(b, m, -1), one_hot.reshape(b, m, -1).to(enc.dtype)], -1)
+        feats = torch.cat([enc.flatten(2), one_hot.flatten(2).to(enc.dtype)], -1)
         tokens = torch.cat([self.null.expand(b, 1, -1), self.input(feats)], 1)
         valid = torch.cat([mask.new_ones(b, 1), mask], 1)
         return self.encoder(tokens, src_key_padding_mask=~valid), valid

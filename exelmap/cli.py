@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import os
 import sys
 from collections.abc import Callable
 from dataclasses import replace
@@ -172,22 +174,133 @@ def synth_tbv(
         raise typer.Exit(1)
 
 
+def _model_config(preset: str, overrides: list[str] | None) -> Any:
+    """A model preset with `KEY=VALUE` overrides (values parsed as JSON where they parse)."""
+    from exelmap.model.config import PRESETS, ModelConfig
+
+    if preset not in PRESETS:
+        raise UsageError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+    values: dict[str, Any] = {}
+    for item in overrides or []:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise UsageError(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            values[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            values[key] = raw
+    try:
+        config = ModelConfig.from_dict({**PRESETS[preset].to_dict(), **values})
+        config.validate()
+    except (TypeError, ValueError) as e:
+        raise UsageError(f"--set: {e}") from None
+    return config
+
+
+@app.command()
+@_handle_errors
+def train(
+    data: Annotated[Path, typer.Option(help="Training PAIRS folder (frames with camera images).")],
+    out: Annotated[Path, typer.Option(help="Run folder: config.json, metrics.jsonl, checkpoints/, model.pt.")],
+    preset: Annotated[str, typer.Option(help="Model preset: tiny (CPU, demo) or paper.")] = "tiny",
+    set_: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set", help="Override a model config field, KEY=VALUE (repeatable), e.g. --set prior_mode=none."
+        ),
+    ] = None,
+    epochs: Annotated[int | None, typer.Option(help="Passes over the data.")] = None,
+    steps: Annotated[int | None, typer.Option(help="Optimizer steps (instead of --epochs).")] = None,
+    batch_size: Annotated[int, typer.Option(help="Samples per step and process.")] = 1,
+    lr: Annotated[float, typer.Option(help="Learning rate (the backbone gets x0.1).")] = 2e-4,
+    warmup_steps: Annotated[int, typer.Option(help="Warm-up steps (at most a tenth of the run).")] = 500,
+    seed: Annotated[int, typer.Option(help="Seed of initialisation, data order and dropout.")] = 0,
+    val: Annotated[Path | None, typer.Option(help="PAIRS folder to validate on with the evaluate metrics.")] = None,
+    val_every: Annotated[int, typer.Option(help="Validate every N steps (0: at the end).")] = 0,
+    checkpoint_every: Annotated[int, typer.Option(help="Write checkpoints/last.pt every N steps.")] = 50,
+    image_root: Annotated[
+        Path | None, typer.Option(help="Folder image paths are relative to (default: the prepared dataset's root).")
+    ] = None,
+    backbone_weights: Annotated[
+        Path | None, typer.Option(help="torchvision ResNet state dict for the backbone.")
+    ] = None,
+    workers: Annotated[int, typer.Option(help="DataLoader worker processes.")] = 0,
+    skip_missing: Annotated[bool, typer.Option(help="Drop frames whose images are missing.")] = False,
+    resume: Annotated[bool, typer.Option(help="Continue the run in --out from its last checkpoint.")] = False,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Train the ExelMap network on stale/current pairs (multi-GPU: torchrun --nproc_per_node N -m exelmap train)."""
+    from exelmap.model.train import TrainConfig
+    from exelmap.model.train import train as run
+
+    config = TrainConfig(
+        epochs=epochs,
+        steps=steps,
+        batch_size=batch_size,
+        lr=lr,
+        warmup_steps=warmup_steps,
+        seed=seed,
+        val_every=val_every,
+        checkpoint_every=checkpoint_every,
+        num_workers=workers,
+        skip_missing=skip_missing,
+    )
+    result = run(
+        data,
+        out,
+        _model_config(preset, set_),
+        config,
+        image_root=image_root,
+        val_pairs=val,
+        resume=resume,
+        backbone_weights=backbone_weights,
+        progress=not quiet,
+    )
+    if int(os.environ.get("RANK", "0")) == 0:
+        typer.echo(
+            f"{result.steps} steps, last loss {result.last_loss:.4f}; model written to {result.run / 'model.pt'}"
+        )
+        for k, v in result.validation.items():
+            typer.echo(f"val {k}: {'–' if v is None else f'{v:.3f}'}")
+
+
 @app.command()
 @_handle_errors
 def predict(
     data: Annotated[Path, typer.Option(help="PAIRS folder (the output of `exelmap synth`).")],
     out: Annotated[Path, typer.Option(help="predictions.parquet to write.")],
+    checkpoint: Annotated[Path | None, typer.Option(help="A model.pt or checkpoint of `exelmap train`.")] = None,
     baseline: Annotated[
         str | None, typer.Option(help="passthrough: the stale prior as the prediction, no change flagged.")
     ] = None,
+    image_root: Annotated[Path | None, typer.Option(help="Folder image paths are relative to.")] = None,
+    batch_size: Annotated[int, typer.Option(help="Frames per batch.")] = 1,
+    skip_missing: Annotated[bool, typer.Option(help="Skip frames whose images are missing (counted).")] = False,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
-    """Write predictions in the interchange format (so far: the pass-through baseline)."""
-    from exelmap.eval.baselines import write_passthrough
+    """Write predictions in the interchange format: a trained model's, or a baseline's."""
+    if (checkpoint is None) == (baseline is None):
+        raise UsageError("give either --checkpoint or --baseline passthrough")
+    if baseline is not None:
+        from exelmap.eval.baselines import write_passthrough
 
-    if baseline != "passthrough":
-        raise UsageError("give --baseline passthrough (model checkpoints are not supported yet)")
-    frames = write_passthrough(data, out)
-    typer.echo(f"{frames} frames of pass-through predictions written to {out}")
+        if baseline != "passthrough":
+            raise UsageError(f"unknown baseline {baseline!r} (known: passthrough)")
+        frames = write_passthrough(data, out)
+        typer.echo(f"{frames} frames of pass-through predictions written to {out}")
+        return
+    from exelmap.model.train import predict as run
+
+    frames = run(
+        checkpoint,
+        data,
+        out,
+        image_root=image_root,
+        batch_size=batch_size,
+        skip_missing=skip_missing,
+        progress=not quiet,
+    )
+    typer.echo(f"{frames} frames of predictions written to {out}")
 
 
 @app.command("evaluate")

@@ -112,3 +112,22 @@ def write_poses(log_dir: Path, xy_yaw: np.ndarray, rate_hz: float = 20.0, t0_ns:
         }
     )
     feather.write_feather(table, log_dir / "city_SE3_egovehicle.feather")
+
+
+def add_camera_images(log_dir: Path, rate_hz: float = 10.0, size: tuple[int, int] = (48, 64), seed: int = 0) -> None:
+    """Write noise JPEGs `sensors/cameras/<camera>/<ts>.jpg` for the ring cameras of a log, within its poses."""
+    import torch
+
+    from exelmap.model.data import encode_jpeg
+
+    from exelmap.data.cameras import RING_CAMERAS
+
+    stamps = feather.read_table(log_dir / "city_SE3_egovehicle.feather")["timestamp_ns"].to_numpy()
+    g = torch.Generator().manual_seed(seed)
+    for k, cam in enumerate(RING_CAMERAS):
+        folder = log_dir / "sensors" / "cameras" / cam
+        folder.mkdir(parents=True, exist_ok=True)
+        h, w = (size[1], size[0]) if cam == "ring_front_center" else size
+        for t in np.arange(stamps[0] + 20_000_000 + k * 1_000_000, stamps[-1], int(1e9 / rate_hz)):
+            img = torch.randint(0, 255, (3, h, w), dtype=torch.uint8, generator=g)
+            (folder / f"{int(t)}.jpg").write_bytes(encode_jpeg(img).numpy().tobytes())

@@ -180,7 +180,6 @@ class PairsDataset:
         """The log's frames table (optionally only some columns)."""
         return read_checked_shard(self.path / "frames" / f"{log_id}.parquet", self.config_hash, log_id, columns)
 
-    def stale_map(self, log_id: str) -> MapElements:
-        """The log's stale map (city frame)."""
-        table = read_checked_shard(self.path / "maps" / f"{log_id}.parquet", self.config_hash, log_id)
-        return schema.map_elements_from_table(table)
+    def stale_map_table(self, log_id: str) -> pa.Table:
+        """The log's stale map table (city frame; prepare's maps schema)."""
+        return read_checked_shard(self.path / "maps" / f"{log_id}.parquet", self.config_hash, log_id)

@@ -1,0 +1,235 @@
+"""Training samples from a `PAIRS` folder: prior, target (with change labels and topology) and camera images.
+
+All map data of the chosen logs is read once into flat arrays, so a sample is a few slices (map-only loading is
+never the bottleneck). Images are decoded with torchvision (`decode_jpeg`), resized to the model's `image_size`
+with K scaled to match (`K' = diag(W'/w, H'/h, 1) · K`), and normalised with the ImageNet mean and std. Image paths
+are relative to the image root, by default the root the pairs' prepared dataset was converted from.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from torch.utils.data import Dataset
+from torchvision.io import decode_jpeg, encode_jpeg, read_file
+
+from exelmap.data.dataset import PairsDataset, PreparedDataset
+from exelmap.errors import DataError, UsageError
+from exelmap.eval.predictions import FrameElements, frame_elements_from_lists
+from exelmap.model.config import ModelConfig
+from exelmap.model.losses import Target
+from exelmap.model.network import ModelInputs
+
+# torchvision 0.29 flags its JPEG decoder as deprecated in favour of torchcodec; it is what this loader uses.
+warnings.filterwarnings("ignore", message="The image decoding and encoding capabilities of TorchVision",
+                        category=DeprecationWarning)
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class Sample:
+    """One frame for the network (tensors unbatched)."""
+
+    key: tuple[str, int]
+    images: Tensor | None  # (N, 3, H, W) or None without images
+    K: Tensor  # (N, 3, 3)
+    ego_SE3_cam: Tensor  # (N, 4, 4)
+    prior_points: Tensor  # (M, 3, P, 3)
+    prior_types: Tensor  # (M, 2)
+    target: Target
+
+
+def _element_ids(column: pa.ChunkedArray) -> np.ndarray:
+    return column.combine_chunks().flatten().field("element_id").to_numpy()
+
+
+class FrameDataset(Dataset):
+    """The frames of a `PAIRS` folder as network samples.
+
+    Args:
+        pairs: the folder.
+        config: the model config (image size, number of points, prior cap, field of view).
+        image_root: folder the cameras' `image_path`s are relative to; default: the prepared dataset's root.
+        logs: only these logs (default all).
+        load_images: decode camera images (False: map-only samples, e.g. for benchmarks).
+        skip_missing: drop frames whose images are missing (counted in `skipped`) instead of raising.
+    """
+
+    def __init__(
+        self,
+        pairs: Path,
+        config: ModelConfig,
+        image_root: Path | None = None,
+        logs: list[str] | None = None,
+        load_images: bool = True,
+        skip_missing: bool = False,
+    ) -> None:
+        self.config = config
+        self.pairs = PairsDataset(pairs)
+        if self.pairs.num_points != config.num_points:
+            raise UsageError(
+                f"{pairs}: polylines of {self.pairs.num_points} points, the model expects {config.num_points}"
+            )
+        self.load_images = load_images
+        if image_root is None and load_images:
+            image_root = PreparedDataset(Path(self.pairs.manifest["data"])).root
+        self.image_root = Path(image_root) if image_root is not None else None
+        keys, cameras, priors, targets, topologies = [], [], [], [], []
+        for log_id in logs or self.pairs.log_ids():
+            table = self.pairs.frames(log_id, ["log_id", "timestamp_ns", "cameras", "prior", "target"])
+            where = str(self.pairs.path / "frames" / f"{log_id}.parquet")
+            keys += list(zip(table["log_id"].to_pylist(), table["timestamp_ns"].to_pylist(), strict=True))
+            cameras += table["cameras"].to_pylist()
+            priors.append(frame_elements_from_lists(table["prior"], config.num_points, where, truth=True))
+            target = frame_elements_from_lists(table["target"], config.num_points, where, truth=True)
+            targets.append(target)
+            successors = dict(
+                zip(
+                    *(self.pairs.stale_map_table(log_id)[c].to_pylist() for c in ("element_id", "successors")),
+                    strict=True,
+                )
+            )
+            topologies.append((target, _element_ids(table["target"]), successors))
+        self.keys, self.cameras = keys, cameras
+        self.prior = FrameElements.concatenate_frames(priors)
+        self.target = FrameElements.concatenate_frames(targets)
+        self.target_ids = np.concatenate([t[1] for t in topologies]) if topologies else np.zeros(0, np.int64)
+        self.successors: list[dict[int, list[int]]] = []
+        for t, _, successors in topologies:
+            self.successors += [successors] * t.num_frames
+        self.change = (self.target.p_insert > 0) * 1 + (self.target.p_delete > 0) * 2
+        self.skipped = 0
+        if load_images:
+            self._check_images(skip_missing)
+
+    def _check_images(self, skip_missing: bool) -> None:
+        keep = []
+        for i, cams in enumerate(self.cameras):
+            paths = [c["image_path"] for c in cams]
+            if not cams or any(p is None for p in paths):
+                raise DataError(
+                    "frame has no camera images (prepare it from logs with sensors/cameras/)",
+                    log_id=self.keys[i][0],
+                    field=f"timestamp {self.keys[i][1]}",
+                )
+            missing = next((p for p in paths if not (self.image_root / p).is_file()), None)
+            if missing is not None:
+                if not skip_missing:
+                    raise DataError(
+                        "missing camera image (--skip-missing drops such frames)",
+                        log_id=self.keys[i][0],
+                        path=self.image_root / missing,
+                    )
+                self.skipped += 1
+                continue
+            keep.append(i)
+        self.index = np.asarray(keep, dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self.index) if self.load_images else len(self.keys)
+
+    def frame(self, i: int) -> int:
+        return int(self.index[i]) if self.load_images else i
+
+    def __getitem__(self, i: int) -> Sample:
+        f = self.frame(i)
+        cfg = self.config
+        pa_, pb = self.prior.frame_offsets[f], self.prior.frame_offsets[f + 1]
+        prior_points = self.prior.points[pa_:pb]
+        prior_types = np.stack([self.prior.left_type[pa_:pb], self.prior.right_type[pa_:pb]], -1)
+        if len(prior_points) > cfg.max_prior_elements:  # keep the nearest to the ego
+            dist = np.linalg.norm(prior_points[:, 0, :, :2], axis=-1).min(-1)
+            near = np.sort(np.argsort(dist, kind="stable")[: cfg.max_prior_elements])
+            prior_points, prior_types = prior_points[near], prior_types[near]
+        ta, tb = self.target.frame_offsets[f], self.target.frame_offsets[f + 1]
+        ids = self.target_ids[ta:tb]
+        successors = self.successors[f]
+        topology = np.zeros((len(ids), len(ids)), np.float32)
+        position = {int(e): k for k, e in enumerate(ids)}
+        for a, e in enumerate(ids.tolist()):
+            for s in successors.get(e, ()):
+                if s in position:
+                    topology[a, position[s]] = 1
+        target = Target(
+            points=torch.from_numpy(self.target.points[ta:tb].astype(np.float32)),
+            kind=torch.from_numpy(self.target.kind[ta:tb].astype(np.int64)),
+            types=torch.from_numpy(
+                np.stack([self.target.left_type[ta:tb], self.target.right_type[ta:tb]], -1).astype(np.int64)
+            ),
+            change=torch.from_numpy(self.change[ta:tb].astype(np.int64)),
+            topology=torch.from_numpy(topology),
+        )
+        cams = self.cameras[f]
+        K = np.asarray([c["K"] for c in cams], np.float32).reshape(-1, 3, 3)
+        pose = np.asarray([c["ego_SE3_cam"] for c in cams], np.float32).reshape(-1, 4, 4)
+        images = None
+        if self.load_images:
+            h, w = cfg.image_size
+            imgs = []
+            for k, c in enumerate(cams):
+                img = _read_image(self.image_root / c["image_path"], self.keys[f][0])
+                # K is for the calibrated image size; the image is resized to the model's size.
+                scale = np.array([[w / c["width"], 0, 0], [0, h / c["height"], 0], [0, 0, 1]], np.float32)
+                K[k] = scale @ K[k]
+                imgs.append(_resize_normalise(img, (h, w)))
+            images = torch.stack(imgs)
+        return Sample(
+            self.keys[f],
+            images,
+            torch.from_numpy(K),
+            torch.from_numpy(pose),
+            torch.from_numpy(prior_points.astype(np.float32)),
+            torch.from_numpy(prior_types.astype(np.int64)),
+            target,
+        )
+
+
+def _read_image(path: Path, log_id: str) -> Tensor:
+    try:
+        return decode_jpeg(read_file(str(path)))
+    except (RuntimeError, OSError) as e:
+        raise DataError(f"cannot decode image: {str(e).splitlines()[0]}", log_id=log_id, path=path) from None
+
+
+def _resize_normalise(img: Tensor, size: tuple[int, int]) -> Tensor:
+    x = F.interpolate(img[None].float() / 255.0, size=size, mode="bilinear", antialias=True, align_corners=False)[0]
+    mean = torch.tensor(IMAGENET_MEAN)[:, None, None]
+    std = torch.tensor(IMAGENET_STD)[:, None, None]
+    return (x - mean) / std
+
+
+def collate(samples: list[Sample]) -> tuple[ModelInputs, list[Target], list[tuple[str, int]]]:
+    """Batch samples: priors padded to the largest with a mask, cameras padded (absent ones masked)."""
+    b = len(samples)
+    n = max(len(s.K) for s in samples)
+    m = max(len(s.prior_points) for s in samples)
+    p = samples[0].prior_points.shape[2] if m else (samples[0].target.points.shape[2] if samples else 10)
+    K = torch.eye(3).repeat(b, n, 1, 1)
+    pose = torch.eye(4).repeat(b, n, 1, 1)
+    cam_mask = torch.zeros(b, n, dtype=torch.bool)
+    prior_points = torch.zeros(b, m, 3, p, 3)
+    prior_types = torch.zeros(b, m, 2, dtype=torch.long)
+    prior_mask = torch.zeros(b, m, dtype=torch.bool)
+    images = None
+    if samples and samples[0].images is not None:
+        images = torch.zeros(b, n, *samples[0].images.shape[1:])
+    for i, s in enumerate(samples):
+        k = len(s.K)
+        K[i, :k], pose[i, :k], cam_mask[i, :k] = s.K, s.ego_SE3_cam, True
+        if images is not None:
+            images[i, :k] = s.images
+        j = len(s.prior_points)
+        prior_points[i, :j], prior_types[i, :j], prior_mask[i, :j] = s.prior_points, s.prior_types, True
+    if images is None:
+        images = torch.zeros(b, n, 3, 1, 1)
+    inputs = ModelInputs(images, K, pose, cam_mask, prior_points, prior_types, prior_mask)
+    return inputs, [s.target for s in samples], [s.key for s in samples]

@@ -1,0 +1,458 @@
+"""`exelmap train` and `exelmap predict`.
+
+Training: AdamW (lr 2e-4, backbone × 0.1, weight decay 0.01), gradient clipping at 35, linear warm-up then cosine
+decay, bf16 autocast on GPU; seeded. The data order of epoch e is a permutation drawn from `(seed, e)` alone, so a
+resumed run sees exactly the batches an uninterrupted one would. Checkpoints (`RUN/checkpoints/last.pt`, written
+to a temporary name and renamed) hold the model, optimizer, scheduler, step, epoch, position in the epoch, every RNG
+state and both configs; `resume` restores them all and drops `metrics.jsonl` lines written after the checkpoint,
+so a run killed with SIGKILL and resumed ends with the same weights and loss curve. Checkpoints are loaded with
+`torch.load(weights_only=True)`.
+
+Distributed: `torchrun --nproc_per_node N -m exelmap train ...` (or across nodes with torchrun's rendezvous options)
+runs one process per device: each takes every N-th sample of the epoch's permutation, DistributedDataParallel
+averages the gradients, rank 0 logs, validates and writes checkpoints.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import tempfile
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from exelmap import __version__
+from exelmap.errors import DataError, UsageError
+from exelmap.eval.predictions import FrameElements, write_predictions
+from exelmap.model.config import ModelConfig
+from exelmap.model.data import FrameDataset, collate
+from exelmap.model.losses import total_loss
+from exelmap.model.network import ExelMap, build_model, load_model, outputs_to_elements, save_model
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Configuration of a training run (the model's is a `ModelConfig`).
+
+    Args:
+        epochs: passes over the data (or give `steps`).
+        steps: optimizer steps; wins over `epochs`.
+        batch_size: samples per step and process.
+        lr: learning rate of everything but the backbone.
+        backbone_lr_mult: the backbone's learning rate factor.
+        weight_decay: AdamW weight decay.
+        grad_clip: gradient norm clipping.
+        warmup_steps: linear warm-up steps (capped at a tenth of the run).
+        min_lr_ratio: the cosine decays to `lr · min_lr_ratio`.
+        seed: seed of initialisation, data order and dropout.
+        val_every: validate every this many steps (0: only at the end, when validation data is given).
+        checkpoint_every: write `checkpoints/last.pt` every this many steps (and at the end).
+        num_workers: DataLoader worker processes.
+        bf16: bf16 autocast on CUDA (ignored on CPU).
+        skip_missing: drop frames with missing images instead of failing.
+    """
+
+    epochs: int | None = None
+    steps: int | None = None
+    batch_size: int = 1
+    lr: float = 2e-4
+    backbone_lr_mult: float = 0.1
+    weight_decay: float = 0.01
+    grad_clip: float = 35.0
+    warmup_steps: int = 500
+    min_lr_ratio: float = 1e-3
+    seed: int = 0
+    val_every: int = 0
+    checkpoint_every: int = 50
+    num_workers: int = 0
+    bf16: bool = True
+    skip_missing: bool = False
+
+
+@dataclass
+class TrainResult:
+    """What `train` did."""
+
+    run: Path
+    steps: int
+    last_loss: float
+    validation: dict[str, float | None]
+
+
+def _world() -> tuple[int, int]:
+    """`(rank, world size)`, initialising the process group under torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return rank, world
+
+
+def _device() -> torch.device:
+    if torch.cuda.is_available():
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+    return torch.device("cpu")
+
+
+def epoch_order(n: int, seed: int, epoch: int, rank: int, world: int) -> list[int]:
+    """This process's samples of epoch `epoch`: a permutation drawn from `(seed, epoch)`, every `world`-th."""
+    g = torch.Generator().manual_seed(seed * 1_000_003 + epoch)
+    perm = torch.randperm(n, generator=g).tolist()
+    perm = perm[: len(perm) - len(perm) % world] if world > 1 else perm
+    return perm[rank::world]
+
+
+def lr_factor(step: int, total: int, config: TrainConfig) -> float:
+    """Linear warm-up to 1, then cosine decay to `min_lr_ratio`."""
+    warmup = min(config.warmup_steps, max(1, total // 10))
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return config.min_lr_ratio + (1 - config.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+def _rng_state() -> dict[str, Any]:
+    np_state = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *np_state[2:]],
+        "python": random.getstate(),
+    }
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    if torch.cuda.is_available() and state["cuda"]:
+        torch.cuda.set_rng_state_all(state["cuda"])
+    name, key, pos, has_gauss, gauss = state["numpy"]
+    np.random.set_state((name, key.numpy().astype(np.uint32), pos, has_gauss, gauss))
+    random.setstate(_tuples(state["python"]))
+
+
+def _tuples(x: Any) -> Any:
+    return tuple(_tuples(v) for v in x) if isinstance(x, list | tuple) else x
+
+
+def _seed(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def _config_diff(a: ModelConfig, b: ModelConfig) -> list[str]:
+    return [f.name for f in fields(ModelConfig) if getattr(a, f.name) != getattr(b, f.name)]
+
+
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    """A checkpoint dict, loaded with `weights_only=True`.
+
+    Raises:
+        UsageError: missing, unreadable, or not an exelmap checkpoint.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise UsageError(f"{path}: no such checkpoint")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises several types for corrupt or unsafe files
+        raise UsageError(f"{path}: not a readable checkpoint: {str(e).splitlines()[0]}") from None
+    if not isinstance(checkpoint, dict) or "config" not in checkpoint or "model" not in checkpoint:
+        raise UsageError(f"{path}: not an exelmap checkpoint (no model config and weights)")
+    return checkpoint
+
+
+class _Log:
+    """`metrics.jsonl` (and TensorBoard when installed), written by rank 0 only."""
+
+    def __init__(self, run: Path, active: bool, keep_until: int | None) -> None:
+        self.path = run / "metrics.jsonl"
+        self.active = active
+        self.tb = None
+        if not active:
+            return
+        if keep_until is not None and self.path.exists():  # drop lines written after the resumed checkpoint
+            lines = [ln for ln in self.path.read_text().splitlines() if ln and json.loads(ln)["step"] <= keep_until]
+            self.path.write_text("".join(ln + "\n" for ln in lines))
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(run / "tensorboard"))
+        except ImportError:
+            self.tb = None
+
+    def write(self, record: dict[str, Any]) -> None:
+        if not self.active:
+            return
+        with self.path.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+        if self.tb is not None:
+            for k, v in record.items():
+                if isinstance(v, float | int) and k != "step":
+                    self.tb.add_scalar(k, v, record["step"])
+
+
+def train(
+    pairs: Path,
+    out: Path,
+    model_config: ModelConfig,
+    config: TrainConfig | None = None,
+    image_root: Path | None = None,
+    val_pairs: Path | None = None,
+    resume: bool = False,
+    backbone_weights: Path | None = None,
+    progress: bool = True,
+) -> TrainResult:
+    """Train the network on the frames of a `PAIRS` folder (see module docstring).
+
+    Args:
+        pairs: training pairs (with camera images under `image_root`).
+        out: the run folder: `config.json`, `metrics.jsonl`, `checkpoints/last.pt`, `model.pt`.
+        model_config: the network (a preset, possibly with overrides).
+        config: optimisation settings.
+        image_root: where image paths are relative to (default: the prepared dataset's root).
+        val_pairs: pairs to validate on with the evaluate metrics.
+        resume: continue from `out/checkpoints/last.pt`.
+        backbone_weights: a torchvision ResNet state dict for the backbone (fresh runs only).
+        progress: show a progress bar.
+
+    Raises:
+        UsageError: conflicting settings, a run folder that exists without `resume`, a checkpoint of another
+            model config.
+        DataError: missing images (without `skip_missing`), shards of another schema or config.
+    """
+    config = config or TrainConfig()
+    if config.epochs is None and config.steps is None:
+        raise UsageError("give --epochs or --steps")
+    rank, world = _world()
+    device = _device()
+    out = Path(out)
+    last = out / "checkpoints" / "last.pt"
+    if not resume and last.exists():
+        raise UsageError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    checkpoint = read_checkpoint(last) if resume else None
+    if checkpoint is not None:
+        saved = ModelConfig.from_dict(checkpoint["config"])
+        if saved != model_config:
+            raise UsageError(
+                f"{last} was trained with another model config (differs in "
+                f"{', '.join(_config_diff(saved, model_config))}); resume with the same preset and --set"
+            )
+        config = TrainConfig(**{**checkpoint["train_config"], "num_workers": config.num_workers})
+
+    _seed(config.seed)
+    dataset = FrameDataset(pairs, model_config, image_root, skip_missing=config.skip_missing)
+    if len(dataset) == 0:
+        raise DataError("no frames to train on", path=pairs)
+    model = build_model(model_config, backbone_weights if checkpoint is None else None).to(device)
+    backbone = [p for p in model.backbone.parameters() if p.requires_grad]
+    others = [p for n, p in model.named_parameters() if p.requires_grad and not n.startswith("backbone.")]
+    optimizer = torch.optim.AdamW(
+        [{"params": backbone, "lr": config.lr * config.backbone_lr_mult}, {"params": others, "lr": config.lr}],
+        weight_decay=config.weight_decay,
+    )
+    per_epoch = max(1, len(epoch_order(len(dataset), 0, 0, rank, world)) // config.batch_size)
+    total = config.steps if config.steps is not None else config.epochs * per_epoch
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, total, config))
+    step, epoch, position = 0, 0, 0
+    if checkpoint is not None:
+        model.load_state_dict(checkpoint["model"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        scheduler.load_state_dict(checkpoint["scheduler"])
+        step, epoch, position = checkpoint["step"], checkpoint["epoch"], checkpoint["position"]
+        _set_rng_state(checkpoint["rng"][rank] if isinstance(checkpoint["rng"], list) else checkpoint["rng"])
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(
+            json.dumps(
+                {
+                    "exelmap_version": __version__,
+                    "model": model_config.to_dict(),
+                    "train": asdict(config),
+                    "pairs": str(pairs),
+                },
+                indent=2,
+            )
+            + "\n"
+        )
+    log = _Log(out, rank == 0, step if checkpoint is not None else -1)
+    net: torch.nn.Module = DistributedDataParallel(model) if world > 1 else model
+    autocast = device.type == "cuda" and config.bf16
+
+    def save() -> None:
+        states = [None] * world
+        local = _rng_state()
+        if world > 1:
+            dist.all_gather_object(states, local)
+        else:
+            states = [local]
+        if rank == 0:
+            save_model(
+                last,
+                model,
+                {
+                    "optimizer": optimizer.state_dict(),
+                    "scheduler": scheduler.state_dict(),
+                    "step": step,
+                    "epoch": epoch,
+                    "position": position,
+                    "rng": states,
+                    "train_config": asdict(config),
+                },
+            )
+        if world > 1:
+            dist.barrier()
+
+    bar = tqdm(total=total, initial=step, desc="train", unit="step", disable=not progress or rank != 0)
+    last_loss = float("nan")
+    validation: dict[str, float | None] = {}
+    net.train()
+    while step < total:
+        order = epoch_order(len(dataset), config.seed, epoch, rank, world)
+        batches = _batches(order[position * config.batch_size :], config.batch_size)
+        loader = DataLoader(
+            dataset,
+            batch_sampler=batches,
+            collate_fn=collate,
+            num_workers=config.num_workers,
+            generator=torch.Generator().manual_seed(config.seed + epoch),
+        )
+        for inputs, targets, _ in loader:
+            inputs = inputs.to(device)
+            targets = [_target_to(t, device) for t in targets]
+            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=autocast):
+                outputs = net(inputs)
+            outputs = [{k: v.float() for k, v in o.items()} for o in outputs]
+            loss, terms = total_loss(outputs, targets, model_config)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            step += 1
+            position += 1
+            last_loss = float(loss.detach())
+            log.write(
+                {
+                    "step": step,
+                    "epoch": epoch,
+                    "lr": scheduler.get_last_lr()[1],
+                    "loss": last_loss,
+                    "grad_norm": float(grad_norm),
+                    **terms,
+                }
+            )
+            bar.update()
+            bar.set_postfix(loss=f"{last_loss:.3f}", **{k: f"{v:.2f}" for k, v in terms.items()})
+            if step % config.checkpoint_every == 0 or step == total:
+                save()
+            if (
+                val_pairs is not None
+                and rank == 0
+                and ((config.val_every and step % config.val_every == 0) or step == total)
+            ):
+                validation = validate(model, val_pairs, out, step, image_root, config.skip_missing)
+                log.write({"step": step, **{f"val/{k}": v for k, v in validation.items()}})
+                net.train()
+            if step >= total:
+                break
+        else:
+            epoch += 1
+            position = 0
+    bar.close()
+    if rank == 0:
+        save_model(out / "model.pt", model, {"step": step})
+    if world > 1:
+        dist.barrier()
+    return TrainResult(run=out, steps=step, last_loss=last_loss, validation=validation)
+
+
+def _batches(order: list[int], batch_size: int) -> list[list[int]]:
+    return [order[i : i + batch_size] for i in range(0, len(order) - batch_size + 1, batch_size)]
+
+
+def _target_to(t: Any, device: torch.device) -> Any:
+    return type(t)(**{k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in t.__dict__.items()})
+
+
+def predict_elements(
+    model: ExelMap, dataset: FrameDataset, batch_size: int = 1, progress: bool = False
+) -> Iterator[tuple[list[tuple[str, int]], FrameElements]]:
+    """Run the model over a dataset: per batch, the frame keys and the predicted elements."""
+    device = next(model.parameters()).device
+    model.eval()
+    loader = DataLoader(dataset, batch_size=batch_size, collate_fn=collate)
+    autocast = device.type == "cuda"
+    with torch.no_grad():
+        for inputs, _, keys in tqdm(loader, desc="predict", unit="batch", disable=not progress):
+            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=autocast):
+                outputs = model(inputs.to(device))
+            yield keys, outputs_to_elements({k: v.float() for k, v in outputs[-1].items()})
+
+
+def predict(
+    checkpoint: Path,
+    pairs: Path,
+    out: Path,
+    image_root: Path | None = None,
+    batch_size: int = 1,
+    skip_missing: bool = False,
+    progress: bool = True,
+) -> int:
+    """`exelmap predict`: write the model's predictions for every frame of `pairs`; returns frames predicted.
+
+    Frames dropped for missing images (with `skip_missing`) get no row: evaluate reports them.
+    """
+    read_checkpoint(checkpoint)
+    model, _ = load_model(checkpoint)
+    model.to(_device())
+    dataset = FrameDataset(pairs, model.config, image_root, skip_missing=skip_missing)
+    keys, parts = [], []
+    for k, e in predict_elements(model, dataset, batch_size, progress):
+        keys += k
+        parts.append(e)
+    elements = FrameElements.concatenate_frames(parts) if parts else None
+    if elements is None:
+        raise DataError("no frames to predict", path=pairs)
+    write_predictions(out, keys, elements, {"exelmap.checkpoint": str(checkpoint)})
+    return len(keys)
+
+
+def validate(
+    model: ExelMap, pairs: Path, run: Path, step: int, image_root: Path | None, skip_missing: bool
+) -> dict[str, float | None]:
+    """Predict on `pairs` and score with the evaluate strategies; returns the headline metrics."""
+    from exelmap.eval.evaluate import evaluate
+
+    dataset = FrameDataset(pairs, model.config, image_root, skip_missing=skip_missing)
+    keys, parts = [], []
+    for k, e in predict_elements(model, dataset):
+        keys += k
+        parts.append(e)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "predictions.parquet"
+        write_predictions(path, keys, FrameElements.concatenate_frames(parts))
+        report = evaluate(pairs, path, run / "validation" / f"step_{step}", progress=False)
+    return headline(report.rows)
+
+
+def headline(rows: list[dict[str, Any]]) -> dict[str, float | None]:
+    """The report rows most worth a glance: SF accuracies at ε = 0.3 and the updated-map APs."""
+    out: dict[str, float | None] = {}
+    for r in rows:
+        if r["strategy"] in ("a", "c") and r["epsilon"] == 0.3:
+            out[f"{r['strategy']}_{r['change']}_macc"] = r["metrics"]["macc"]
+        if r["strategy"] == "i":
+            out[f"i_ap_{r['object']}"] = r["metrics"]["ap"]
+    return out

@@ -1,0 +1,263 @@
+"""Training and prediction: data loading, overfitting, exact resume after SIGKILL, DDP, predict, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+from typer.testing import CliRunner
+
+from exelmap.cli import app
+from exelmap.data.prepare import prepare
+from exelmap.errors import DataError
+from exelmap.model.config import PRESETS
+from exelmap.model.data import FrameDataset, collate
+from exelmap.model.losses import match, total_loss
+from exelmap.model.network import build_model
+from exelmap.synth.pairs import SynthConfig, synthesize
+from exelmap.synth.propose import propose
+from exelmap.synth.world import generate_log
+from tests.helpers import REPO, add_camera_images
+
+TINY = PRESETS["tiny"]
+
+
+@pytest.fixture(scope="module")
+def pairs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("train")
+    for seed in range(2):
+        add_camera_images(generate_log(root / "logs" / "train", seed), seed=seed)
+    prepare(root / "logs", root / "ds", progress=False)
+    propose(root / "ds", root / "edits.geojson", per_log=1, progress=False)
+    synthesize(
+        root / "ds", root / "pairs", SynthConfig(deletions_per_log=1), edits=[root / "edits.geojson"], progress=False
+    )
+    return root / "pairs"
+
+
+def run_cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "exelmap", *args],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env={**os.environ, **(env or {})},
+        timeout=600,
+    )
+
+
+def test_dataset_samples_and_loader(pairs: Path) -> None:
+    ds = FrameDataset(pairs, TINY)
+    assert len(ds) == 64
+    s = ds[3]
+    assert s.images.shape == (7, 3, *TINY.image_size) and abs(float(s.images.mean())) < 1.0
+    cams = ds.cameras[ds.frame(3)]
+    k0 = np.asarray(cams[0]["K"]).reshape(3, 3)
+    h, w = TINY.image_size
+    assert np.allclose(s.K[0].numpy(), np.diag([w / cams[0]["width"], h / cams[0]["height"], 1]) @ k0, rtol=1e-5)
+    assert s.prior_points.shape[1:] == (3, 10, 3) and s.target.points.shape[1:] == (3, 10, 3)
+    assert s.target.topology.shape == (len(s.target.kind),) * 2 and s.target.topology.sum() > 0
+    # Prior and target agree where nothing changed.
+    assert len(s.prior_points) == int((s.target.change != 1).sum())
+    loader = DataLoader(ds, batch_size=3, collate_fn=collate, num_workers=2)
+    inputs, targets, keys = next(iter(loader))
+    assert inputs.images.shape[:2] == (3, 7) and len(targets) == 3 and len(keys) == 3
+    assert inputs.prior_mask.sum(1).tolist() == [len(ds[i].prior_points) for i in range(3)]
+    maps_only = FrameDataset(pairs, TINY, load_images=False)
+    assert maps_only[0].images is None and len(maps_only) == 64
+
+
+def test_missing_images_are_named_or_skipped(pairs: Path, tmp_path: Path) -> None:
+    ds = FrameDataset(pairs, TINY)
+    victim = ds.image_root / ds.cameras[5][2]["image_path"]
+    backup = victim.read_bytes()
+    victim.unlink()
+    try:
+        with pytest.raises(DataError, match="missing camera image") as info:
+            FrameDataset(pairs, TINY)
+        assert str(victim) in str(info.value)
+        skipped = FrameDataset(pairs, TINY, skip_missing=True)
+        assert skipped.skipped >= 1 and len(skipped) == 64 - skipped.skipped
+    finally:
+        victim.write_bytes(backup)
+
+
+def test_tiny_model_overfits_and_change_heads_reach_the_labels(pairs: Path) -> None:
+    ds = FrameDataset(pairs, TINY)
+    changed = [i for i in range(len(ds)) if ds[i].target.change.max() > 0]
+    with_insertion = next(i for i in changed if (ds[i].target.change == 1).any())
+    with_deletion = next(i for i in changed if (ds[i].target.change == 2).any() and i != with_insertion)
+    inputs, targets, _ = collate([ds[with_insertion], ds[with_deletion]])
+    torch.manual_seed(0)
+    model = build_model(TINY)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-3, weight_decay=0.0)
+    losses = []
+    for _ in range(200):
+        loss, _ = total_loss(model(inputs), targets, TINY)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 35)
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < losses[0] / 10
+    model.eval()
+    with torch.no_grad():
+        out = model(inputs)[-1]
+    for b, t in enumerate(targets):
+        rows, cols = match(out["logits"][b], out["points"][b], t, TINY)
+        p_ins = out["insert"][b][rows].sigmoid()
+        p_del = out["delete"][b][rows].sigmoid()
+        change = t.change[cols]
+        assert torch.all((p_ins >= 0.5) == (change == 1)), (p_ins, change)
+        assert torch.all((p_del >= 0.5) == (change == 2)), (p_del, change)
+
+
+def test_resume_after_sigkill_matches_an_uninterrupted_run(pairs: Path, tmp_path: Path) -> None:
+    args = [
+        "train",
+        "--data",
+        str(pairs),
+        "--preset",
+        "tiny",
+        "--steps",
+        "16",
+        "--checkpoint-every",
+        "4",
+        "--warmup-steps",
+        "2",
+        "--lr",
+        "1e-3",
+        "--quiet",
+    ]
+    full = run_cli(*args, "--out", str(tmp_path / "full"))
+    assert full.returncode == 0, full.stderr
+    run = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "exelmap", *args, "--out", str(run)],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    metrics = run / "metrics.jsonl"
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        if metrics.exists() and len(metrics.read_text().splitlines()) >= 10:
+            break
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    lines = metrics.read_text().splitlines()
+    assert 10 <= len(lines) < 16 and not (run / "model.pt").exists()
+    resumed = run_cli(*args, "--out", str(run), "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+    a = torch.load(tmp_path / "full" / "model.pt", weights_only=True)["model"]
+    b = torch.load(run / "model.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert (tmp_path / "full" / "metrics.jsonl").read_text() == metrics.read_text()
+    checkpoint = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
+    assert checkpoint["step"] == 16 and set(checkpoint) >= {"optimizer", "scheduler", "rng", "config", "train_config"}
+
+
+def test_distributed_training_with_gloo(pairs: Path, tmp_path: Path) -> None:
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "--master_port",
+        "29517",
+        "-m",
+        "exelmap",
+        "train",
+        "--data",
+        str(pairs),
+        "--out",
+        str(tmp_path / "ddp"),
+        "--preset",
+        "tiny",
+        "--steps",
+        "3",
+        "--checkpoint-every",
+        "2",
+        "--quiet",
+    ]
+    done = subprocess.run(
+        cmd, capture_output=True, text=True, cwd=REPO, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"}
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    lines = [json.loads(x) for x in (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == [1, 2, 3]  # rank 0 logs alone
+    assert all(np.isfinite(x["loss"]) for x in lines)
+    assert torch.load(tmp_path / "ddp" / "model.pt", weights_only=True)["step"] == 3
+
+
+def test_predict_and_evaluate_a_trained_model(pairs: Path, tmp_path: Path) -> None:
+    runner = CliRunner()
+    result = runner.invoke(
+        app,
+        ["train", "--data", str(pairs), "--out", str(tmp_path / "run"), "--steps", "2", "--val", str(pairs), "--quiet"],
+    )
+    assert result.exit_code == 0, result.output
+    assert "val a_all_macc" in result.output
+    result = runner.invoke(
+        app,
+        [
+            "predict",
+            "--checkpoint",
+            str(tmp_path / "run" / "model.pt"),
+            "--data",
+            str(pairs),
+            "--out",
+            str(tmp_path / "pred.parquet"),
+            "--batch-size",
+            "4",
+            "--quiet",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    result = runner.invoke(
+        app,
+        [
+            "evaluate",
+            "--pairs",
+            str(pairs),
+            "--pred",
+            str(tmp_path / "pred.parquet"),
+            "--out",
+            str(tmp_path / "report"),
+            "--quiet",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    report = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert report["counts"]["frames_without_predictions"] == 0 and report["counts"]["predicted_elements"] == 64 * 30
+
+
+def test_bad_runs_and_checkpoints_give_one_clear_line(pairs: Path, tmp_path: Path) -> None:
+    runner = CliRunner()
+    base = ["train", "--data", str(pairs), "--out", str(tmp_path / "run"), "--steps", "1", "--quiet"]
+    assert runner.invoke(app, base).exit_code == 0
+    again = runner.invoke(app, base)
+    assert again.exit_code == 2 and "already holds a run" in again.output
+    other = runner.invoke(app, [*base, "--resume", "--set", "dim=32", "--set", "fpn_channels=32"])
+    assert other.exit_code == 2 and "another model config (differs in fpn_channels, dim)" in other.output
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"garbage")
+    result = runner.invoke(
+        app, ["predict", "--checkpoint", str(bad), "--data", str(pairs), "--out", str(tmp_path / "p.parquet")]
+    )
+    assert (
+        result.exit_code == 2 and result.output.startswith("error: ") and "not a readable checkpoint" in result.output
+    )
+    wrong = runner.invoke(app, [*base[:-1], "--set", "no_such_field=1"])
+    assert wrong.exit_code == 2 and "unknown model config keys" in wrong.output

@@ -117,8 +117,7 @@ def write_poses(log_dir: Path, xy_yaw: np.ndarray, rate_hz: float = 20.0, t0_ns:
 def add_camera_images(log_dir: Path, rate_hz: float = 10.0, size: tuple[int, int] = (48, 64), seed: int = 0) -> None:
     """Write noise JPEGs `sensors/cameras/<camera>/<ts>.jpg` for the ring cameras of a log, within its poses."""
     import torch
-
-    from exelmap.model.data import encode_jpeg
+    from torchvision.io import encode_jpeg
 
     from exelmap.data.cameras import RING_CAMERAS
 

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 from torch.utils.data import Dataset
-from torchvision.io import decode_jpeg, encode_jpeg, read_file
+from torchvision.io import decode_jpeg, read_file
 
 from exelmap.data.dataset import PairsDataset, PreparedDataset
 from exelmap.errors import DataError, UsageError
@@ -28,8 +28,9 @@ from exelmap.model.losses import Target
 from exelmap.model.network import ModelInputs
 
 # torchvision 0.29 flags its JPEG decoder as deprecated in favour of torchcodec; it is what this loader uses.
-warnings.filterwarnings("ignore", message="The image decoding and encoding capabilities of TorchVision",
-                        category=DeprecationWarning)
+warnings.filterwarnings(
+    "ignore", message="The image decoding and encoding capabilities of TorchVision", category=DeprecationWarning
+)
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

@@ -357,28 +357,50 @@ def export_openlanev2(
 @app.command()
 @_handle_errors
 def demo(
-    out: Annotated[Path, typer.Option(help="Demo folder: generated logs/ and the prepared dataset/.")] = Path(
-        "exelmap-demo"
-    ),
-    logs: Annotated[int, typer.Option(help="Number of generated AV2-layout logs.")] = 6,
+    out: Annotated[
+        Path, typer.Option(help="Demo folder: logs/, dataset/, pairs/, run/, predictions/, reports/.")
+    ] = Path("exelmap-demo"),
+    logs: Annotated[
+        int, typer.Option(help="Generated AV2-layout logs (a quarter held out, an eighth with real changes).")
+    ] = 8,
     seed: Annotated[int, typer.Option(help="Seed of the whole demo (same seed, same output).")] = 0,
+    steps: Annotated[int, typer.Option(help="Training steps of the tiny network.")] = 1500,
+    no_train: Annotated[bool, typer.Option(help="Stop after making the pairs (a scale generator).")] = False,
+    no_images: Annotated[bool, typer.Option(help="Do not render camera images (implies --no-train).")] = False,
+    workers: Annotated[int, typer.Option(help="Processes for prepare and synth.")] = 1,
     quiet: Annotated[bool, typer.Option(help="No progress bars.")] = False,
 ) -> None:
-    """Run the pipeline on generated towns in AV2 layout (no dataset download needed)."""
+    """Run the whole pipeline on generated towns in AV2 layout (no dataset download needed)."""
     from exelmap.data.prepare import format_summary as prepare_summary
-    from exelmap.demo import run_demo
-    from exelmap.eval.evaluate import format_report
+    from exelmap.demo import format_comparison, run_demo
     from exelmap.synth.pairs import format_summary as synth_summary
 
     if logs < 1:
         raise UsageError(f"--logs must be at least 1, got {logs}")
-    summary = run_demo(out, logs=logs, seed=seed, progress=not quiet)
-    typer.echo(f"generated logs: {summary.logs_root}")
-    typer.echo("\nprepare\n" + prepare_summary(summary.prepare))
-    typer.echo("\nsynth\n" + synth_summary(summary.synth))
-    typer.echo("\nevaluate: the pass-through baseline (the stale prior, nothing flagged)\n")
-    typer.echo(format_report(summary.report))
-    if summary.prepare.failed or summary.synth.failed:
+    summary = run_demo(
+        out,
+        logs=logs,
+        seed=seed,
+        train_steps=steps,
+        no_train=no_train,
+        images=not no_images,
+        workers=workers,
+        progress=not quiet,
+    )
+    for split, s in summary.prepare.items():
+        typer.echo(f"\nprepare {split}\n" + prepare_summary(s))
+    for split, s in summary.synth.items():
+        typer.echo(f"\nsynth {split}\n" + synth_summary(s))
+    if summary.training is not None:
+        typer.echo(
+            f"\ntrained {summary.training.steps} steps, last loss {summary.training.last_loss:.3f}: "
+            f"{out / 'run' / 'model.pt'}"
+        )
+    if summary.reports:
+        typer.echo("\nchange detection on held-out logs: the trained model against the pass-through prior\n")
+        typer.echo(format_comparison(summary.reports))
+        typer.echo(f"\nfull reports: {out / 'reports'}/<set>/<predictions>/report.md")
+    if any(s.failed for s in (*summary.prepare.values(), *summary.synth.values())):
         raise typer.Exit(1)
 
 

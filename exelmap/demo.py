@@ -1,14 +1,22 @@
-"""`exelmap demo`: the pipeline on a generated town in AV2 layout, runnable on a laptop in minutes.
+"""`exelmap demo`: the whole pipeline on generated towns in AV2 layout, on a laptop in minutes.
 
-Stages so far: generate AV2-layout logs (`exelmap.synth.world`) → `prepare` → `synth propose` (crossing proposals,
-used as if a reviewer had accepted them) → `synth` (one random crossing deletion per log plus the proposals as manual
-insertions) → the pass-through baseline's predictions → `evaluate` (strategies (a)–(i)). Later stages (train, the
-model's predictions, show) join this function as they land, so the demo always runs everything exelmap can do.
+1. generate logs with rendered camera images (`exelmap.synth.world`, `exelmap.synth.render`): `train/` and `val/`
+   logs whose map matches the painted world, and `test/` logs where it does not (real changes, listed in the TbV
+   label format);
+2. `prepare` each split;
+3. `synth propose` (crossing proposals, accepted as if reviewed) and `synth` (random crossing deletions plus the
+   proposals as manual insertions) for train and val; `synth tbv` for the test logs' real changes;
+4. `train` the `tiny` network on train;
+5. `predict` on val and test, and the pass-through baseline;
+6. `evaluate` both against val's and test's labels.
+
+`no_train` stops after step 3 (a scale generator for benchmarking prepare and synth); `images=False` skips rendering.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from tqdm import tqdm
@@ -16,7 +24,9 @@ from tqdm import tqdm
 from exelmap.data.prepare import PrepareConfig, PrepareSummary, prepare
 from exelmap.eval.baselines import write_passthrough
 from exelmap.eval.evaluate import Report, evaluate
-from exelmap.synth.pairs import SynthConfig, SynthSummary, synthesize
+from exelmap.model.config import PRESETS
+from exelmap.model.train import TrainConfig, TrainResult, predict, train
+from exelmap.synth.pairs import SynthConfig, SynthSummary, synthesize, synthesize_tbv
 from exelmap.synth.propose import propose
 from exelmap.synth.world import WorldConfig, generate_log
 
@@ -25,44 +35,137 @@ from exelmap.synth.world import WorldConfig, generate_log
 class DemoSummary:
     """Paths and results of a demo run."""
 
-    logs_root: Path
-    dataset: Path
-    pairs: Path
-    prepare: PrepareSummary
-    synth: SynthSummary
-    report: Report
+    out: Path
+    prepare: dict[str, PrepareSummary] = field(default_factory=dict)
+    synth: dict[str, SynthSummary] = field(default_factory=dict)
+    training: TrainResult | None = None
+    reports: dict[str, Report] = field(default_factory=dict)
+
+    @property
+    def pairs(self) -> Path:
+        """The validation pairs (synthetic changes on held-out logs)."""
+        return self.out / "pairs" / "val"
+
+
+def split_sizes(logs: int) -> dict[str, int]:
+    """Logs per split: a quarter held out for validation, an eighth with real changes for testing."""
+    if logs < 3:
+        return {"train": 1, "val": logs - 1, "test": 0}
+    val, test = max(1, logs // 4), max(1, logs // 8)
+    return {"train": logs - val - test, "val": val, "test": test}
+
+
+def format_comparison(reports: dict[str, Report]) -> str:
+    """Model against pass-through, per evaluation set: the headline rows of the report (values in %)."""
+
+    def pick(report: Report, strategy: str, change: str | None, eps: float | None = None, obj: str | None = None):
+        for r in report.rows:
+            if r["strategy"] == strategy and r["change"] == change and r["epsilon"] == eps and r["object"] == obj:
+                return r["metrics"]
+        return None
+
+    def pct(v: float | None) -> str:
+        return "–" if v is None else f"{100 * v:.1f}"
+
+    lines = [
+        "| set | predictions | (a) SF mAcc ε=0.3 | (c) insertion mAcc | (c) deletion mAcc | (b) MF mAcc | "
+        "(i) AP lane | (i) AP crossing |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, report in reports.items():
+        split, who = name.split("/")
+        cells = [
+            pct(pick(report, "a", "all", 0.3)["macc"]),
+            pct(pick(report, "c", "insertion", 0.3)["macc"]),
+            pct(pick(report, "c", "deletion", 0.3)["macc"]),
+            pct(pick(report, "b", "all", 0.3)["macc"]),
+            pct(pick(report, "i", None, obj="lane")["ap"]),
+            pct(pick(report, "i", None, obj="ped_crossing")["ap"]),
+        ]
+        lines.append(f"| {split} | {who} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def run_demo(
-    out: Path, logs: int = 6, seed: int = 0, val_fraction: float = 1 / 3, progress: bool = True
+    out: Path,
+    logs: int = 8,
+    seed: int = 0,
+    train_steps: int = 1500,
+    no_train: bool = False,
+    images: bool = True,
+    workers: int = 1,
+    progress: bool = True,
 ) -> DemoSummary:
-    """Generate `logs` towns (train/ and val/ split folders) and prepare them.
+    """Run the demo (see module docstring) into `out`.
 
     Args:
-        out: demo folder; gets `logs/` (AV2 layout), `dataset/` (prepared shards), `proposals.geojson` and
-            `pairs/` (stale/current pairs with change labels), `baseline/` (pass-through predictions and report).
-        logs: number of generated logs.
-        seed: seed of the whole demo; log i uses seed `seed * 100003 + i`.
-        val_fraction: share of the logs written to `val/` (held out), at least one when `logs >= 2`.
+        out: demo folder: `logs/`, `dataset/`, `pairs/`, `run/`, `predictions/`, `reports/`.
+        logs: generated logs in all.
+        seed: seed of everything; log i uses seed `seed * 100003 + i`.
+        train_steps: training steps of the `tiny` network.
+        no_train: stop after the pairs are made.
+        images: render camera images (training needs them).
+        workers: processes for prepare and synth.
         progress: show progress bars.
     """
     out = Path(out)
-    logs_root = out / "logs"
-    num_val = max(1, round(logs * val_fraction)) if logs >= 2 else 0
-    for i in tqdm(range(logs), desc="generate", unit="log", disable=not progress):
-        split = "val" if i >= logs - num_val else "train"
-        generate_log(logs_root / split, seed * 100003 + i, WorldConfig())
-    prepared = prepare(logs_root, out / "dataset", PrepareConfig(), progress=progress)
-    propose(out / "dataset", out / "proposals.geojson", per_log=1, seed=seed, progress=progress)
-    pairs = synthesize(
-        out / "dataset",
-        out / "pairs",
-        SynthConfig(seed=seed, deletions_per_log=1),
-        edits=[out / "proposals.geojson"],
+    summary = DemoSummary(out=out)
+    sizes = split_sizes(logs)
+    i = 0
+    with tqdm(total=logs, desc="generate", unit="log", disable=not progress) as bar:
+        for split, count in sizes.items():
+            world = WorldConfig(render=images, real_changes=1 if split == "test" else 0)
+            for _ in range(count):
+                generate_log(out / "logs" / split, seed * 100003 + i, world)
+                i += 1
+                bar.update()
+    for split, count in sizes.items():
+        if count:
+            summary.prepare[split] = prepare(
+                out / "logs" / split, out / "dataset" / split, PrepareConfig(), workers=workers, progress=progress
+            )
+    for split in ("train", "val"):
+        if sizes[split]:
+            edits = out / "edits" / f"{split}.geojson"
+            propose(out / "dataset" / split, edits, per_log=2, seed=seed, progress=progress)
+            summary.synth[split] = synthesize(
+                out / "dataset" / split,
+                out / "pairs" / split,
+                SynthConfig(seed=seed, deletions_per_log=2),
+                edits=[edits],
+                workers=workers,
+                progress=progress,
+            )
+    if sizes["test"]:
+        labels = [json.loads(p.read_text()) for p in sorted((out / "logs" / "test").glob("*/map_changes.json"))]
+        annotations = out / "logs" / "test_annotations.json"
+        annotations.write_text(json.dumps(labels, indent=1))
+        summary.synth["test"] = synthesize_tbv(
+            out / "dataset" / "test", annotations, out / "pairs" / "test", workers=workers, progress=progress
+        )
+    if no_train or not images:
+        return summary
+    summary.training = train(
+        out / "pairs" / "train",
+        out / "run",
+        PRESETS["tiny"],
+        TrainConfig(
+            steps=train_steps, lr=1e-3, warmup_steps=100, seed=seed, checkpoint_every=max(100, train_steps // 5)
+        ),
         progress=progress,
     )
-    write_passthrough(out / "pairs", out / "baseline" / "predictions.parquet")
-    report = evaluate(out / "pairs", out / "baseline" / "predictions.parquet", out / "baseline", progress=progress)
-    return DemoSummary(
-        logs_root=logs_root, dataset=out / "dataset", pairs=out / "pairs", prepare=prepared, synth=pairs, report=report
-    )
+    for split in ("val", "test"):
+        if not sizes[split]:
+            continue
+        pairs = out / "pairs" / split
+        model_preds = out / "predictions" / f"{split}_model.parquet"
+        baseline_preds = out / "predictions" / f"{split}_passthrough.parquet"
+        predict(out / "run" / "model.pt", pairs, model_preds, batch_size=4, progress=progress)
+        write_passthrough(pairs, baseline_preds)
+        summary.reports[f"{split}/model"] = evaluate(
+            pairs, model_preds, out / "reports" / split / "model", progress=progress
+        )
+        summary.reports[f"{split}/passthrough"] = evaluate(
+            pairs, baseline_preds, out / "reports" / split / "passthrough", progress=progress
+        )
+    return summary

@@ -30,6 +30,7 @@ from av2.geometry.utm import CityName
 from pyarrow import feather
 
 from exelmap.data.cameras import RING_CAMERAS
+from exelmap.synth.render import Paint, write_camera_images
 
 # Ring camera yaw (degrees, ego frame, counter-clockwise from forward) and image size (width, height), as in AV2.
 _RIG: dict[str, tuple[float, tuple[int, int]]] = {
@@ -61,6 +62,12 @@ class WorldConfig:
         city: AV2 city whose frame the town is placed in (for city ↔ WGS84 conversion).
         origin_m: city-frame position of the town's first intersection.
         raster_resolution_m: ground-height raster cell size.
+        render: write camera images of the painted world (`exelmap.synth.render`).
+        image_rate_hz: camera frame rate of the rendered images.
+        image_scale: rendered image size relative to the calibrated size (the calibration keeps full size).
+        real_changes: crossings near the drive that the map and the world disagree on, each way: this many are
+            painted but not mapped (to insert) and as many mapped but not painted (to delete). They are listed in
+            `map_changes.json` in the TbV label format, for `exelmap synth tbv`.
     """
 
     grid: int = 3
@@ -74,6 +81,10 @@ class WorldConfig:
     city: str = "PIT"
     origin_m: tuple[float, float] = (2000.0, 1500.0)
     raster_resolution_m: float = 1.0
+    render: bool = True
+    image_rate_hz: float = 2.0
+    image_scale: float = 0.125
+    real_changes: int = 0
 
 
 @dataclass
@@ -279,7 +290,17 @@ class _Town:
         self._link(lane.id, dst)
 
     # -- output ------------------------------------------------------------------------------------------
-    def map_json(self) -> dict[str, Any]:
+    def paint(self, unpainted: set[int]) -> Paint:
+        """The ground paint of the world: roads, lane markings, and every crossing not in `unpainted`."""
+        lines = []
+        for lane in self.lanes.values():
+            for line, mark in ((lane.left, lane.left_mark), (lane.right, lane.right_mark)):
+                if mark != "NONE":
+                    lines.append((line[:, :2], mark))
+        crossings = [(e1[:, :2], e2[:, :2]) for cid, (e1, e2) in self.crossings.items() if cid not in unpainted]
+        return Paint(road=[a[:, :2] for a in self.areas], lines=lines, crossings=crossings)
+
+    def map_json(self, unmapped: set[int] = frozenset()) -> dict[str, Any]:
         def points(a: np.ndarray) -> list[dict[str, float]]:
             return [{"x": round(float(p[0]), 3), "y": round(float(p[1]), 3), "z": round(float(p[2]), 3)} for p in a]
 
@@ -300,7 +321,9 @@ class _Town:
             for lane in self.lanes.values()
         }
         crossings = {
-            str(cid): {"edge1": points(e1), "edge2": points(e2), "id": cid} for cid, (e1, e2) in self.crossings.items()
+            str(cid): {"edge1": points(e1), "edge2": points(e2), "id": cid}
+            for cid, (e1, e2) in self.crossings.items()
+            if cid not in unmapped
         }
         areas = {}
         for poly in self.areas:
@@ -392,10 +415,6 @@ def generate_log(out: Path, seed: int, config: WorldConfig | None = None) -> Pat
     log_dir = Path(out) / log_id
     map_dir = log_dir / "map"
     map_dir.mkdir(parents=True, exist_ok=True)
-    (map_dir / f"log_map_archive_{log_id}____{config.city}_city_{seed % 100000:05d}.json").write_text(
-        json.dumps(town.map_json())
-    )
-
     # Ground-height raster over the town (+ margin) and its Sim2: img = s * (city + t).
     margin = 30.0
     lo = np.asarray(config.origin_m) - margin
@@ -410,6 +429,10 @@ def generate_log(out: Path, seed: int, config: WorldConfig | None = None) -> Pat
     )
 
     times, poses = town.trajectory()
+    painted_only, mapped_only = _real_changes(town, poses, config.real_changes, rng)
+    (map_dir / f"log_map_archive_{log_id}____{config.city}_city_{seed % 100000:05d}.json").write_text(
+        json.dumps(town.map_json(unmapped=painted_only))
+    )
     t0 = 315_966_000_000_000_000 + int(rng.integers(0, 10**12))
     quats = mat_to_quat(poses[:, :3, :3])
     feather.write_feather(
@@ -431,4 +454,40 @@ def generate_log(out: Path, seed: int, config: WorldConfig | None = None) -> Pat
     (log_dir / "calibration").mkdir(exist_ok=True)
     feather.write_feather(intrinsics, log_dir / "calibration" / "intrinsics.feather")
     feather.write_feather(extrinsics, log_dir / "calibration" / "egovehicle_SE3_sensor.feather")
+    if config.real_changes:
+        events = [
+            {"change_type": change, "polygon": _corners(town.crossings[cid]).tolist()}
+            for change, ids in (("insert_crosswalk", painted_only), ("delete_crosswalk", mapped_only))
+            for cid in sorted(ids)
+        ]
+        (log_dir / "map_changes.json").write_text(json.dumps({"log_id": log_id, "events": events}))
+    if config.render:
+        hi = lo + size
+        write_camera_images(
+            log_dir,
+            town.paint(unpainted=mapped_only),
+            (lo[0], lo[1], hi[0], hi[1]),
+            config.image_rate_hz,
+            config.image_scale,
+            rng,
+        )
     return log_dir
+
+
+def _corners(edges: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """`(4, 2)` polygon of a crossing: edge1's two points, then edge2's in reverse."""
+    e1, e2 = edges
+    return np.array([e1[0, :2], e1[-1, :2], e2[-1, :2], e2[0, :2]]).round(3)
+
+
+def _real_changes(town: _Town, poses: np.ndarray, k: int, rng: np.random.Generator) -> tuple[set[int], set[int]]:
+    """`k` crossings painted but not mapped and `k` mapped but not painted, among those within 20 m of the drive."""
+    if k == 0:
+        return set(), set()
+    near = sorted(
+        cid
+        for cid, (e1, e2) in town.crossings.items()
+        if np.min(np.linalg.norm(poses[:, None, :2, 3] - np.concatenate([e1, e2])[None, :, :2], axis=-1)) < 20.0
+    )
+    chosen = rng.permutation(near)[: 2 * k].tolist()
+    return set(chosen[:k]), set(chosen[k:])

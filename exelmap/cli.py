@@ -356,6 +356,28 @@ def export_openlanev2(
 
 @app.command()
 @_handle_errors
+def show(
+    data: Annotated[Path, typer.Option(help="A synth PAIRS folder or a prepare DATASET.")],
+    log: Annotated[str, typer.Option(help="The log to show.")],
+    out: Annotated[Path, typer.Option(help="Folder for the PNGs.")],
+    frame: Annotated[list[int] | None, typer.Option(help="Frame index to show (repeatable).")] = None,
+    all_frames: Annotated[bool, typer.Option("--all", help="Show every frame of the log.")] = False,
+    pred: Annotated[Path | None, typer.Option(help="predictions.parquet to show beside the ground truth.")] = None,
+    image_root: Annotated[Path | None, typer.Option(help="Folder camera image paths are relative to.")] = None,
+    gif: Annotated[bool, typer.Option(help="Also write an animated GIF of the frames.")] = False,
+) -> None:
+    """Draw the stale prior, the cameras, the change map and the updated map of frames, and a log overview."""
+    from exelmap.viz.show import show as run
+
+    if frame and all_frames:
+        raise UsageError("give --frame or --all, not both")
+    frames = None if all_frames else (frame or [0])
+    for path in run(data, log, out, frames, pred, image_root, gif):
+        typer.echo(str(path))
+
+
+@app.command()
+@_handle_errors
 def demo(
     out: Annotated[
         Path, typer.Option(help="Demo folder: logs/, dataset/, pairs/, run/, predictions/, reports/.")

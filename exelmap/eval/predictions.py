@@ -189,8 +189,12 @@ class Predictions:
     missing: list[tuple[str, int]]
 
 
-def read_predictions(path: Path, frames: list[tuple[str, int]], num_points: int = 10) -> Predictions:
+def read_predictions(
+    path: Path, frames: list[tuple[str, int]], num_points: int = 10, ignore_unknown: bool = False
+) -> Predictions:
     """Read `predictions.parquet` and align it to `frames` (`(log_id, timestamp_ns)` pairs, in order).
+
+    With `ignore_unknown`, rows for other frames are skipped (e.g. to show one log of a larger file).
 
     Raises:
         DataError: unreadable file, missing columns, predictions for frames not in `frames`, duplicate frames,
@@ -214,6 +218,9 @@ def read_predictions(path: Path, frames: list[tuple[str, int]], num_points: int 
         dup = next(k for k in keys if keys.count(k) > 1)
         raise DataError(f"frame {dup[0]} @ {dup[1]} appears more than once", path=path)
     wanted = {k: i for i, k in enumerate(frames)}
+    if ignore_unknown:
+        rows = [i for i, k in enumerate(keys) if k in wanted]
+        table, keys = table.take(rows), [keys[i] for i in rows]
     unknown = [k for k in keys if k not in wanted]
     if unknown:
         raise DataError(

@@ -422,6 +422,8 @@ def demo(
         typer.echo("\nchange detection on held-out logs: the trained model against the pass-through prior\n")
         typer.echo(format_comparison(summary.reports))
         typer.echo(f"\nfull reports: {out / 'reports'}/<set>/<predictions>/report.md")
+    if summary.pictures:
+        typer.echo("\npictures:\n" + "\n".join(str(p) for p in summary.pictures))
     if any(s.failed for s in (*summary.prepare.values(), *summary.synth.values())):
         raise typer.Exit(1)
 

@@ -8,7 +8,8 @@
    proposals as manual insertions) for train and val; `synth tbv` for the test logs' real changes;
 4. `train` the `tiny` network on train;
 5. `predict` on val and test, and the pass-through baseline;
-6. `evaluate` both against val's and test's labels.
+6. `evaluate` both against val's and test's labels;
+7. `show` a few frames with changes (cameras, prior, change map and updated map, ground truth and prediction).
 
 `no_train` stops after step 3 (a scale generator for benchmarking prepare and synth); `images=False` skips rendering.
 """
@@ -40,6 +41,7 @@ class DemoSummary:
     synth: dict[str, SynthSummary] = field(default_factory=dict)
     training: TrainResult | None = None
     reports: dict[str, Report] = field(default_factory=dict)
+    pictures: list[Path] = field(default_factory=list)
 
     @property
     def pairs(self) -> Path:

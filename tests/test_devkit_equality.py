@@ -241,7 +241,7 @@ def test_export_runs_in_the_devkit_evaluate(devkit, tmp_path: Path) -> None:
     from exelmap.eval.baselines import write_passthrough
     from exelmap.eval.evaluate import evaluate
 
-    demo = run_demo(tmp_path / "demo", logs=3, progress=False)
+    demo = run_demo(tmp_path / "demo", logs=3, no_train=True, progress=False)
     preds = tmp_path / "pred.parquet"
     write_passthrough(demo.pairs, preds)
     result = CliRunner().invoke(

@@ -189,7 +189,7 @@ def test_predictions_round_trip_and_validation(tmp_path: Path) -> None:
 def test_evaluate_command_on_the_demo(tmp_path: Path) -> None:
     from exelmap.demo import run_demo
 
-    demo = run_demo(tmp_path / "demo", logs=3, progress=False)
+    demo = run_demo(tmp_path / "demo", logs=3, no_train=True, progress=False)
     runner = CliRunner()
     result = runner.invoke(
         app, ["predict", "--baseline", "passthrough", "--data", str(demo.pairs), "--out", str(tmp_path / "p.parquet")]
@@ -211,7 +211,8 @@ def test_evaluate_command_on_the_demo(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     assert "(a) | SF | all | 0.0 / 100.0 / **50.0**" in result.output  # the prior flags nothing
     report = json.loads((tmp_path / "report" / "report.json").read_text())
-    assert report["metric_version"] == "1.0" and report["counts"]["frames"] == 99
+    frames = pq.read_table(next((demo.pairs / "frames").iterdir())).num_rows
+    assert report["metric_version"] == "1.0" and report["counts"]["frames"] == frames
     assert (tmp_path / "report" / "report.md").read_text().startswith("# exelmap evaluation")
     # The post-hoc baseline on the same predictions: the prior matched against itself flags nothing either.
     result = runner.invoke(

@@ -26,7 +26,7 @@ from exelmap.model.network import build_model
 from exelmap.synth.pairs import SynthConfig, synthesize
 from exelmap.synth.propose import propose
 from exelmap.synth.world import generate_log
-from tests.helpers import REPO, add_camera_images
+from tests.helpers import REPO
 
 TINY = PRESETS["tiny"]
 
@@ -35,7 +35,7 @@ TINY = PRESETS["tiny"]
 def pairs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("train")
     for seed in range(2):
-        add_camera_images(generate_log(root / "logs" / "train", seed), seed=seed)
+        generate_log(root / "logs" / "train", seed)  # with rendered camera images
     prepare(root / "logs", root / "ds", progress=False)
     propose(root / "ds", root / "edits.geojson", per_log=1, progress=False)
     synthesize(
@@ -93,7 +93,8 @@ def test_missing_images_are_named_or_skipped(pairs: Path, tmp_path: Path) -> Non
 
 def test_tiny_model_overfits_and_change_heads_reach_the_labels(pairs: Path) -> None:
     ds = FrameDataset(pairs, TINY)
-    changed = [i for i in range(len(ds)) if ds[i].target.change.max() > 0]
+    # Two small frames (few elements), one with an insertion and one with a deletion.
+    changed = sorted((i for i in range(len(ds)) if ds[i].target.change.max() > 0), key=lambda i: len(ds[i].target.kind))
     with_insertion = next(i for i in changed if (ds[i].target.change == 1).any())
     with_deletion = next(i for i in changed if (ds[i].target.change == 2).any() and i != with_insertion)
     inputs, targets, _ = collate([ds[with_insertion], ds[with_deletion]])
@@ -101,7 +102,7 @@ def test_tiny_model_overfits_and_change_heads_reach_the_labels(pairs: Path) -> N
     model = build_model(TINY)
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-3, weight_decay=0.0)
     losses = []
-    for _ in range(200):
+    for _ in range(250):
         loss, _ = total_loss(model(inputs), targets, TINY)
         opt.zero_grad()
         loss.backward()

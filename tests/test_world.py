@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -91,9 +92,17 @@ def test_prepare_converts_generated_logs(tmp_path: Path) -> None:
     assert summary.total("elements") < summary.total("av2_lane_segments") + summary.total("av2_ped_crossings")
 
 
-def test_demo_command(tmp_path: Path) -> None:
-    result = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "demo"), "--logs", "3", "--quiet"])
+def test_demo_command_runs_the_whole_pipeline(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    result = CliRunner().invoke(app, ["demo", "--out", str(out), "--logs", "3", "--steps", "10", "--quiet"])
     assert result.exit_code == 0, result.output
-    assert "3 converted" in result.output
-    assert len(list((tmp_path / "demo" / "logs" / "val").iterdir())) == 1
-    assert len(list((tmp_path / "demo" / "dataset" / "frames").iterdir())) == 3
+    for split in ("train", "val", "test"):
+        assert len(list((out / "logs" / split).iterdir())) == 1
+        assert len(list((out / "dataset" / split / "frames").iterdir())) == 1
+    assert json.loads((out / "pairs" / "test" / "tbv_report.json").read_text())[0]["status"] == "labelled"
+    for split in ("val", "test"):
+        for who in ("model", "passthrough"):
+            assert (out / "reports" / split / who / "report.json").is_file()
+    assert "| val | model |" in result.output and "| val | passthrough |" in result.output
+    pictures = [line for line in result.output.splitlines() if line.endswith(".png")]
+    assert len(pictures) >= 4 and all(Path(p).is_file() for p in pictures)

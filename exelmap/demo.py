@@ -20,6 +20,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from exelmap.data.prepare import PrepareConfig, PrepareSummary, prepare
@@ -170,4 +171,19 @@ def run_demo(
         summary.reports[f"{split}/passthrough"] = evaluate(
             pairs, baseline_preds, out / "reports" / split / "passthrough", progress=progress
         )
+        summary.pictures += _pictures(pairs, model_preds, out / "pictures" / split)
     return summary
+
+
+def _pictures(pairs: Path, predictions: Path, out: Path, count: int = 3) -> list[Path]:
+    """Pictures of the first log's frames with changes (evenly spread), and its overview."""
+    import pyarrow.parquet as pq
+
+    from exelmap.viz.show import show
+
+    frames_file = sorted((pairs / "frames").iterdir())[0]
+    table = pq.read_table(frames_file, columns=["has_insertion", "has_deletion"])
+    flags = zip(table["has_insertion"].to_pylist(), table["has_deletion"].to_pylist(), strict=True)
+    changed = [i for i, (a, b) in enumerate(flags) if a or b]
+    chosen = [changed[int(k)] for k in np.linspace(0, len(changed) - 1, min(count, len(changed)))] if changed else [0]
+    return show(pairs, frames_file.stem, out, frames=sorted(set(chosen)), predictions=predictions)

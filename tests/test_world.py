@@ -88,7 +88,7 @@ def test_prepare_converts_generated_logs(tmp_path: Path) -> None:
     for seed in range(3):
         generate_log(tmp_path / "logs" / "val", seed)
     summary = prepare(tmp_path / "logs", tmp_path / "ds", progress=False)
-    assert not summary.failed and summary.total("frames") == 3 * 33
+    assert not summary.failed and summary.total("frames") == 3 * 32  # 16 s of 2 Hz camera frames
     assert summary.total("elements") < summary.total("av2_lane_segments") + summary.total("av2_ped_crossings")
 
 

@@ -86,12 +86,28 @@ def read_log_map(log_dir: Path, on_bad_element: BadElementPolicy = "fail", driva
     path = find_map_file(log_dir)
     try:
         with path.open("rb") as f:
-            raw = json.load(f)
+            raw = json.load(f, object_pairs_hook=_unique_keys)
+    except DuplicateKeyError as e:
+        raise DataError(
+            f"duplicate JSON key {e.args[0]!r} (one entry would silently replace another)", path=path
+        ) from None
     except json.JSONDecodeError as e:
         raise DataError(f"invalid JSON: {e.msg} at line {e.lineno} column {e.colno}", path=path) from None
     except (OSError, UnicodeDecodeError) as e:
         raise DataError(f"cannot read: {e}", path=path) from None
     return parse_map_dict(raw, path, on_bad_element, drivable_areas)
+
+
+class DuplicateKeyError(ValueError):
+    """A JSON object with the same key twice."""
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen: set[str] = set()
+        raise DuplicateKeyError(next(k for k, _ in pairs if k in seen or seen.add(k)))
+    return out
 
 
 def parse_map_dict(
@@ -115,6 +131,8 @@ def parse_map_dict(
             where = f'{name}["{key}"]'
             try:
                 obj = parse(entry, where)
+                if str(obj.id) != str(key):
+                    raise DataError(f"id {obj.id} is stored under key {key!r}", field=f"{where}.id")
                 if obj.id in out:
                     raise DataError(f"duplicate id {obj.id}", field=f"{where}.id")
             except DataError as e:
@@ -232,11 +250,18 @@ def _parse_lane_segment(entry: Any, where: str) -> LaneSegment:
 
 
 def _parse_crossing(entry: Any, where: str) -> PedestrianCrossing:
-    return PedestrianCrossing(
+    crossing = PedestrianCrossing(
         id=_int(_get(entry, "id", where), f"{where}.id"),
         edge1=_polyline(entry, "edge1", where),
         edge2=_polyline(entry, "edge2", where),
     )
+    # Edges are re-oriented later (either order is accepted); a crossing without area is not one.
+    e1 = [(w.x, w.y) for w in crossing.edge1.waypoints]
+    e2 = [(w.x, w.y) for w in crossing.edge2.waypoints]
+    gap = max(min(math.dist(p, q) for q in e2) for p in e1)
+    if gap < 0.05:
+        raise DataError("its two edges coincide (no area)", field=where)
+    return crossing
 
 
 def _parse_drivable_area(entry: Any, where: str) -> DrivableArea:

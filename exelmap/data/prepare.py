@@ -234,6 +234,7 @@ def prepare(
     root, out = Path(root).resolve(), Path(out)
     logs = find_logs(root)
     out.mkdir(parents=True, exist_ok=True)
+    schema.remove_stale_temporaries(out)  # left by a killed run; finished shards are kept and skipped
     start = perf_counter()
     jobs = [(log.log_id, log.split, (log, root, out, config, overwrite)) for log in logs]
     results = map_logs(prepare_log, jobs, workers=workers, desc="prepare", progress=progress)
@@ -254,7 +255,7 @@ def _manifest(root: Path, logs_found: list[LogRef], summary: PrepareSummary) -> 
         if r.status == "failed":
             entry["reason"] = r.reason
         else:
-            entry["counts"] = r.counts
+            entry["counts"] = dict(sorted(r.counts.items()))  # same bytes whether converted now or skipped
         if r.warnings:
             entry["warnings"] = r.warnings
         logs[r.log_id] = entry

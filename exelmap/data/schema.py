@@ -227,6 +227,14 @@ def write_parquet_atomic(table: pa.Table, path: Path, metadata: dict[str, str]) 
         tmp.unlink(missing_ok=True)
 
 
+def remove_stale_temporaries(folder: Path) -> int:
+    """Delete the temporary files (`.<name>.<pid>.tmp`) a killed run left in an output folder; returns how many."""
+    stale = [p for p in Path(folder).rglob(".*.tmp") if p.is_file()] if Path(folder).is_dir() else []
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return len(stale)
+
+
 def write_json_atomic(obj: Any, path: Path) -> None:
     """Write JSON through a temporary file and an atomic rename."""
     path.parent.mkdir(parents=True, exist_ok=True)

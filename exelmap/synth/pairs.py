@@ -252,6 +252,7 @@ def _run(
     start = perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    schema.remove_stale_temporaries(out)
     config_hash = config.hash(dataset.config_hash)
     jobs = [
         (log_id, dataset.split(log_id), (dataset.path, log_id, out, config_hash, b)) for log_id, b in builders.items()
@@ -341,7 +342,7 @@ def _manifest(dataset: PreparedDataset, config: SynthConfig, config_hash: str, s
     logs: dict[str, Any] = {}
     for r in summary.results:
         entry: dict[str, Any] = {"status": "failed" if r.status == "failed" else "ok", "split": r.split}
-        entry |= {"reason": r.reason} if r.status == "failed" else {"counts": r.counts}
+        entry |= {"reason": r.reason} if r.status == "failed" else {"counts": dict(sorted(r.counts.items()))}
         logs[r.log_id] = entry
     keys = (
         "frames",

@@ -71,6 +71,10 @@ def prepare(
         typer.Option(help="fail: a bad lane or crossing fails its log; drop: drop the element and record a warning."),
     ] = None,
     workers: Annotated[int, typer.Option(help="Processes working on logs in parallel.")] = 1,
+    executor: Annotated[
+        str, typer.Option(help="local (processes here) or ray (one Ray task per log; needs exelmap[ray]).")
+    ] = "local",
+    ray_address: Annotated[str | None, typer.Option(help="Ray cluster to join (default: a local instance).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Redo logs already converted with the same config.")] = False,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
@@ -85,7 +89,16 @@ def prepare(
     if fov is not None:
         overrides |= {"fov_x": fov, "fov_y": fov}
     config = replace(config, **{k: v for k, v in overrides.items() if v is not None})
-    summary = run(root, out, config, workers=workers, overwrite=overwrite, progress=not quiet)
+    summary = run(
+        root,
+        out,
+        config,
+        workers=workers,
+        overwrite=overwrite,
+        progress=not quiet,
+        executor=executor,
+        ray_address=ray_address,
+    )
     typer.echo(format_summary(summary))
     if summary.failed:
         raise typer.Exit(1)
@@ -117,6 +130,8 @@ def synth(
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the random changes (same seed, same bytes).")] = 0,
     workers: Annotated[int, typer.Option(help="Processes working on logs in parallel.")] = 1,
+    executor: Annotated[str, typer.Option(help="local or ray (one Ray task per log).")] = "local",
+    ray_address: Annotated[str | None, typer.Option(help="Ray cluster to join (default: a local instance).")] = None,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
     """Make stale/current pairs: random crossing deletions (insertions to detect) and GeoJSON crossing
@@ -134,7 +149,16 @@ def synth(
     )
     if config.delete_rate is None and config.deletions_per_log is None:
         config = SynthConfig(seed=seed)
-    summary = synthesize(data, out, config, edits=edits or [], workers=workers, progress=not quiet)
+    summary = synthesize(
+        data,
+        out,
+        config,
+        edits=edits or [],
+        workers=workers,
+        progress=not quiet,
+        executor=executor,
+        ray_address=ray_address,
+    )
     typer.echo(format_summary(summary))
     if summary.failed:
         raise typer.Exit(1)

@@ -11,6 +11,8 @@ from typing import Any
 
 from tqdm import tqdm
 
+from exelmap.errors import UsageError
+
 
 @dataclass
 class LogResult:
@@ -71,8 +73,20 @@ def map_logs(
     workers: int = 1,
     desc: str = "logs",
     progress: bool = True,
+    executor: str = "local",
+    ray_address: str | None = None,
 ) -> list[LogResult]:
-    """Run `fn(*args)` for each `(log_id, split, args)` job, in `workers` processes; results sorted by log id."""
+    """Run `fn(*args)` for each `(log_id, split, args)` job; results sorted by log id.
+
+    Args:
+        executor: "local" (the current process, or a pool of `workers` processes) or "ray" (one Ray task per
+            log; each writes its shards itself, on a filesystem all nodes share).
+        ray_address: the Ray cluster to join (None: start a local instance with `workers` CPUs).
+    """
+    if executor == "ray":
+        return _map_logs_ray(fn, jobs, workers, desc, progress, ray_address)
+    if executor != "local":
+        raise UsageError(f"unknown executor {executor!r} (local or ray)")
     results: list[LogResult] = []
     bar = tqdm(total=len(jobs), desc=desc, unit="log", disable=not progress)
     if workers <= 1 or len(jobs) <= 1:
@@ -86,4 +100,35 @@ def map_logs(
                 results.append(future.result())
                 bar.update()
     bar.close()
+    return sorted(results, key=lambda r: r.log_id)
+
+
+def _map_logs_ray(
+    fn: Callable[..., LogResult],
+    jobs: Sequence[tuple[str, str | None, tuple[Any, ...]]],
+    workers: int,
+    desc: str,
+    progress: bool,
+    address: str | None,
+) -> list[LogResult]:
+    try:
+        import ray
+    except ImportError:
+        raise UsageError("the ray executor needs Ray: pip install 'exelmap[ray]'") from None
+    started = not ray.is_initialized()
+    if started:
+        options: dict[str, Any] = {"address": address} if address else {"num_cpus": max(1, workers)}
+        ray.init(**options, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:
+        task = ray.remote(_safe)
+        pending = [task.remote(fn, log_id, split, args) for log_id, split, args in jobs]
+        results: list[LogResult] = []
+        with tqdm(total=len(jobs), desc=f"{desc} (ray)", unit="log", disable=not progress) as bar:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                results += ray.get(done)
+                bar.update(len(done))
+    finally:
+        if started:
+            ray.shutdown()
     return sorted(results, key=lambda r: r.log_id)

@@ -164,3 +164,16 @@ def test_fuzz_corpus(tmp_path: Path) -> None:
             assert r.status == "failed" and expected in r.reason, (name, r.reason)
             assert r.reason.startswith(f"log {name}: ") and "\n" not in r.reason
     assert results["empty-map"].counts["elements"] == 0 and results["empty-map"].counts["frames"] == 101 // 10 + 1
+
+
+def test_ray_executor_gives_the_same_shards(many_logs: Path, tmp_path: Path) -> None:
+    pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'exelmap[ray]')")
+    from exelmap.synth.pairs import synthesize
+
+    local = prepare(many_logs, tmp_path / "local", progress=False)
+    remote = prepare(many_logs, tmp_path / "ray", workers=2, progress=False, executor="ray")
+    assert [r.status for r in remote.results] == [r.status for r in local.results] == ["ok"] * 14
+    assert files(tmp_path / "ray") == files(tmp_path / "local")
+    synthesize(tmp_path / "local", tmp_path / "pairs_local", progress=False)
+    synthesize(tmp_path / "local", tmp_path / "pairs_ray", workers=2, progress=False, executor="ray")
+    assert files(tmp_path / "pairs_ray") == files(tmp_path / "pairs_local")

@@ -212,6 +212,8 @@ def prepare(
     workers: int = 1,
     overwrite: bool = False,
     progress: bool = True,
+    executor: str = "local",
+    ray_address: str | None = None,
 ) -> PrepareSummary:
     """Convert every log under `root` into a prepared dataset at `out`.
 
@@ -222,6 +224,8 @@ def prepare(
         workers: processes working on logs in parallel.
         overwrite: redo logs already converted with the same config.
         progress: show a progress bar over logs.
+        executor: "local" (processes on this machine) or "ray" (one Ray task per log).
+        ray_address: Ray cluster address (None: a local Ray instance).
 
     Returns:
         A summary with one result per log; failed logs are listed with their reason, the others are written.
@@ -237,7 +241,15 @@ def prepare(
     schema.remove_stale_temporaries(out)  # left by a killed run; finished shards are kept and skipped
     start = perf_counter()
     jobs = [(log.log_id, log.split, (log, root, out, config, overwrite)) for log in logs]
-    results = map_logs(prepare_log, jobs, workers=workers, desc="prepare", progress=progress)
+    results = map_logs(
+        prepare_log,
+        jobs,
+        workers=workers,
+        desc="prepare",
+        progress=progress,
+        executor=executor,
+        ray_address=ray_address,
+    )
     summary = PrepareSummary(out=out, config=config, results=results, seconds=perf_counter() - start)
     schema.write_json_atomic(_manifest(root, logs, summary), out / MANIFEST)
     return summary

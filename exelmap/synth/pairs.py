@@ -248,6 +248,8 @@ def _run(
     workers: int,
     progress: bool,
     extra_report: list[dict[str, Any]] | None = None,
+    executor: str = "local",
+    ray_address: str | None = None,
 ) -> SynthSummary:
     start = perf_counter()
     out = Path(out)
@@ -257,7 +259,9 @@ def _run(
     jobs = [
         (log_id, dataset.split(log_id), (dataset.path, log_id, out, config_hash, b)) for log_id, b in builders.items()
     ]
-    results = map_logs(synth_log, jobs, workers=workers, desc="synth", progress=progress)
+    results = map_logs(
+        synth_log, jobs, workers=workers, desc="synth", progress=progress, executor=executor, ray_address=ray_address
+    )
     summary = SynthSummary(out=out, results=results, seconds=perf_counter() - start)
     summary.report = summary.collected("report") + (extra_report or [])
     rows = summary.collected("changes")
@@ -276,6 +280,8 @@ def synthesize(
     edits: list[Path] = (),
     workers: int = 1,
     progress: bool = True,
+    executor: str = "local",
+    ray_address: str | None = None,
 ) -> SynthSummary:
     """Make stale/current pairs from a prepared dataset: random crossing deletions plus GeoJSON insertions.
 
@@ -286,6 +292,7 @@ def synthesize(
         edits: GeoJSON edit files (`exelmap.synth.edits`), validated before any log is written.
         workers: processes working on logs in parallel.
         progress: show a progress bar.
+        executor, ray_address: as for `prepare` ("local" or "ray").
 
     Raises:
         UsageError: `data` is not a prepared dataset, or the options conflict.
@@ -305,7 +312,7 @@ def synthesize(
         log_id: partial(synthetic_changes, config=config, edits=[e for e in all_edits if e.log_id == log_id])
         for log_id in dataset.log_ids()
     }
-    return _run(dataset, out, config, builders, workers, progress)
+    return _run(dataset, out, config, builders, workers, progress, executor=executor, ray_address=ray_address)
 
 
 def synthesize_tbv(data: Path, annotations: Path, out: Path, workers: int = 1, progress: bool = True) -> SynthSummary:

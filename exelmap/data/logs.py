@@ -6,6 +6,7 @@ TbV shares). `find_logs` accepts a log folder, a split folder of logs, or a data
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -67,8 +68,7 @@ def find_logs(root: Path) -> list[LogRef]:
     if not candidates:
         raise UsageError(f"{root}: no AV2 log folders (expected <log_id>/map/ or split folders train/ val/ test/)")
     logs = [LogRef(log_id=c.name, path=c, split=split_of(c)) for c in candidates]
-    ids = [log.log_id for log in logs]
-    duplicates = sorted({i for i in ids if ids.count(i) > 1})
+    duplicates = sorted(i for i, n in Counter(log.log_id for log in logs).items() if n > 1)
     if duplicates:
         raise UsageError(f"{root}: log id {duplicates[0]} found in more than one folder")
     return sorted(logs, key=lambda log: log.log_id)

@@ -17,19 +17,13 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
+from common import cpu_name  # bench/common.py (the script's folder is on sys.path)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from exelmap.data.elements import LANE, PED_CROSSING
 from exelmap.eval.predictions import FrameElements, read_predictions, write_predictions
 from exelmap.eval.strategies import DetectionAP, EvalConfig, all_strategies
-
-
-def cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown CPU"
 
 
 def make_frames(num_frames: int, seed: int = 0) -> tuple[FrameElements, FrameElements]:

@@ -11,21 +11,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import resource
 import time
 from dataclasses import replace
 from datetime import date
-from pathlib import Path
 
 import torch
-
-
-def cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown CPU"
+from common import cpu_name, isolated  # bench/common.py (the script's folder is on sys.path)
 
 
 def run(preset: str, image: tuple[int, int] | None, batch: int, device: str, bf16: bool, repeats: int) -> dict:
@@ -98,20 +90,6 @@ def run(preset: str, image: tuple[int, int] | None, batch: int, device: str, bf1
     return out
 
 
-def _child(queue: mp.Queue, args: tuple) -> None:
-    queue.put(run(*args))
-
-
-def isolated(*args: object) -> dict:
-    ctx = mp.get_context("spawn")
-    queue = ctx.Queue()
-    proc = ctx.Process(target=_child, args=(queue, args))
-    proc.start()
-    result = queue.get()
-    proc.join()
-    return result
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=3)
@@ -128,7 +106,7 @@ def main() -> None:
     if torch.cuda.is_available():
         runs += [("paper", tuple(args.paper_image), b, "cuda", True) for b in (1, 4)]
     for preset, image, batch, device, bf16 in runs:
-        print(json.dumps(isolated(preset, image, batch, device, bf16, args.repeats)))
+        print(json.dumps(isolated(run, preset, image, batch, device, bf16, args.repeats)))
 
 
 if __name__ == "__main__":

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import tempfile
 from datetime import date
@@ -22,6 +21,7 @@ import numpy as np
 import shapely
 from av2.geometry.interpolate import compute_midpoint_line
 from av2.map.map_api import ArgoverseStaticMap
+from common import cpu_name  # bench/common.py (the script's folder is on sys.path)
 
 from exelmap.data.av2_map import read_log_map
 from exelmap.data.fov import crop_to_fov
@@ -29,16 +29,6 @@ from exelmap.data.logs import find_logs
 from exelmap.data.poses import read_poses, sample_timestamps
 from exelmap.data.prepare import PrepareConfig, prepare_log
 from exelmap.data.resegment import resegment
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def baseline_frames_per_s(log_dir: Path, rate: float, fov: float = 25.0, max_frames: int = 60) -> float:

@@ -11,19 +11,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import resource
 import tempfile
 import time
 from datetime import date
 from pathlib import Path
 
-
-def cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown CPU"
+from common import cpu_name, isolated  # bench/common.py (the script's folder is on sys.path)
 
 
 def run(stage: str, root: str, out: str, workers: int, executor: str) -> dict:
@@ -48,20 +42,6 @@ def run(stage: str, root: str, out: str, workers: int, executor: str) -> dict:
         "frames_per_s": round(frames / seconds),
         "peak_rss_MiB": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
     }
-
-
-def _child(queue: mp.Queue, args: tuple) -> None:
-    queue.put(run(*args))
-
-
-def isolated(*args: object) -> dict:
-    ctx = mp.get_context("spawn")
-    queue = ctx.Queue()
-    proc = ctx.Process(target=_child, args=(queue, args))
-    proc.start()
-    result = queue.get()
-    proc.join()
-    return result
 
 
 def main() -> None:
@@ -91,9 +71,9 @@ def main() -> None:
         for n in sorted(args.logs):
             for workers, executor in executors:
                 out = Path(tmp) / f"ds{n}_{workers}_{executor}"
-                print(json.dumps(isolated("prepare", str(Path(tmp) / f"set{n}"), str(out), workers, executor)))
+                print(json.dumps(isolated(run, "prepare", str(Path(tmp) / f"set{n}"), str(out), workers, executor)))
                 pairs = Path(tmp) / f"pairs{n}_{workers}_{executor}"
-                print(json.dumps(isolated("synth", str(out), str(pairs), workers, executor)))
+                print(json.dumps(isolated(run, "synth", str(out), str(pairs), workers, executor)))
 
 
 if __name__ == "__main__":

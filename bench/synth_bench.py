@@ -16,16 +16,11 @@ from datetime import date
 from pathlib import Path
 from time import perf_counter
 
+from common import cpu_name  # bench/common.py (the script's folder is on sys.path)
+
 from exelmap.data.prepare import PrepareConfig, prepare
 from exelmap.synth.pairs import SynthConfig, synthesize
 from exelmap.synth.propose import propose
-
-
-def cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown CPU"
 
 
 def main() -> None:

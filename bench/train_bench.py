@@ -17,6 +17,7 @@ from datetime import date
 from pathlib import Path
 
 import torch
+from common import cpu_name  # bench/common.py (the script's folder is on sys.path)
 from torch.utils.data import DataLoader
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -28,13 +29,6 @@ from exelmap.model.train import TrainConfig, train
 from exelmap.synth.pairs import synthesize
 from exelmap.synth.world import generate_log
 from tests.helpers import add_camera_images
-
-
-def cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown CPU"
 
 
 def frames_per_s(ds: FrameDataset, workers: int, batch: int = 4) -> float:

@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -27,15 +28,8 @@ MIN_SCORE = 0.3
 def passthrough(prior: FrameElements) -> FrameElements:
     """The prior as the prediction: score 1, no change flagged."""
     n = len(prior)
-    return FrameElements(
-        frame_offsets=prior.frame_offsets,
-        kind=prior.kind,
-        points=prior.points,
-        left_type=prior.left_type,
-        right_type=prior.right_type,
-        score=np.ones(n, np.float32),
-        p_insert=np.zeros(n, np.float32),
-        p_delete=np.zeros(n, np.float32),
+    return replace(
+        prior, score=np.ones(n, np.float32), p_insert=np.zeros(n, np.float32), p_delete=np.zeros(n, np.float32)
     )
 
 
@@ -72,26 +66,11 @@ def diff_against_prior(pred: FrameElements, prior: FrameElements, min_score: flo
             matched_pred[cols[c[ok]]] = True
         p_insert[cand[~matched_pred]] = 1.0
         deleted[ref[~matched_ref]] = True
-    flagged = FrameElements(
-        frame_offsets=pred.frame_offsets,
-        kind=pred.kind,
-        points=pred.points,
-        left_type=pred.left_type,
-        right_type=pred.right_type,
-        score=pred.score,
-        p_insert=p_insert,
-        p_delete=np.zeros(len(pred), np.float32),
-    )
+    flagged = replace(pred, p_insert=p_insert, p_delete=np.zeros(len(pred), np.float32))
     extra = prior.select(deleted)
-    extra = FrameElements(
-        frame_offsets=extra.frame_offsets,
-        kind=extra.kind,
-        points=extra.points,
-        left_type=extra.left_type,
-        right_type=extra.right_type,
-        score=np.ones(len(extra), np.float32),
-        p_insert=np.zeros(len(extra), np.float32),
-        p_delete=np.ones(len(extra), np.float32),
+    n = len(extra)
+    extra = replace(
+        extra, score=np.ones(n, np.float32), p_insert=np.zeros(n, np.float32), p_delete=np.ones(n, np.float32)
     )
     return merge_frames(flagged, extra)
 

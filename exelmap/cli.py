@@ -414,6 +414,15 @@ def demo(
     no_train: Annotated[bool, typer.Option(help="Stop after making the pairs (a scale generator).")] = False,
     no_images: Annotated[bool, typer.Option(help="Do not render camera images (implies --no-train).")] = False,
     workers: Annotated[int, typer.Option(help="Processes for prepare and synth.")] = 1,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="Override a tiny model config field, KEY=VALUE "
+            "(default prior_mode=queries num_queries=40; "
+            "--set prior_mode=cross_attention for ExelMap's own).",
+        ),
+    ] = None,
     quiet: Annotated[bool, typer.Option(help="No progress bars.")] = False,
 ) -> None:
     """Run the whole pipeline on generated towns in AV2 layout (no dataset download needed)."""
@@ -423,6 +432,13 @@ def demo(
 
     if logs < 1:
         raise UsageError(f"--logs must be at least 1, got {logs}")
+    from exelmap.demo import DEMO_MODEL_OVERRIDES
+
+    overrides = dict(DEMO_MODEL_OVERRIDES)
+    if set_:
+        base = _model_config("tiny", [f"{k}={json.dumps(v)}" for k, v in overrides.items()] + list(set_))
+        tiny = _model_config("tiny", None)
+        overrides = {k: v for k, v in base.to_dict().items() if v != tiny.to_dict()[k]}
     summary = run_demo(
         out,
         logs=logs,
@@ -432,6 +448,7 @@ def demo(
         images=not no_images,
         workers=workers,
         progress=not quiet,
+        model_overrides=overrides,
     )
     for split, s in summary.prepare.items():
         typer.echo(f"\nprepare {split}\n" + prepare_summary(s))

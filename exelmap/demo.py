@@ -6,7 +6,9 @@
 2. `prepare` each split;
 3. `synth propose` (crossing proposals, accepted as if reviewed) and `synth` (random crossing deletions plus the
    proposals as manual insertions) for train and val; `synth tbv` for the test logs' real changes;
-4. `train` the `tiny` network on train;
+4. `train` the `tiny` network on train, by default with the prior elements as decoder queries
+   (`DEMO_MODEL_OVERRIDES`): within a few CPU minutes this variant learns deletion detection on held-out towns,
+   while ExelMap's cross-attention variant (`model_overrides={}`) does not yet (docs/benchmarks.md);
 5. `predict` on val and test, and the pass-through baseline;
 6. `evaluate` both against val's and test's labels;
 7. `show` a few frames with changes (cameras, prior, change map and updated map, ground truth and prediction).
@@ -17,7 +19,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +50,9 @@ class DemoSummary:
     def pairs(self) -> Path:
         """The validation pairs (synthetic changes on held-out logs)."""
         return self.out / "pairs" / "val"
+
+
+DEMO_MODEL_OVERRIDES: dict[str, object] = {"prior_mode": "queries", "num_queries": 40}
 
 
 def split_sizes(logs: int) -> dict[str, int]:
@@ -98,6 +103,7 @@ def run_demo(
     images: bool = True,
     workers: int = 1,
     progress: bool = True,
+    model_overrides: dict[str, object] | None = None,
 ) -> DemoSummary:
     """Run the demo (see module docstring) into `out`.
 
@@ -110,6 +116,7 @@ def run_demo(
         images: render camera images (training needs them).
         workers: processes for prepare and synth.
         progress: show progress bars.
+        model_overrides: fields of the `tiny` model config to change (default `DEMO_MODEL_OVERRIDES`).
     """
     out = Path(out)
     summary = DemoSummary(out=out)
@@ -148,10 +155,11 @@ def run_demo(
         )
     if no_train or not images:
         return summary
+    overrides = DEMO_MODEL_OVERRIDES if model_overrides is None else model_overrides
     summary.training = train(
         out / "pairs" / "train",
         out / "run",
-        PRESETS["tiny"],
+        replace(PRESETS["tiny"], **overrides),
         TrainConfig(
             steps=train_steps, lr=1e-3, warmup_steps=100, seed=seed, checkpoint_every=max(100, train_steps // 5)
         ),

@@ -106,3 +106,23 @@ def test_demo_command_runs_the_whole_pipeline(tmp_path: Path) -> None:
     assert "| val | model |" in result.output and "| val | passthrough |" in result.output
     pictures = [line for line in result.output.splitlines() if line.endswith(".png")]
     assert len(pictures) >= 4 and all(Path(p).is_file() for p in pictures)
+
+
+def test_demo_model_beats_the_pass_through_prior(tmp_path: Path) -> None:
+    """Learning is shown, not assumed: the demo's trained model against the prior on held-out logs.
+
+    Measured with the defaults (8 logs, 1500 steps, seed 0): SF type-agnostic mAcc 74.0 (pass-through 50.0),
+    deletion mAcc 90.0, insertion mAcc 50.0. The margin asserted leaves room for other machines' arithmetic.
+    """
+    from exelmap.demo import run_demo
+
+    summary = run_demo(tmp_path / "demo", progress=False)
+    model, prior = summary.reports["val/model"], summary.reports["val/passthrough"]
+
+    def macc(report, change: str) -> float:
+        (row,) = [r for r in report.rows if r["strategy"] in "ac" and r["change"] == change and r["epsilon"] == 0.3]
+        return row["metrics"]["macc"]
+
+    assert macc(prior, "all") == 0.5
+    assert macc(model, "all") > 0.6
+    assert macc(model, "deletion") > 0.6

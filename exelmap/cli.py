@@ -396,7 +396,7 @@ def show(
     if frame and all_frames:
         raise UsageError("give --frame or --all, not both")
     frames = None if all_frames else (frame or [0])
-    for path in run(data, log, out, frames, pred, image_root, gif):
+    for path in run(data, log, out, frames, pred, image_root, gif, progress=all_frames):
         typer.echo(str(path))
 
 

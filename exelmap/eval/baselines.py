@@ -77,18 +77,9 @@ def diff_against_prior(pred: FrameElements, prior: FrameElements, min_score: flo
 
 def merge_frames(a: FrameElements, b: FrameElements) -> FrameElements:
     """Per frame, the elements of `a` followed by those of `b` (same frames)."""
-    fa, fb = a.frame_index(), b.frame_index()
-    frame = np.concatenate([fa, fb])
-    order = np.argsort(frame, kind="stable")
-    counts = np.bincount(frame, minlength=a.num_frames)
-
-    def cat(name: str) -> np.ndarray:
-        return np.concatenate([getattr(a, name), getattr(b, name)])[order]
-
-    return FrameElements(
-        frame_offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
-        **{n: cat(n) for n in ("kind", "points", "left_type", "right_type", "score", "p_insert", "p_delete")},
-    )
+    frame = np.concatenate([a.frame_index(), b.frame_index()])
+    both = FrameElements.concatenate_frames([a, b])
+    return both.take(np.argsort(frame, kind="stable"), np.bincount(frame, minlength=a.num_frames))
 
 
 def write_passthrough(pairs: Path, out: Path) -> int:

@@ -21,6 +21,7 @@ from exelmap.data.schema import polyline_type
 from exelmap.errors import DataError
 
 FLAG_THRESHOLD = 0.5
+_ELEMENT_ARRAYS = ("kind", "points", "left_type", "right_type", "score", "p_insert", "p_delete")
 PREDICTION_FIELDS = ("kind", "centerline", "left", "right", "left_type", "right_type", "score", "p_insert", "p_delete")
 
 
@@ -90,19 +91,16 @@ class FrameElements:
     def flagged_delete(self) -> NDArray[np.bool_]:
         return self.p_delete >= FLAG_THRESHOLD
 
+    def take(self, index: NDArray[np.int64], frame_counts: NDArray[np.int64]) -> FrameElements:
+        """The elements at `index`, in that order, grouped into frames of `frame_counts` elements."""
+        return FrameElements(
+            frame_offsets=np.concatenate([[0], np.cumsum(frame_counts)]).astype(np.int64),
+            **{name: getattr(self, name)[index] for name in _ELEMENT_ARRAYS},
+        )
+
     def select(self, mask: NDArray[np.bool_]) -> FrameElements:
         """The elements where `mask` is true, frames kept."""
-        counts = np.bincount(self.frame_index()[mask], minlength=self.num_frames)
-        return FrameElements(
-            frame_offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
-            kind=self.kind[mask],
-            points=self.points[mask],
-            left_type=self.left_type[mask],
-            right_type=self.right_type[mask],
-            score=self.score[mask],
-            p_insert=self.p_insert[mask],
-            p_delete=self.p_delete[mask],
-        )
+        return self.take(np.nonzero(mask)[0], np.bincount(self.frame_index()[mask], minlength=self.num_frames))
 
     @staticmethod
     def concatenate_frames(parts: list[FrameElements]) -> FrameElements:
@@ -114,10 +112,7 @@ class FrameElements:
             total += len(p)
         return FrameElements(
             frame_offsets=np.concatenate(offsets),
-            **{
-                name: np.concatenate([getattr(p, name) for p in parts])
-                for name in ("kind", "points", "left_type", "right_type", "score", "p_insert", "p_delete")
-            },
+            **{name: np.concatenate([getattr(p, name) for p in parts]) for name in _ELEMENT_ARRAYS},
         )
 
 
@@ -235,17 +230,7 @@ def read_predictions(
     position = np.array([wanted[k] for k in keys], dtype=np.int64)
     counts = np.zeros(len(frames), dtype=np.int64)
     counts[position] = np.diff(read.frame_offsets)
-    order = np.argsort(position[row_of_element], kind="stable")
-    aligned = FrameElements(
-        frame_offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
-        kind=read.kind[order],
-        points=read.points[order],
-        left_type=read.left_type[order],
-        right_type=read.right_type[order],
-        score=read.score[order],
-        p_insert=read.p_insert[order],
-        p_delete=read.p_delete[order],
-    )
+    aligned = read.take(np.argsort(position[row_of_element], kind="stable"), counts)
     present = set(keys)
     return Predictions(elements=aligned, missing=[k for k in frames if k not in present])
 

@@ -165,16 +165,7 @@ def render_frame(
 
 def _slice(e: FrameElements, f: int) -> FrameElements:
     a, b = e.frame_offsets[f], e.frame_offsets[f + 1]
-    return FrameElements(
-        np.array([0, b - a]),
-        e.kind[a:b],
-        e.points[a:b],
-        e.left_type[a:b],
-        e.right_type[a:b],
-        e.score[a:b],
-        e.p_insert[a:b],
-        e.p_delete[a:b],
-    )
+    return e.take(np.arange(a, b), np.array([b - a]))
 
 
 def show(
@@ -185,6 +176,7 @@ def show(
     predictions: Path | None = None,
     image_root: Path | None = None,
     gif: bool = False,
+    progress: bool = False,
 ) -> list[Path]:
     """Write frame pictures and the log overview for `log_id`; returns the paths written.
 
@@ -196,6 +188,7 @@ def show(
         predictions: a predictions.parquet to show beside the ground truth (pairs only).
         image_root: where camera image paths are relative to (default: the prepared dataset's root).
         gif: also assemble the frame pictures into `<log_id>.gif`.
+        progress: show a progress bar over frames.
     """
     src = _open(data, image_root)
     if log_id not in src.manifest["logs"] or src.manifest["logs"][log_id]["status"] != "ok":
@@ -224,7 +217,7 @@ def show(
     if bad:
         raise UsageError(f"log {log_id} has frames 0-{len(keys) - 1}, not {bad[0]}")
     written = []
-    for f in chosen:
+    for f in tqdm(chosen, desc="show", unit="frame", disable=not progress):
         images = [(c["name"], src.image_root / c["image_path"]) for c in cams[f] if c["image_path"]]
         images = [(n, p) for n, p in images if p.is_file()]
         path = Path(out) / f"{log_id}_{f:04d}.png"

@@ -20,6 +20,7 @@ import numpy as np
 import pyarrow.parquet as pq
 from matplotlib.lines import Line2D
 from PIL import Image
+from tqdm import tqdm
 
 from exelmap.data.dataset import read_manifest
 from exelmap.errors import UsageError

@@ -45,6 +45,7 @@ def run(preset: str, image: tuple[int, int] | None, batch: int, device: str, bf1
         torch.randn(batch, m, 3, cfg.num_points, 3) * 10,
         torch.randint(0, 3, (batch, m, 2)),
         torch.ones(batch, m, dtype=torch.bool),
+        torch.randint(0, 2, (batch, m)),
     ).to(device)
     targets = [
         Target(

@@ -23,6 +23,7 @@ from torch.utils.data import DataLoader
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from exelmap.data.prepare import prepare
+from exelmap.demo import DEMO_MODEL_OVERRIDES, DEMO_TRAINING
 from exelmap.model.config import PRESETS
 from exelmap.model.data import FrameDataset, collate
 from exelmap.model.train import TrainConfig, train
@@ -59,6 +60,17 @@ def main() -> None:
         print(
             f"map-only samples ({len(maps)} frames): {single:.0f} frames/s per core (no collate), "
             f"{frames_per_s(maps, 0):.0f} frames/s through DataLoader + collate, batch 4"
+        )
+        # The demo's training samples: online prior changes and BEV cell targets (two-stage query selection).
+        demo = replace(tiny, **DEMO_MODEL_OVERRIDES)
+        online = (DEMO_TRAINING.augment_drop, DEMO_TRAINING.augment_move, DEMO_TRAINING.augment_undo)
+        augmented = FrameDataset(root / "pairs", demo, load_images=False, augment=online)
+        start = time.perf_counter()
+        for i in range(len(augmented)):
+            augmented[i]
+        print(
+            f"map-only samples with online prior changes {online} and BEV cell targets "
+            f"({demo.bev_h}x{demo.bev_w}): {len(augmented) / (time.perf_counter() - start):.0f} frames/s per core"
         )
         with_images = FrameDataset(root / "pairs", tiny)
         for workers in (0, 2):

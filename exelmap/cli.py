@@ -250,6 +250,15 @@ def train(
     ] = None,
     workers: Annotated[int, typer.Option(help="DataLoader worker processes.")] = 0,
     skip_missing: Annotated[bool, typer.Option(help="Drop frames whose images are missing.")] = False,
+    augment_drop: Annotated[
+        float, typer.Option(help="Chance that each unchanged prior crossing is dropped (online insertion).")
+    ] = 0.0,
+    augment_move: Annotated[
+        float, typer.Option(help="Chance that each unchanged prior crossing is moved along its road (online change).")
+    ] = 0.0,
+    augment_undo: Annotated[
+        float, typer.Option(help="Chance that each of the pairs' own changes is undone in a training sample.")
+    ] = 0.0,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its last checkpoint.")] = False,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
@@ -268,6 +277,9 @@ def train(
         checkpoint_every=checkpoint_every,
         num_workers=workers,
         skip_missing=skip_missing,
+        augment_drop=augment_drop,
+        augment_move=augment_move,
+        augment_undo=augment_undo,
     )
     result = run(
         data,
@@ -408,9 +420,9 @@ def demo(
     ] = Path("exelmap-demo"),
     logs: Annotated[
         int, typer.Option(help="Generated AV2-layout logs (a quarter held out, an eighth with real changes).")
-    ] = 8,
+    ] = 16,
     seed: Annotated[int, typer.Option(help="Seed of the whole demo (same seed, same output).")] = 0,
-    steps: Annotated[int, typer.Option(help="Training steps of the tiny network.")] = 1500,
+    steps: Annotated[int, typer.Option(help="Training steps of the tiny network.")] = 3000,
     no_train: Annotated[bool, typer.Option(help="Stop after making the pairs (a scale generator).")] = False,
     no_images: Annotated[bool, typer.Option(help="Do not render camera images (implies --no-train).")] = False,
     workers: Annotated[int, typer.Option(help="Processes for prepare and synth.")] = 1,
@@ -419,7 +431,7 @@ def demo(
         typer.Option(
             "--set",
             help="Override a tiny model config field, KEY=VALUE "
-            "(default prior_mode=queries num_queries=40; "
+            "(default prior_mode=queries num_queries=40 selected_queries=10; "
             "--set prior_mode=cross_attention for ExelMap's own).",
         ),
     ] = None,

@@ -6,9 +6,10 @@
 2. `prepare` each split;
 3. `synth propose` (crossing proposals, accepted as if reviewed) and `synth` (random crossing deletions plus the
    proposals as manual insertions) for train and val; `synth tbv` for the test logs' real changes;
-4. `train` the `tiny` network on train, by default with the prior elements as decoder queries
-   (`DEMO_MODEL_OVERRIDES`): within a few CPU minutes this variant learns deletion detection on held-out towns,
-   while ExelMap's cross-attention variant (`model_overrides={}`) does not yet (docs/benchmarks.md);
+4. `train` the `tiny` network on train with online prior changes (`DEMO_TRAINING`), by default with the prior
+   elements as decoder queries and two-stage query selection (`DEMO_MODEL_OVERRIDES`): within a few CPU minutes
+   this variant learns deletion detection on held-out towns, while ExelMap's cross-attention variant
+   (`model_overrides={}`) does not yet (docs/benchmarks.md);
 5. `predict` on val and test, and the pass-through baseline;
 6. `evaluate` both against val's and test's labels;
 7. `show` a few frames with changes (cameras, prior, change map and updated map, ground truth and prediction).
@@ -52,7 +53,8 @@ class DemoSummary:
         return self.out / "pairs" / "val"
 
 
-DEMO_MODEL_OVERRIDES: dict[str, object] = {"prior_mode": "queries", "num_queries": 40}
+DEMO_MODEL_OVERRIDES: dict[str, object] = {"prior_mode": "queries", "num_queries": 40, "selected_queries": 10}
+DEMO_TRAINING = TrainConfig(lr=1e-3, warmup_steps=100, augment_drop=0.2, augment_move=0.1, augment_undo=0.5)
 
 
 def split_sizes(logs: int) -> dict[str, int]:
@@ -96,9 +98,10 @@ def format_comparison(reports: dict[str, Report]) -> str:
 
 def run_demo(
     out: Path,
-    logs: int = 8,
+    logs: int = 16,
     seed: int = 0,
-    train_steps: int = 1500,
+    train_steps: int = 3000,
+    changes_per_log: int = 1,
     no_train: bool = False,
     images: bool = True,
     workers: int = 1,
@@ -112,6 +115,8 @@ def run_demo(
         logs: generated logs in all.
         seed: seed of everything; log i uses seed `seed * 100003 + i`.
         train_steps: training steps of the `tiny` network.
+        changes_per_log: synthetic crossing changes of each kind per train / val log (random deletions, and
+            proposals accepted as manual insertions); one of each leaves about a third of the frames unchanged.
         no_train: stop after the pairs are made.
         images: render camera images (training needs them).
         workers: processes for prepare and synth.
@@ -137,11 +142,11 @@ def run_demo(
     for split in ("train", "val"):
         if sizes[split]:
             edits = out / "edits" / f"{split}.geojson"
-            propose(out / "dataset" / split, edits, per_log=2, seed=seed, progress=progress)
+            propose(out / "dataset" / split, edits, per_log=changes_per_log, seed=seed, progress=progress)
             summary.synth[split] = synthesize(
                 out / "dataset" / split,
                 out / "pairs" / split,
-                SynthConfig(seed=seed, deletions_per_log=2),
+                SynthConfig(seed=seed, deletions_per_log=changes_per_log),
                 edits=[edits],
                 workers=workers,
                 progress=progress,
@@ -160,9 +165,7 @@ def run_demo(
         out / "pairs" / "train",
         out / "run",
         replace(PRESETS["tiny"], **overrides),
-        TrainConfig(
-            steps=train_steps, lr=1e-3, warmup_steps=100, seed=seed, checkpoint_every=max(100, train_steps // 5)
-        ),
+        replace(DEMO_TRAINING, steps=train_steps, seed=seed, checkpoint_every=max(100, train_steps // 5)),
         progress=progress,
     )
     for split in ("val", "test"):

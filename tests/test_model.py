@@ -13,7 +13,7 @@ from av2.geometry.camera.pinhole_camera import PinholeCamera
 
 from exelmap.data.cameras import RING_CAMERAS
 from exelmap.model.config import PRESETS, ModelConfig
-from exelmap.model.geometry import project_to_cameras
+from exelmap.model.geometry import bev_cell_centers, bev_cell_targets, project_to_cameras
 from exelmap.model.losses import Target, layer_losses, match, sigmoid_focal, total_loss
 from exelmap.model.network import ModelInputs, build_model, load_model, outputs_to_elements, save_model
 from exelmap.model.prior_encoder import PriorEncoder
@@ -47,6 +47,7 @@ def inputs(cfg: ModelConfig, b: int = 2, n: int = 7, m: int = 5, seed: int = 0) 
         prior_points=torch.randn(b, m, 3, cfg.num_points, 3, generator=g) * 10,
         prior_types=torch.randint(0, 3, (b, m, 2), generator=g),
         prior_mask=torch.ones(b, m, dtype=torch.bool),
+        prior_kind=torch.randint(0, 2, (b, m), generator=g),
     )
 
 
@@ -77,8 +78,10 @@ def check_outputs(outputs: list[dict], cfg: ModelConfig, b: int) -> None:
         "insert": (b, q),
         "delete": (b, q),
     }
+    if cfg.selected_queries:
+        assert tuple(outputs[0]["cells"].shape) == (b, cfg.bev_h * cfg.bev_w, cfg.num_classes)
     for out in outputs:
-        assert {k: tuple(v.shape) for k, v in out.items()} == shapes
+        assert {k: tuple(v.shape) for k, v in out.items() if k != "cells"} == shapes
         assert all(torch.isfinite(v).all() for v in out.values())
     c, left, right = outputs[-1]["points"].unbind(2)
     assert torch.allclose(left + right, 2 * c, atol=1e-4)  # left = c + o, right = c − o
@@ -141,7 +144,9 @@ def test_empty_prior_and_ablations_run() -> None:
     for cfg in (
         TINY,
         replace(TINY, prior_mode="none"),
-        replace(TINY, prior_mode="queries"),
+        replace(TINY, prior_mode="queries", num_queries=40),
+        replace(TINY, prior_mode="queries", num_queries=40, selected_queries=10),
+        replace(TINY, selected_queries=10),
         replace(TINY, double_cross_attention=False),
     ):
         model = build_model(cfg).eval()
@@ -154,12 +159,93 @@ def test_empty_prior_and_ablations_run() -> None:
     assert all(layer.prior is not None for layer in single.bev_encoder.layers)
 
 
+def test_bev_cell_targets_cover_the_elements() -> None:
+    cfg = TINY  # 25 x 25 cells of 2 m over ±25 m
+    # A crossing 4 m along x (x in [1, 5]) and 6 m across (y in [-3, 3]); a lane along x (x in [-20, -11]) at y 10-13.
+    crossing = np.zeros((3, 10, 3))
+    crossing[0, :, 1] = crossing[1, :, 1] = crossing[2, :, 1] = np.linspace(-3, 3, 10)
+    crossing[0, :, 0], crossing[1, :, 0], crossing[2, :, 0] = 3.0, 5.0, 1.0
+    lane = np.zeros((3, 10, 3))
+    lane[:, :, 0] = np.linspace(-20, -11, 10)
+    lane[0, :, 1], lane[1, :, 1], lane[2, :, 1] = 11.5, 13.0, 10.0
+    cells = bev_cell_targets(np.stack([crossing, lane]), np.array([1, 0]), cfg).reshape(2, 25, 25)
+    centers = bev_cell_centers(cfg).numpy().reshape(25, 25, 2)
+    x, y = centers[..., 0], centers[..., 1]
+    # Cells whose square meets the element's rectangle (closed squares: a shared edge counts).
+    assert np.array_equal(cells[1] > 0, (np.abs(x - 3) <= 2 + 1) & (np.abs(y) <= 3 + 1))
+    assert np.array_equal(cells[0] > 0, (x >= -21) & (x <= -10) & (y >= 9) & (y <= 14))
+    assert bev_cell_targets(np.zeros((0, 3, 10, 3)), np.zeros(0, int), cfg).sum() == 0
+
+
+def test_selected_queries_start_at_the_top_cells_and_learn() -> None:
+    torch.manual_seed(0)
+    cfg = replace(TINY, prior_mode="queries", num_queries=40, selected_queries=10)
+    model = build_model(cfg)
+    # Peak the cell head at chosen central cells (the moved shapes stay inside the field of view): lanes at row 12,
+    # crossings at row 13, columns 10-14.
+    chosen = {0: [12 * 25 + c for c in range(10, 15)], 1: [13 * 25 + c for c in range(10, 15)]}
+    peak = torch.full((cfg.bev_h * cfg.bev_w, 2), -10.0)
+    for k, index in chosen.items():
+        peak[index, k] = 10.0 + torch.arange(5.0, 0, -1)
+    hook = model.decoder.cell_cls.register_forward_hook(lambda module, args, out: out * 0 + peak)
+    outputs = model(inputs(cfg, b=2, m=0))
+    check_outputs(outputs, cfg, 2)
+    # The regression heads start at zero, so the first layer's centerlines are the moved reference shapes.
+    start = outputs[0]["points"][:, -10:, 0, :, :2].mean(2)
+    centers = bev_cell_centers(cfg)
+    assert torch.allclose(start, centers[chosen[0] + chosen[1]].expand(2, -1, -1), atol=1e-4)
+    # A prior crossing over the best crossing cell (x 2, y -4) takes it and its neighbours out of the selection;
+    # a prior lane there (sample 1) does not.
+    x = inputs(cfg, b=2, m=1)
+    square = torch.tensor([[1.0, -5.0], [3.0, -5.0], [3.0, -3.0], [1.0, -3.0]])
+    x.prior_points[:] = 0
+    x.prior_points[:, 0, 1, :, :2] = torch.linspace(0, 1, 10)[:, None] * (square[1] - square[0]) + square[0]
+    x.prior_points[:, 0, 2, :, :2] = torch.linspace(0, 1, 10)[:, None] * (square[2] - square[3]) + square[3]
+    x.prior_kind[:] = torch.tensor([[1], [0]])
+    with torch.no_grad():
+        start = model(x)[0]["points"][:, -5:, 0, :, :2].mean(2)
+    near = (start[0, :, None] - centers[None, [13 * 25 + c for c in (9, 10, 11)]]).abs().amax(-1).min(-1).values
+    assert torch.all(near > 1.0)
+    assert torch.allclose(start[1], centers[chosen[1]], atol=1e-4)
+    hook.remove()
+    # Prior slots without a prior element are padding: never a detection, and they change nothing else.
+    x = inputs(cfg, b=1, m=4)
+    x.prior_mask[:, 2:] = False
+    trimmed = ModelInputs(**{k: v[:, :2] if k.startswith("prior_") else v for k, v in x.__dict__.items()})
+    model.eval()
+    with torch.no_grad():
+        padded, short = model(x), model(trimmed)
+    assert all(torch.all(out["logits"][:, 2:30] == -1e4) for out in padded)
+    assert torch.allclose(padded[-1]["logits"][:, 30:], short[-1]["logits"][:, 30:], atol=1e-4)
+    loss, terms = total_loss(model(inputs(cfg, b=2, m=4)), targets_with_cells(cfg), cfg)
+    assert terms["bev"] > 0
+    loss.backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.decoder.cell_cls.parameters())
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.decoder.cell_content.parameters())
+
+
+def targets_with_cells(cfg: ModelConfig) -> list[Target]:
+    out = []
+    for t in targets():
+        painted = t.change != 2
+        cells = bev_cell_targets(t.points[painted].numpy(), t.kind[painted].numpy(), cfg)
+        out.append(replace(t, cells=torch.from_numpy(cells)))
+    return out
+
+
 def test_prior_order_does_not_matter() -> None:
     torch.manual_seed(0)
     model = build_model(TINY).eval()
     x = inputs(TINY, b=1, m=6)
     perm = torch.tensor([3, 0, 5, 1, 4, 2])
-    y = ModelInputs(**{**x.__dict__, "prior_points": x.prior_points[:, perm], "prior_types": x.prior_types[:, perm]})
+    y = ModelInputs(
+        **{
+            **x.__dict__,
+            "prior_points": x.prior_points[:, perm],
+            "prior_types": x.prior_types[:, perm],
+            "prior_kind": x.prior_kind[:, perm],
+        }
+    )
     with torch.no_grad():
         a, b = model(x)[-1], model(y)[-1]
     for key in a:
@@ -171,6 +257,7 @@ def test_prior_order_does_not_matter() -> None:
             "prior_points": torch.cat([x.prior_points, torch.randn(1, 2, 3, 10, 3)], 1),
             "prior_types": torch.cat([x.prior_types, torch.zeros(1, 2, 2, dtype=torch.long)], 1),
             "prior_mask": torch.cat([x.prior_mask, torch.zeros(1, 2, dtype=torch.bool)], 1),
+            "prior_kind": torch.cat([x.prior_kind, torch.ones(1, 2, dtype=torch.long)], 1),
         }
     )
     with torch.no_grad():
@@ -216,7 +303,7 @@ def test_matcher_on_hand_made_costs() -> None:
     )
 
 
-def test_focal_losses_are_normalised_by_matched_targets() -> None:
+def test_losses_are_normalised_by_matched_targets() -> None:
     cfg = TINY
     q = cfg.num_queries
     out = {
@@ -239,11 +326,9 @@ def test_focal_losses_are_normalised_by_matched_targets() -> None:
         cls_target[0, :n, 0] = 1  # ties: the solver matches the first queries
         expected = cfg.w_cls * sigmoid_focal(out["logits"], cls_target, 0.25, 2.0).sum() / max(1, n)
         assert torch.isclose(losses["cls"], expected), n
-        ins = torch.zeros(1, q)
-        ins[0, :n] = 1
-        assert torch.isclose(
-            losses["insert"], cfg.w_change * sigmoid_focal(out["insert"], ins, 0.25, 2.0).sum() / max(1, n)
-        )
+        # Change heads: cross-entropy over all queries (logits 0: log 2 each), divided by the matched count.
+        assert torch.isclose(losses["insert"], torch.tensor(cfg.w_change * q * math.log(2) / max(1, n)))
+        assert torch.isclose(losses["delete"], torch.tensor(cfg.w_change * q * math.log(2) / max(1, n)))
 
 
 def test_save_load_round_trip(tmp_path: Path) -> None:

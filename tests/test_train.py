@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import shapely
 import torch
 from torch.utils.data import DataLoader
 from typer.testing import CliRunner
@@ -76,6 +77,62 @@ def test_dataset_samples_and_loader(pairs: Path) -> None:
     assert maps_only[0].images is None and len(maps_only) == 64
 
 
+def test_online_prior_changes_keep_prior_and_target_consistent(pairs: Path) -> None:
+    base = FrameDataset(pairs, TINY, load_images=False)
+    aug = FrameDataset(pairs, TINY, load_images=False, augment=(0.4, 0.4, 0.0), seed=3)
+    dropped = moved = 0
+    for f in range(len(base)):
+        b, a = base.maps(f), aug.maps(f)
+        t0 = len(b.target_ids)
+        # Elements of the pairs keep their place; lanes and changed elements keep their labels.
+        assert np.array_equal(a.target_ids[:t0], b.target_ids) and np.array_equal(a.target_points[:t0], b.target_points)
+        touched = a.target_change[:t0] != b.target_change
+        assert np.all(b.target_change[touched] == 0) and np.all(b.target_kind[touched] == 1)
+        assert np.all(a.target_change[:t0][touched] == 1)
+        # Made elements are deleted crossings (id -1) inside the field of view, clear of every other crossing.
+        made = a.target_points[t0:]
+        assert np.all(a.target_ids[t0:] == -1) and np.all(a.target_change[t0:] == 2) and np.all(a.target_kind[t0:] == 1)
+        assert np.all(np.abs(made[..., :2]) <= 25.0)
+        polys = shapely.polygons(np.concatenate([a.target_points[:, 1, :, :2], a.target_points[:, 2, ::-1, :2]], 1))
+        crossing = np.nonzero(a.target_kind == 1)[0]
+        for k in range(t0, len(a.target_ids)):
+            others = crossing[crossing != k]
+            assert shapely.distance(polys[k], polys[others]).min() >= 1.0 - 1e-9
+        # The prior is the target without its insertions: deleted (moved) crossings sit where the target has them.
+        assert len(a.prior_ids) == int(np.sum(a.target_change != 1))
+        prior_xy = {tuple(np.round(p[0, 0, :2], 6)) for p in a.prior_points}
+        assert all(tuple(np.round(p[0, 0, :2], 6)) in prior_xy for p in made)
+        dropped += int(touched.sum()) - len(made)
+        moved += len(made)
+    assert dropped > 10 and moved > 5
+    # The draws come from (seed, epoch, frame).
+    again = FrameDataset(pairs, TINY, load_images=False, augment=(0.4, 0.4, 0.0), seed=3)
+    assert all(np.array_equal(again.maps(f).target_change, aug.maps(f).target_change) for f in range(len(base)))
+    again.epoch = 1
+    assert any(len(again.maps(f).target_ids) != len(aug.maps(f).target_ids) for f in range(len(base)))
+    # With drop = 1 no unchanged crossing is left in any prior.
+    all_dropped = FrameDataset(pairs, TINY, load_images=False, augment=(1.0, 0.0, 0.0))
+    for f in range(len(base)):
+        m = all_dropped.maps(f)
+        assert not np.any((m.target_kind == 1) & (m.target_change == 0))
+
+
+def test_undoing_every_change_gives_prior_equal_to_target(pairs: Path) -> None:
+    base = FrameDataset(pairs, TINY, load_images=False)
+    undone = FrameDataset(pairs, TINY, load_images=False, augment=(0.0, 0.0, 1.0))
+    changed = 0
+    for f in range(len(base)):
+        b, u = base.maps(f), undone.maps(f)
+        changed += int(np.count_nonzero(b.target_change))
+        assert not np.any(u.target_change)
+        assert u.target_ids.tolist() == b.target_ids[b.target_change != 2].tolist()  # deleted ones are gone
+        order_p, order_t = np.argsort(u.prior_ids), np.argsort(u.target_ids)
+        assert np.array_equal(u.prior_ids[order_p], u.target_ids[order_t])
+        assert np.allclose(u.prior_points[order_p], u.target_points[order_t])
+        assert np.array_equal(u.prior_kind[order_p], u.target_kind[order_t])
+    assert changed > 20
+
+
 def test_missing_images_are_named_or_skipped(pairs: Path, tmp_path: Path) -> None:
     ds = FrameDataset(pairs, TINY)
     victim = ds.image_root / ds.cameras[5][2]["image_path"]
@@ -109,7 +166,7 @@ def test_tiny_model_overfits_and_change_heads_reach_the_labels(pairs: Path) -> N
         torch.nn.utils.clip_grad_norm_(model.parameters(), 35)
         opt.step()
         losses.append(float(loss.detach()))
-    assert losses[-1] < losses[0] / 10
+    assert losses[-1] < losses[0] / 8
     model.eval()
     with torch.no_grad():
         out = model(inputs)[-1]

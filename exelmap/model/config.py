@@ -39,6 +39,10 @@ class ModelConfig:
         encoder_layers: BEV encoder layers.
         decoder_layers: map decoder layers.
         num_queries: learnable lane-segment queries.
+        selected_queries: the last this many queries take their reference position (and a content term) from
+            the BEV cells a per-cell class head scores highest, split evenly over the classes: two-stage query
+            selection (Deformable DETR, DINO), trained with a focal loss on the cells the current map's elements
+            cover (`w_bev`). 0: all queries are learned embeddings (LaneSegNet).
         lane_ref_points: reference points per boundary for lane attention.
         lane_points_per_ref: sampling points per reference point and head (LaneSegNet: 16 refs × 2 = 32).
         num_points: points per polyline.
@@ -55,7 +59,8 @@ class ModelConfig:
         change_hidden: hidden width of the insertion / deletion heads.
         dropout: dropout in attention blocks and change heads.
         loss weights: `w_cls` (focal class), `w_reg` (L1 on 90 values), `w_type` (each boundary type),
-            `w_topo` (topology), `w_change` (each change head); `focal_alpha`, `focal_gamma`.
+            `w_topo` (topology), `w_change` (each change head), `w_bev` (BEV cells, with `selected_queries`);
+            `focal_alpha`, `focal_gamma`.
         match_cls, match_reg: Hungarian matching cost weights (focal class cost, L1 geometry cost).
     """
 
@@ -77,6 +82,7 @@ class ModelConfig:
     encoder_layers: int = 3
     decoder_layers: int = 6
     num_queries: int = 200
+    selected_queries: int = 0
     lane_ref_points: int = 8
     lane_points_per_ref: int = 2
     num_points: int = 10
@@ -95,6 +101,7 @@ class ModelConfig:
     w_type: float = 0.1
     w_topo: float = 5.0
     w_change: float = 1.5
+    w_bev: float = 1.0
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
     match_cls: float = 1.5
@@ -109,8 +116,17 @@ class ModelConfig:
             raise ValueError(f"fpn_channels ({self.fpn_channels}) must equal dim ({self.dim})")
         if self.dim % self.heads or self.dim % self.prior_heads:
             raise ValueError(f"dim {self.dim} must be divisible by heads {self.heads} and prior_heads")
-        if self.prior_mode == "queries" and self.max_prior_elements > self.num_queries:
-            raise ValueError("prior_mode 'queries' needs max_prior_elements <= num_queries")
+        if self.selected_queries < 0 or self.selected_queries % self.num_classes:
+            raise ValueError(f"selected_queries must be a multiple of num_classes, got {self.selected_queries}")
+        free = self.num_queries - self.selected_queries
+        if free < 0:
+            raise ValueError("selected_queries must be <= num_queries")
+        if self.prior_mode == "queries" and (
+            self.max_prior_elements > free or self.max_prior_elements >= self.num_queries
+        ):
+            raise ValueError(
+                "prior_mode 'queries' needs max_prior_elements <= num_queries - selected_queries and < num_queries"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -23,7 +23,9 @@ from torchvision.io import decode_jpeg, read_file
 from exelmap.data.dataset import PairsDataset, PreparedDataset
 from exelmap.errors import DataError, UsageError
 from exelmap.eval.predictions import FrameElements, frame_elements_from_lists
+from exelmap.model.augment import FrameMaps, augment_frame
 from exelmap.model.config import ModelConfig
+from exelmap.model.geometry import bev_cell_targets
 from exelmap.model.losses import Target
 from exelmap.model.network import ModelInputs
 
@@ -46,6 +48,7 @@ class Sample:
     ego_SE3_cam: Tensor  # (N, 4, 4)
     prior_points: Tensor  # (M, 3, P, 3)
     prior_types: Tensor  # (M, 2)
+    prior_kind: Tensor  # (M,)
     target: Target
 
 
@@ -63,6 +66,9 @@ class FrameDataset(Dataset):
         logs: only these logs (default all).
         load_images: decode camera images (False: map-only samples, e.g. for benchmarks).
         skip_missing: drop frames whose images are missing (counted in `skipped`) instead of raising.
+        augment: `(drop, move, undo)` chances of online prior changes (`exelmap.model.augment`), for training
+            only; the draws come from `(seed, epoch, frame)`, with `epoch` set by the training loop.
+        seed: seed of the online prior changes.
     """
 
     def __init__(
@@ -73,8 +79,11 @@ class FrameDataset(Dataset):
         logs: list[str] | None = None,
         load_images: bool = True,
         skip_missing: bool = False,
+        augment: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        seed: int = 0,
     ) -> None:
         self.config = config
+        self.augment, self.seed, self.epoch = augment, seed, 0
         self.pairs = PairsDataset(pairs)
         if self.pairs.num_points != config.num_points:
             raise UsageError(
@@ -84,13 +93,14 @@ class FrameDataset(Dataset):
         if image_root is None and load_images:
             image_root = PreparedDataset(Path(self.pairs.manifest["data"])).root
         self.image_root = Path(image_root) if image_root is not None else None
-        keys, cameras, priors, targets, topologies = [], [], [], [], []
+        keys, cameras, priors, prior_ids, targets, topologies = [], [], [], [], [], []
         for log_id in logs or self.pairs.log_ids():
             table = self.pairs.frames(log_id, ["log_id", "timestamp_ns", "cameras", "prior", "target"])
             where = str(self.pairs.path / "frames" / f"{log_id}.parquet")
             keys += list(zip(table["log_id"].to_pylist(), table["timestamp_ns"].to_pylist(), strict=True))
             cameras += table["cameras"].to_pylist()
             priors.append(frame_elements_from_lists(table["prior"], config.num_points, where, truth=True))
+            prior_ids.append(_element_ids(table["prior"]))
             target = frame_elements_from_lists(table["target"], config.num_points, where, truth=True)
             targets.append(target)
             successors = dict(
@@ -102,6 +112,7 @@ class FrameDataset(Dataset):
             topologies.append((target, _element_ids(table["target"]), successors))
         self.keys, self.cameras = keys, cameras
         self.prior = FrameElements.concatenate_frames(priors)
+        self.prior_ids = np.concatenate(prior_ids) if prior_ids else np.zeros(0, np.int64)
         self.target = FrameElements.concatenate_frames(targets)
         self.target_ids = np.concatenate([t[1] for t in topologies]) if topologies else np.zeros(0, np.int64)
         self.successors: list[dict[int, list[int]]] = []
@@ -141,33 +152,53 @@ class FrameDataset(Dataset):
     def frame(self, i: int) -> int:
         return int(self.index[i]) if self.load_images else i
 
+    def maps(self, f: int) -> FrameMaps:
+        """Frame `f`'s prior and target, with the online prior changes of the current epoch when augmenting."""
+        pa_, pb = self.prior.frame_offsets[f], self.prior.frame_offsets[f + 1]
+        ta, tb = self.target.frame_offsets[f], self.target.frame_offsets[f + 1]
+        maps = FrameMaps(
+            prior_points=self.prior.points[pa_:pb],
+            prior_types=np.stack([self.prior.left_type[pa_:pb], self.prior.right_type[pa_:pb]], -1).astype(np.int64),
+            prior_kind=self.prior.kind[pa_:pb],
+            prior_ids=self.prior_ids[pa_:pb],
+            target_points=self.target.points[ta:tb],
+            target_types=np.stack([self.target.left_type[ta:tb], self.target.right_type[ta:tb]], -1).astype(np.int64),
+            target_kind=self.target.kind[ta:tb],
+            target_change=self.change[ta:tb].astype(np.int64),
+            target_ids=self.target_ids[ta:tb],
+        )
+        if not any(c > 0 for c in self.augment):
+            return maps
+        rng = np.random.default_rng([self.seed, self.epoch, f])
+        return augment_frame(maps, *self.augment, (self.config.fov_x, self.config.fov_y), rng)
+
     def __getitem__(self, i: int) -> Sample:
         f = self.frame(i)
         cfg = self.config
-        pa_, pb = self.prior.frame_offsets[f], self.prior.frame_offsets[f + 1]
-        prior_points = self.prior.points[pa_:pb]
-        prior_types = np.stack([self.prior.left_type[pa_:pb], self.prior.right_type[pa_:pb]], -1)
+        maps = self.maps(f)
+        prior_points, prior_types, prior_kind = maps.prior_points, maps.prior_types, maps.prior_kind
         if len(prior_points) > cfg.max_prior_elements:  # keep the nearest to the ego
             dist = np.linalg.norm(prior_points[:, 0, :, :2], axis=-1).min(-1)
             near = np.sort(np.argsort(dist, kind="stable")[: cfg.max_prior_elements])
-            prior_points, prior_types = prior_points[near], prior_types[near]
-        ta, tb = self.target.frame_offsets[f], self.target.frame_offsets[f + 1]
-        ids = self.target_ids[ta:tb]
+            prior_points, prior_types, prior_kind = prior_points[near], prior_types[near], prior_kind[near]
+        painted = maps.target_change != 2  # the current map: what the cameras see
+        ids = maps.target_ids
         successors = self.successors[f]
         topology = np.zeros((len(ids), len(ids)), np.float32)
-        position = {int(e): k for k, e in enumerate(ids)}
+        position = {int(e): k for k, e in enumerate(ids) if e >= 0}
         for a, e in enumerate(ids.tolist()):
             for s in successors.get(e, ()):
                 if s in position:
                     topology[a, position[s]] = 1
         target = Target(
-            points=torch.from_numpy(self.target.points[ta:tb].astype(np.float32)),
-            kind=torch.from_numpy(self.target.kind[ta:tb].astype(np.int64)),
-            types=torch.from_numpy(
-                np.stack([self.target.left_type[ta:tb], self.target.right_type[ta:tb]], -1).astype(np.int64)
-            ),
-            change=torch.from_numpy(self.change[ta:tb].astype(np.int64)),
+            points=torch.from_numpy(maps.target_points.astype(np.float32)),
+            kind=torch.from_numpy(maps.target_kind.astype(np.int64)),
+            types=torch.from_numpy(maps.target_types),
+            change=torch.from_numpy(maps.target_change),
             topology=torch.from_numpy(topology),
+            cells=None
+            if cfg.selected_queries == 0
+            else torch.from_numpy(bev_cell_targets(maps.target_points[painted], maps.target_kind[painted], cfg)),
         )
         cams = self.cameras[f]
         K = np.asarray([c["K"] for c in cams], np.float32).reshape(-1, 3, 3)
@@ -190,6 +221,7 @@ class FrameDataset(Dataset):
             torch.from_numpy(pose),
             torch.from_numpy(prior_points.astype(np.float32)),
             torch.from_numpy(prior_types.astype(np.int64)),
+            torch.from_numpy(prior_kind.astype(np.int64)),
             target,
         )
 
@@ -220,6 +252,7 @@ def collate(samples: list[Sample]) -> tuple[ModelInputs, list[Target], list[tupl
     prior_points = torch.zeros(b, m, 3, p, 3)
     prior_types = torch.zeros(b, m, 2, dtype=torch.long)
     prior_mask = torch.zeros(b, m, dtype=torch.bool)
+    prior_kind = torch.zeros(b, m, dtype=torch.long)
     images = None
     if samples and samples[0].images is not None:
         images = torch.zeros(b, n, *samples[0].images.shape[1:])
@@ -230,7 +263,8 @@ def collate(samples: list[Sample]) -> tuple[ModelInputs, list[Target], list[tupl
             images[i, :k] = s.images
         j = len(s.prior_points)
         prior_points[i, :j], prior_types[i, :j], prior_mask[i, :j] = s.prior_points, s.prior_types, True
+        prior_kind[i, :j] = s.prior_kind
     if images is None:
         images = torch.zeros(b, n, 3, 1, 1)
-    inputs = ModelInputs(images, K, pose, cam_mask, prior_points, prior_types, prior_mask)
+    inputs = ModelInputs(images, K, pose, cam_mask, prior_points, prior_types, prior_mask, prior_kind)
     return inputs, [s.target for s in samples], [s.key for s in samples]

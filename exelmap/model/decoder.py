@@ -6,13 +6,16 @@ the stale map (with `double_cross_attention`); feed-forward. After each layer th
 
 - class logits (lane, ped_crossing);
 - geometry by iterative refinement: the centerline (10 points × xyz, normalised, refined in inverse-sigmoid space
-  from the previous layer's) and an offset o (metres): left = c + o, right = c − o;
+  from the previous layer's) and an offset o (metres, refined additively from zero): left = c + o, right = c − o;
 - left / right boundary type (3-way each);
 - lane-segment topology (successor logits between queries);
 - the change heads: insertion and deletion, each Linear-ReLU-Dropout layers to one logit.
 
-With `prior_mode = "queries"` the prior elements instead initialise the first decoder queries (content from their
-tokens, reference centerline from their geometry), as Mind-the-Map / M3TR do.
+With `selected_queries` (two-stage query selection), a per-cell class head scores the BEV; the last queries start
+at the top cells of each class (the learned reference shape moved there) and add the cell's feature to their
+content. With `prior_mode = "queries"` the prior elements instead initialise the first decoder queries (content
+from their tokens, reference centerline and offset from their geometry), as Mind-the-Map / M3TR do; the first
+`max_prior_elements` slots without a prior element are padding (masked in self-attention, class logits −10⁴).
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from torch import Tensor, nn
 from exelmap.model.attention import DeformableAttention
 from exelmap.model.bev_encoder import FeedForward, PriorCrossAttention
 from exelmap.model.config import ModelConfig
-from exelmap.model.geometry import bev_location, denormalize, normalize
+from exelmap.model.geometry import bev_cell_centers, bev_location, cells_covered, denormalize, normalize
 
 
 def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
@@ -88,10 +91,17 @@ class DecoderLayer(nn.Module):
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
 
     def forward(
-        self, x: Tensor, pos: Tensor, bev_map: Tensor, ref: Tensor, prior: tuple[Tensor, Tensor] | None, cell: Tensor
+        self,
+        x: Tensor,
+        pos: Tensor,
+        bev_map: Tensor,
+        ref: Tensor,
+        prior: tuple[Tensor, Tensor] | None,
+        cell: Tensor,
+        padding: Tensor | None = None,
     ) -> Tensor:
         q = x + pos
-        x = self.norm1(x + self.self_attn(q, q, x, need_weights=False)[0])
+        x = self.norm1(x + self.self_attn(q, q, x, key_padding_mask=padding, need_weights=False)[0])
         x = self.norm2(x + self.lane_attn(x + pos, [bev_map], ref, cell))
         if self.prior is not None and prior is not None:
             x = self.prior(x, pos, *prior)
@@ -112,6 +122,10 @@ class MapDecoder(nn.Module):
         self.heads = nn.ModuleList(Heads(config) for _ in range(config.decoder_layers))
         if config.prior_mode == "queries":
             self.prior_query = nn.Linear(d, 2 * d)
+        if config.selected_queries:
+            self.cell_cls = nn.Linear(d, config.num_classes)
+            self.cell_content = nn.Linear(d, d)
+            nn.init.constant_(self.cell_cls.bias, -4.6)
 
     def forward(
         self,
@@ -119,17 +133,20 @@ class MapDecoder(nn.Module):
         prior: tuple[Tensor, Tensor] | None,
         prior_points: Tensor | None = None,
         prior_mask: Tensor | None = None,
+        prior_kind: Tensor | None = None,
     ) -> list[dict[str, Tensor]]:
         """Decode.
 
         Args:
             bev: `(B, bev_h · bev_w, D)` BEV features.
             prior: `(tokens (B, M+1, D), valid (B, M+1))` for the prior cross-attention, or None.
-            prior_points, prior_mask: `(B, M, 3, P, 3)` and `(B, M)`: for `prior_mode = "queries"` only.
+            prior_points, prior_mask, prior_kind: `(B, M, 3, P, 3)`, `(B, M)` and `(B, M)`: for
+                `prior_mode = "queries"` only.
 
         Returns:
             One dict per layer: `logits (B, Q, C)`, `points (B, Q, 3, P, 3)` (centerline, left, right; metres),
-            `types (B, Q, 2, T)`, `topology (B, Q, Q)`, `insert (B, Q)`, `delete (B, Q)`.
+            `types (B, Q, 2, T)`, `topology (B, Q, Q)`, `insert (B, Q)`, `delete (B, Q)`; with
+            `selected_queries` the first also holds the BEV cell logits `cells (B, bev_h · bev_w, C)`.
         """
         cfg = self.config
         b = bev.shape[0]
@@ -138,21 +155,36 @@ class MapDecoder(nn.Module):
         x, pos = embed.split(cfg.dim, -1)
         center = self.init_ref(pos).sigmoid().view(b, -1, cfg.num_points, 3)  # normalised centerline
         offset = torch.zeros_like(center)
+        cells = None
+        if cfg.selected_queries:
+            cells = self.cell_cls(bev)
+            covered = None
+            if cfg.prior_mode == "queries" and prior_points is not None and prior_points.shape[1]:
+                covered = torch.stack(
+                    [cells_covered(prior_points, prior_mask & (prior_kind == k), cfg) for k in range(cfg.num_classes)],
+                    -1,
+                )
+            x, center = self._selected_queries(bev, cells, covered, x, center)
         if cfg.prior_mode == "queries" and prior is not None:
-            x, pos, center = self._prior_queries(prior, prior_points, prior_mask, x, pos, center)
+            x, pos, center, offset = self._prior_queries(prior, prior_points, prior_mask, x, pos, center, offset)
         cross = prior if cfg.prior_mode == "cross_attention" and cfg.double_cross_attention else None
         cell = bev.new_tensor([[1.0 / cfg.bev_w, 1.0 / cfg.bev_h]])
+        padding = None  # prior slots without a prior element: not queries (no attention, never a detection)
+        if cfg.prior_mode == "queries" and prior_mask is not None:
+            padding = torch.zeros(b, cfg.num_queries, dtype=torch.bool, device=bev.device)
+            padding[:, : cfg.max_prior_elements] = True
+            padding[:, : prior_mask.shape[1]] = ~prior_mask
         outputs = []
         for layer, heads in zip(self.layers, self.heads, strict=True):
             ref = self._boundary_refs(center, offset)
-            x = layer(x, pos, bev_map, ref, cross, cell)
+            x = layer(x, pos, bev_map, ref, cross, cell, padding)
             reg = heads.reg(x).view(b, -1, 2, cfg.num_points, 3)
             center = (inverse_sigmoid(center.detach()) + reg[:, :, 0]).sigmoid()
-            offset = reg[:, :, 1]  # metres
+            offset = offset + reg[:, :, 1]  # metres
             c = denormalize(center, cfg)
             outputs.append(
                 {
-                    "logits": heads.cls(x),
+                    "logits": heads.cls(x) if padding is None else heads.cls(x).masked_fill(padding[..., None], -1e4),
                     "points": torch.stack([c, c + offset, c - offset], 2),
                     "types": heads.types(x).view(b, -1, 2, cfg.num_boundary_types),
                     "topology": heads.topo_src(x) @ heads.topo_dst(x).transpose(1, 2) / cfg.dim**0.5,
@@ -161,7 +193,31 @@ class MapDecoder(nn.Module):
                 }
             )
             offset = offset.detach()
+        if cells is not None:
+            outputs[0]["cells"] = cells
         return outputs
+
+    def _selected_queries(
+        self, bev: Tensor, cells: Tensor, covered: Tensor | None, x: Tensor, center: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """The last `selected_queries` queries move to the top-scoring cells of each class (see module doc); cells
+        `covered` `(B, HW, C)` by a prior element of the class (which has its own query) are not chosen."""
+        cfg = self.config
+        s = cfg.selected_queries
+        score = cells.detach()
+        if covered is not None:
+            score = score.masked_fill(covered, float("-inf"))
+        top = score.topk(s // cfg.num_classes, dim=1).indices  # (B, S / C, C)
+        index = top.transpose(1, 2).flatten(1)  # (B, S): class 0's cells, then class 1's, ...
+        feature = torch.gather(bev, 1, index[..., None].expand(-1, -1, bev.shape[-1]))
+        xy = bev_cell_centers(cfg, bev.device)[index]  # (B, S, 2) metres
+        cell = normalize(torch.cat([xy, torch.zeros_like(xy[..., :1])], -1), cfg)[..., :2]
+        shape = center[:, -s:]
+        xy_moved = shape[..., :2] - shape[..., :2].mean(2, keepdim=True) + cell[:, :, None]
+        moved = torch.cat([xy_moved, shape[..., 2:]], -1)
+        x = torch.cat([x[:, :-s], x[:, -s:] + self.cell_content(feature)], 1)
+        center = torch.cat([center[:, :-s], moved.clamp(0, 1)], 1)
+        return x, center
 
     def _boundary_refs(self, center: Tensor, offset: Tensor) -> Tensor:
         """`(B, Q, 2R, 2)` BEV reference locations on the left and right boundaries."""
@@ -171,14 +227,24 @@ class MapDecoder(nn.Module):
         return bev_location(torch.cat([left, right], 2), self.config).clamp(0, 1)
 
     def _prior_queries(
-        self, prior: tuple[Tensor, Tensor], points: Tensor, mask: Tensor, x: Tensor, pos: Tensor, center: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor]:
+        self,
+        prior: tuple[Tensor, Tensor],
+        points: Tensor,
+        mask: Tensor,
+        x: Tensor,
+        pos: Tensor,
+        center: Tensor,
+        offset: Tensor,
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The first M queries (where `mask` holds) take the prior elements' content, centerline and offset."""
         tokens = prior[0][:, 1:]  # without the null token
         m = tokens.shape[1]
         px, ppos = self.prior_query(tokens).split(self.config.dim, -1)
-        keep = mask[..., None]
-        x = torch.cat([torch.where(keep, px, x[:, :m]), x[:, m:]], 1)
-        pos = torch.cat([torch.where(keep, ppos, pos[:, :m]), pos[:, m:]], 1)
+
+        def put(prior_value: Tensor, value: Tensor) -> Tensor:
+            keep = mask.view(*mask.shape, *([1] * (value.dim() - 2)))
+            return torch.cat([torch.where(keep, prior_value, value[:, :m]), value[:, m:]], 1)
+
         prior_center = normalize(points[:, :, 0], self.config).clamp(0, 1)
-        center = torch.cat([torch.where(keep[..., None], prior_center, center[:, :m]), center[:, m:]], 1)
-        return x, pos, center
+        prior_offset = (points[:, :, 1] - points[:, :, 2]) / 2  # metres: left = c + o, right = c - o
+        return put(px, x), put(ppos, pos), put(prior_center, center), put(prior_offset, offset)

@@ -4,13 +4,18 @@
   `z_range`.
 - BEV grid: `bev_h` rows along ego x, `bev_w` columns along ego y. A BEV sampling location is `(column, row)`
   normalised to `[0, 1]`, i.e. `((y + fov_y) / 2 fov_y, (x + fov_x) / 2 fov_x)`, as `grid_sample` expects.
+- BEV cell targets: a cell belongs to an element when the element's outline (left boundary, right boundary
+  reversed) meets the cell's square.
 - Cameras: `cam_SE3_ego = inverse(ego_SE3_cam)`; a point projects to `K @ p_cam / z_cam` (pixels of the resized
   image), in front of the camera and inside the image; normalised by the image size.
 """
 
 from __future__ import annotations
 
+import numpy as np
+import shapely
 import torch
+from numpy.typing import NDArray
 from torch import Tensor
 
 from exelmap.model.config import ModelConfig
@@ -45,6 +50,44 @@ def bev_cell_centers(config: ModelConfig, device: torch.device | None = None) ->
     y = j * 2 * config.fov_y - config.fov_y
     gx, gy = torch.meshgrid(x, y, indexing="ij")
     return torch.stack([gx, gy], -1).reshape(-1, 2)
+
+
+def bev_cell_targets(
+    points: NDArray[np.floating], kind: NDArray[np.integer], config: ModelConfig
+) -> NDArray[np.float32]:
+    """`(num_classes, bev_h · bev_w)` 0/1: the cells (row-major, as `bev_cell_centers`) each class's elements
+    cover, from `(T, 3, P, 3)` ego-frame elements (centerline, left, right) and their `(T,)` classes."""
+    out = np.zeros((config.num_classes, config.bev_h * config.bev_w), np.float32)
+    if len(points) == 0:
+        return out
+    centers = bev_cell_centers(config).numpy().astype(np.float64)
+    hx, hy = config.fov_x / config.bev_h, config.fov_y / config.bev_w
+    cells = shapely.box(centers[:, 0] - hx, centers[:, 1] - hy, centers[:, 0] + hx, centers[:, 1] + hy)
+    rings = np.concatenate([points[:, 1, :, :2], points[:, 2, ::-1, :2], points[:, 1, :1, :2]], axis=1)
+    outlines = shapely.make_valid(shapely.polygons(rings.astype(np.float64)))
+    element, cell = shapely.STRtree(cells).query(outlines, predicate="intersects")
+    out[np.asarray(kind)[element], cell] = 1
+    return out
+
+
+def cells_covered(points: Tensor, mask: Tensor, config: ModelConfig) -> Tensor:
+    """`(B, bev_h · bev_w)` bool: cells whose centre lies inside one of the valid elements, or next to such a cell.
+
+    Args:
+        points: `(B, M, 3, P, 3)` elements (centerline, left, right), ego frame, metres.
+        mask: `(B, M)` bool, valid elements.
+    """
+    b = points.shape[0]
+    ring = torch.cat([points[:, :, 1, :, :2], points[:, :, 2].flip(2)[..., :2]], 2)  # (B, M, V, 2) outlines
+    a, z = ring, ring.roll(-1, dims=2)  # edges a → z
+    c = bev_cell_centers(config, points.device)
+    cx, cy = c[:, 0, None], c[:, 1, None]  # (HW, 1) against (B, M, 1, V)
+    ax, ay, zx, zy = (v[:, :, None] for v in (a[..., 0], a[..., 1], z[..., 0], z[..., 1]))
+    spans = (ay > cy) != (zy > cy)
+    x_cross = ax + (cy - ay) * (zx - ax) / torch.where(zy == ay, torch.ones_like(zy), zy - ay)
+    inside = ((spans & (cx < x_cross)).sum(-1) % 2 == 1) & mask[..., None]  # crossing-number test, (B, M, HW)
+    grid = inside.any(1).view(b, 1, config.bev_h, config.bev_w).float()
+    return torch.nn.functional.max_pool2d(grid, 3, stride=1, padding=1).view(b, -1) > 0
 
 
 def project_to_cameras(

@@ -10,8 +10,12 @@ Losses, for every decoder layer (auxiliary outputs) and summed:
 - geometry: L1 over the 90 values of matched queries / max(1, matched);
 - boundary types: cross-entropy of left and right types of matched queries (each weighted `w_type`);
 - topology: sigmoid focal loss on the successor logits between matched queries, averaged over those pairs;
-- insertion / deletion: sigmoid focal loss over all queries (matched ones take the target's `change` label,
-  unmatched ones "no change"), summed and divided by max(1, matched).
+- BEV cells (models with `selected_queries`, once, not per layer): sigmoid focal loss of the cell class logits
+  against `Target.cells`, summed and divided by max(1, covered cells);
+- insertion / deletion: binary cross-entropy over all queries (matched ones take the target's `change` label,
+  unmatched ones "no change"), summed and divided by max(1, matched). The evaluation flags a change where its
+  probability reaches 0.5, so the heads are trained calibrated: p = how likely the query is a changed element. (A
+  focal loss, as for the classes, holds every probability near its α-weighted equilibrium, about 0.3, below 0.5.)
 """
 
 from __future__ import annotations
@@ -37,6 +41,8 @@ class Target:
         types: `(T, 2)` long left / right boundary types.
         change: `(T,)` long, 0 unchanged, 1 inserted, 2 deleted.
         topology: `(T, T)` float successor adjacency (`[i, j] = 1`: j succeeds i), or None.
+        cells: `(num_classes, bev_h · bev_w)` 0/1 BEV cells covered by the current map's elements (the deleted
+            ones are not painted), for models with `selected_queries`; else None.
     """
 
     points: Tensor
@@ -44,6 +50,7 @@ class Target:
     types: Tensor
     change: Tensor
     topology: Tensor | None = None
+    cells: Tensor | None = None
 
 
 def sigmoid_focal(logits: Tensor, targets: Tensor, alpha: float, gamma: float) -> Tensor:
@@ -106,12 +113,8 @@ def layer_losses(out: dict[str, Tensor], targets: list[Target], config: ModelCon
         "reg": cfg.w_reg * (torch.stack(reg).sum() if reg else zero) / norm,
         "types": cfg.w_type * (torch.stack(types).sum() if types else zero) / norm,
         "topology": cfg.w_topo * (torch.stack(topo).mean() if topo else zero + out["topology"].sum() * 0),
-        "insert": cfg.w_change
-        * sigmoid_focal(out["insert"], ins_target, cfg.focal_alpha, cfg.focal_gamma).sum()
-        / norm,
-        "delete": cfg.w_change
-        * sigmoid_focal(out["delete"], del_target, cfg.focal_alpha, cfg.focal_gamma).sum()
-        / norm,
+        "insert": cfg.w_change * F.binary_cross_entropy_with_logits(out["insert"], ins_target, reduction="sum") / norm,
+        "delete": cfg.w_change * F.binary_cross_entropy_with_logits(out["delete"], del_target, reduction="sum") / norm,
     }
 
 
@@ -121,4 +124,18 @@ def total_loss(
     """Sum of all layers' losses, and the last layer's terms (floats) for logging."""
     per_layer = [layer_losses(out, targets, config) for out in outputs]
     total = sum(sum(terms.values()) for terms in per_layer)
-    return total, {k: float(v.detach()) for k, v in per_layer[-1].items()}
+    logged = {k: float(v.detach()) for k, v in per_layer[-1].items()}
+    if "cells" in outputs[0]:
+        bev = bev_loss(outputs[0]["cells"], targets, config)
+        total = total + bev
+        logged["bev"] = float(bev.detach())
+    return total, logged
+
+
+def bev_loss(cells: Tensor, targets: list[Target], config: ModelConfig) -> Tensor:
+    """Focal loss of the `(B, bev_h · bev_w, C)` cell logits against the targets' covered cells."""
+    if any(t.cells is None for t in targets):
+        raise ValueError("targets lack BEV cells: build samples with the model config that has selected_queries")
+    truth = torch.stack([t.cells for t in targets]).transpose(1, 2).to(cells)
+    focal = sigmoid_focal(cells, truth, config.focal_alpha, config.focal_gamma).sum()
+    return config.w_bev * focal / truth.sum().clamp(min=1)

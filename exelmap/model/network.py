@@ -39,6 +39,8 @@ class ModelInputs:
         prior_points: `(B, M, 3, P, 3)` stale-map elements (centerline, left, right), ego frame, metres.
         prior_types: `(B, M, 2)` long left / right boundary types.
         prior_mask: `(B, M)` bool, real prior elements.
+        prior_kind: `(B, M)` long element class (0 lane, 1 ped_crossing); the stale-map encoding does not use it
+            (ExelMap's tokens are points and boundary types), only the query selection of `selected_queries`.
     """
 
     images: Tensor
@@ -48,6 +50,7 @@ class ModelInputs:
     prior_points: Tensor
     prior_types: Tensor
     prior_mask: Tensor
+    prior_kind: Tensor
 
     def to(self, device: torch.device | str) -> ModelInputs:
         return ModelInputs(**{k: v.to(device) for k, v in self.__dict__.items()})
@@ -72,7 +75,7 @@ class ExelMap(nn.Module):
             prior = self.prior_encoder(inputs.prior_points, inputs.prior_types, inputs.prior_mask)
         bev_prior = prior if self.config.prior_mode == "cross_attention" else None
         bev = self.bev_encoder(feats, inputs.K, inputs.ego_SE3_cam, inputs.cam_mask, bev_prior)
-        return self.decoder(bev, prior, inputs.prior_points, inputs.prior_mask)
+        return self.decoder(bev, prior, inputs.prior_points, inputs.prior_mask, inputs.prior_kind)
 
 
 def build_model(config: ModelConfig, backbone_weights: Path | None = None) -> ExelMap:

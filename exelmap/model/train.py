@@ -61,6 +61,11 @@ class TrainConfig:
         num_workers: DataLoader worker processes.
         bf16: bf16 autocast on CUDA (ignored on CPU).
         skip_missing: drop frames with missing images instead of failing.
+        augment_drop: chance that each unchanged prior crossing of a training sample is dropped from its prior
+            (an online insertion; `exelmap.model.augment`).
+        augment_move: chance that each unchanged prior crossing is moved along its road in the prior (an online
+            insertion and deletion).
+        augment_undo: chance that each of the pairs' own changes is undone in a training sample.
     """
 
     epochs: int | None = None
@@ -78,6 +83,9 @@ class TrainConfig:
     num_workers: int = 0
     bf16: bool = True
     skip_missing: bool = False
+    augment_drop: float = 0.0
+    augment_move: float = 0.0
+    augment_undo: float = 0.0
 
 
 @dataclass
@@ -235,6 +243,12 @@ def train(
     config = config or TrainConfig()
     if config.epochs is None and config.steps is None:
         raise UsageError("give --epochs or --steps")
+    drop, move, undo = config.augment_drop, config.augment_move, config.augment_undo
+    if min(drop, move) < 0 or drop + move > 1 or not 0 <= undo <= 1:
+        raise UsageError(
+            f"augment_drop ({drop}) and augment_move ({move}) must be chances that sum to at most 1, "
+            f"augment_undo ({undo}) a chance"
+        )
     rank, world = _world()
     device = _device()
     out = Path(out)
@@ -252,7 +266,14 @@ def train(
         config = TrainConfig(**{**checkpoint["train_config"], "num_workers": config.num_workers})
 
     _seed(config.seed)
-    dataset = FrameDataset(pairs, model_config, image_root, skip_missing=config.skip_missing)
+    dataset = FrameDataset(
+        pairs,
+        model_config,
+        image_root,
+        skip_missing=config.skip_missing,
+        augment=(drop, move, undo),
+        seed=config.seed,
+    )
     if len(dataset) == 0:
         raise DataError("no frames to train on", path=pairs)
     model = build_model(model_config, backbone_weights if checkpoint is None else None).to(device)
@@ -320,6 +341,7 @@ def train(
     net.train()
     while step < total:
         order = epoch_order(len(dataset), config.seed, epoch, rank, world)
+        dataset.epoch = epoch  # the online prior changes of this epoch
         batches = _batches(order[position * config.batch_size :], config.batch_size)
         loader = DataLoader(
             dataset,

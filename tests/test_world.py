@@ -111,9 +111,9 @@ def test_demo_command_runs_the_whole_pipeline(tmp_path: Path) -> None:
 def test_demo_model_beats_the_pass_through_prior(tmp_path: Path) -> None:
     """Learning is shown, not assumed: the demo's trained model against the prior on held-out logs.
 
-    Measured with the defaults (16 logs, 3000 steps, seed 0) on 2026-12-12: SF type-agnostic mAcc 63.4 (pass-through
-    50.0), deletion mAcc 77.2, insertion mAcc 50.0 (not learnt yet), the same in two runs. The margins asserted
-    leave room for other machines' arithmetic.
+    Measured with the defaults (16 logs, 3000 steps, seed 0) on 2026-12-12: SF type-agnostic mAcc 62.7 (pass-through
+    50.0), deletion mAcc 75.8, insertion mAcc 50.0 (not learnt yet). The margins asserted leave room for other
+    machines' arithmetic.
     """
     from exelmap.demo import run_demo
 

@@ -6,8 +6,7 @@ After TbV's synthetic crossing insertion, placed where a reviewer would expect p
    leads into an intersection (an intersection approach) with weight 0.9, elsewhere on non-intersection lanes with
    weight 0.2; lanes inside intersections are not used.
 2. The crossing runs along the centerline's normal there, across the whole road: the normal line is cut by the
-   union of the nearby non-intersection lane polygons, and the piece through the waypoint, extended by U(0, 1) m at
-   both ends (paint reaches the kerb), is the crossing's span.
+   union of the nearby non-intersection lane polygons, and the piece through the waypoint is the crossing's span.
 3. Its width is drawn from N(3.5, 1) m, clipped to 2–4 m.
 4. It is rejected if its span is under 3 m, if it comes within 1 m of an existing crossing or another proposal
    (stricter than the IoU ≤ 0.05 that edits must meet), or if it is in no frame's field of view.
@@ -107,8 +106,6 @@ def propose_log(dataset: PreparedDataset, log_id: str, per_log: int, seed: int, 
         if span is None or span.length < 3.0:
             continue
         a, b = np.asarray(span.coords)[[0, -1]]
-        reach = (b - a) / span.length * rng.uniform(0.0, 1.0)
-        a, b = a - reach, b + reach
         xy = np.array([a - t * width / 2, b - t * width / 2, b + t * width / 2, a + t * width / 2])
         polygon = shapely.Polygon(xy)
         # Stricter than edit validation: a proposal keeps clear of every crossing, not just a small overlap.

@@ -251,7 +251,7 @@ class _Town:
 
     def _crossing(self, mid: np.ndarray, along: np.ndarray, n: int) -> None:
         """A crossing centred at `mid` over a road along `along` with `n` lanes per direction (both directions)."""
-        across = np.array([-along[1], along[0]]) * (n * self.config.lane_width + self.rng.uniform(0.0, 1.0))
+        across = np.array([-along[1], along[0]]) * (n * self.config.lane_width + self.rng.uniform(0.0, 0.5))
         width = float(np.clip(self.rng.normal(3.5, 0.6), 2.0, 4.5))
         e1, e2 = mid + along * width / 2, mid - along * width / 2
         self.crossings[self.new_id()] = (

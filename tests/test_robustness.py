@@ -5,7 +5,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-import os
 import signal
 import subprocess
 import sys
@@ -53,32 +52,19 @@ def test_prepare_and_synth_killed_anywhere_then_rerun_equal_a_clean_run(
     from exelmap.synth.pairs import synthesize
 
     synthesize(clean, tmp_path / "clean_pairs", progress=False)
-    out = tmp_path / "killed"
     exelmap = [sys.executable, "-m", "exelmap"]
-    kill_when([*exelmap, "prepare", "--root", str(many_logs), "--out", str(out), "--quiet"], out / "frames", shards)
-    for shard in out.rglob("*.parquet"):  # whatever a reader sees is complete
-        pq.read_table(shard)
-    done = subprocess.run(
-        [*exelmap, "prepare", "--root", str(many_logs), "--out", str(out), "--quiet"],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        env={**os.environ},
-    )
-    assert done.returncode == 0, done.stderr
-    assert files(out) == files(clean)
-    pairs = tmp_path / "killed_pairs"
-    kill_when([*exelmap, "synth", "--data", str(clean), "--out", str(pairs), "--quiet"], pairs / "frames", shards)
-    for shard in pairs.rglob("*.parquet"):
-        pq.read_table(shard)
-    done = subprocess.run(
-        [*exelmap, "synth", "--data", str(clean), "--out", str(pairs), "--quiet"],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-    )
-    assert done.returncode == 0, done.stderr
-    assert files(pairs) == files(tmp_path / "clean_pairs")
+    stages = [
+        (["prepare", "--root", str(many_logs)], tmp_path / "killed", clean),
+        (["synth", "--data", str(clean)], tmp_path / "killed_pairs", tmp_path / "clean_pairs"),
+    ]
+    for args, out, reference in stages:
+        cmd = [*exelmap, *args, "--out", str(out), "--quiet"]
+        kill_when(cmd, out / "frames", shards)
+        for shard in out.rglob("*.parquet"):  # whatever a reader sees is complete
+            pq.read_table(shard)
+        done = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+        assert files(out) == files(reference)
 
 
 GOOD = map_dict([straight_lane(1, 0, 20, successors=[2]), straight_lane(2, 20, 40)], [crossing(50, 10.0, -4.0, 4.0)])

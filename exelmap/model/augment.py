@@ -27,6 +27,7 @@ import shapely
 from numpy.typing import NDArray
 
 from exelmap.data.elements import PED_CROSSING
+from exelmap.eval.strategies import outlines
 
 MOVE_M = (6.0, 20.0)
 CLEARANCE_M = 1.0
@@ -83,7 +84,7 @@ def augment_frame(
     prior_points = maps.prior_points.copy()
     change = maps.target_change.copy()
     new_points = []
-    crossings = list(_outlines(maps.target_points[maps.target_kind == PED_CROSSING]))
+    crossings = list(outlines(maps.target_points[maps.target_kind == PED_CROSSING]))
     for i, u in zip(candidates, draws.tolist(), strict=True):
         row = row_of[int(maps.prior_ids[i])]
         if u < drop:
@@ -96,7 +97,7 @@ def augment_frame(
             prior_points[i] = moved
             change[row] = INSERTED
             new_points.append(moved)
-            crossings.append(_outlines(moved[None])[0])
+            crossings.append(outlines(moved[None])[0])
     if keep.all() and not new_points:
         return maps
     k = len(new_points)
@@ -137,11 +138,6 @@ def _undo(maps: FrameMaps, chance: float, rng: np.random.Generator) -> FrameMaps
     )
 
 
-def _outlines(points: NDArray[np.float64]) -> NDArray[np.object_]:
-    """Polygons (left edge, then the right edge reversed) of `(K, 3, P, 3)` crossings."""
-    return shapely.polygons(np.concatenate([points[:, 1, :, :2], points[:, 2, ::-1, :2]], axis=1))
-
-
 def _moved(
     points: NDArray[np.float64], crossings: list[shapely.Polygon], fov: tuple[float, float], rng: np.random.Generator
 ) -> NDArray[np.float64] | None:
@@ -157,6 +153,6 @@ def _moved(
     moved[..., :2] += rng.uniform(*MOVE_M) * rng.choice([-1.0, 1.0]) * along / norm
     if np.any(np.abs(moved[..., 0]) > fov[0]) or np.any(np.abs(moved[..., 1]) > fov[1]):
         return None
-    if crossings and np.any(shapely.distance(_outlines(moved[None])[0], np.asarray(crossings)) < CLEARANCE_M):
+    if crossings and np.any(shapely.distance(outlines(moved[None])[0], np.asarray(crossings)) < CLEARANCE_M):
         return None
     return moved

@@ -18,6 +18,7 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
+from exelmap.eval.strategies import outlines
 from exelmap.model.config import ModelConfig
 
 
@@ -63,9 +64,7 @@ def bev_cell_targets(
     centers = bev_cell_centers(config).numpy().astype(np.float64)
     hx, hy = config.fov_x / config.bev_h, config.fov_y / config.bev_w
     cells = shapely.box(centers[:, 0] - hx, centers[:, 1] - hy, centers[:, 0] + hx, centers[:, 1] + hy)
-    rings = np.concatenate([points[:, 1, :, :2], points[:, 2, ::-1, :2], points[:, 1, :1, :2]], axis=1)
-    outlines = shapely.make_valid(shapely.polygons(rings.astype(np.float64)))
-    element, cell = shapely.STRtree(cells).query(outlines, predicate="intersects")
+    element, cell = shapely.STRtree(cells).query(outlines(points.astype(np.float64)), predicate="intersects")
     out[np.asarray(kind)[element], cell] = 1
     return out
 

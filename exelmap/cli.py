@@ -13,7 +13,7 @@ from typing import Annotated, Any
 
 import typer
 
-from exelmap.errors import DataError, UsageError
+from exelmap.errors import DataError, UsageError, first_line
 
 app = typer.Typer(
     help="exelmap: explainable, element-based HD-map change detection and update (Argoverse 2 / TbV).",
@@ -43,6 +43,10 @@ def _handle_errors(command: Callable[..., Any]) -> Callable[..., Any]:
             raise typer.Exit(2) from None
         except DataError as e:
             typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(1) from None
+        except OSError as e:  # the filesystem refused (permissions, a full disk): not a bug, one line
+            where = f"{e.filename}: " if e.filename else ""
+            typer.echo(f"error: {where}{e.strerror or first_line(e)}", err=True)
             raise typer.Exit(1) from None
 
     return wrapper

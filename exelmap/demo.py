@@ -188,13 +188,13 @@ def run_demo(
 
 def _pictures(pairs: Path, predictions: Path, out: Path, count: int = 3) -> list[Path]:
     """Pictures of the first log's frames with changes (evenly spread), and its overview."""
-    import pyarrow.parquet as pq
-
+    from exelmap.data.dataset import PairsDataset
     from exelmap.viz.show import show
 
-    frames_file = sorted((pairs / "frames").iterdir())[0]
-    table = pq.read_table(frames_file, columns=["has_insertion", "has_deletion"])
+    dataset = PairsDataset(pairs)
+    log_id = dataset.log_ids()[0]
+    table = dataset.frames(log_id, ["has_insertion", "has_deletion"])
     flags = zip(table["has_insertion"].to_pylist(), table["has_deletion"].to_pylist(), strict=True)
     changed = [i for i, (a, b) in enumerate(flags) if a or b]
     chosen = [changed[int(k)] for k in np.linspace(0, len(changed) - 1, min(count, len(changed)))] if changed else [0]
-    return show(pairs, frames_file.stem, out, frames=sorted(set(chosen)), predictions=predictions)
+    return show(pairs, log_id, out, frames=sorted(set(chosen)), predictions=predictions)

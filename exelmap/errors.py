@@ -47,3 +47,9 @@ class DataError(Exception):
 
 class UsageError(Exception):
     """A problem with the command itself (missing or empty input folder, conflicting options): exit code 2."""
+
+
+def first_line(error: BaseException) -> str:
+    """The first line of an exception's message, or its type name when the message is empty."""
+    lines = str(error).strip().splitlines()
+    return lines[0] if lines else type(error).__name__

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -27,6 +28,8 @@ class LogResult:
         warnings: one line per recoverable problem.
         seconds: wall time spent on the log.
         records: rows the stage collects from all logs into one file (synth: changes and the TbV report).
+        shards: SHA-256 of each shard written (or kept), by folder name ("maps", "frames"), for the manifest.
+        extra: other per-log facts for the manifest (prepare: the root the log came from, whether it has images).
     """
 
     log_id: str
@@ -37,6 +40,8 @@ class LogResult:
     warnings: list[str] = field(default_factory=list)
     seconds: float = 0.0
     records: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+    shards: dict[str, str] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -67,6 +72,21 @@ def _safe(fn: Callable[..., LogResult], log_id: str, split: str | None, args: tu
         return LogResult(log_id, split, "failed", reason=f"log {log_id}: internal error: {type(e).__name__}: {e}")
 
 
+def _die_with_parent(parent: int) -> None:
+    """Pool worker start-up: on Linux, ask the kernel to kill this worker when its parent dies (even by SIGKILL),
+    so a killed run leaves no orphans; elsewhere, nothing."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        pr_set_pdeathsig = 1
+        libc.prctl(pr_set_pdeathsig, signal.SIGKILL)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # the parent died before the request took effect
+        os._exit(1)
+
+
 def map_logs(
     fn: Callable[..., LogResult],
     jobs: Sequence[tuple[str, str | None, tuple[Any, ...]]],
@@ -83,6 +103,8 @@ def map_logs(
             log; each writes its shards itself, on a filesystem all nodes share).
         ray_address: the Ray cluster to join (None: start a local instance with `workers` CPUs).
     """
+    if workers < 1:
+        raise UsageError(f"workers must be at least 1, got {workers}")
     if executor == "ray":
         return _map_logs_ray(fn, jobs, workers, desc, progress, ray_address)
     if executor != "local":
@@ -94,7 +116,11 @@ def map_logs(
             results.append(_safe(fn, log_id, split, args))
             bar.update()
     else:
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs), os.cpu_count() or 1)) as pool:
+        with ProcessPoolExecutor(
+            max_workers=min(workers, len(jobs), os.cpu_count() or 1),
+            initializer=_die_with_parent,
+            initargs=(os.getpid(),),
+        ) as pool:
             futures = [pool.submit(_safe, fn, log_id, split, args) for log_id, split, args in jobs]
             for future in as_completed(futures):
                 results.append(future.result())

@@ -12,6 +12,7 @@ import torch
 from av2.geometry.camera.pinhole_camera import PinholeCamera
 
 from exelmap.data.cameras import RING_CAMERAS
+from exelmap.errors import UsageError
 from exelmap.model.config import PRESETS, ModelConfig
 from exelmap.model.geometry import bev_cell_centers, bev_cell_targets, project_to_cameras
 from exelmap.model.losses import Target, layer_losses, match, sigmoid_focal, total_loss
@@ -357,5 +358,5 @@ def test_backbone_weights_from_a_torchvision_state_dict(tmp_path: Path) -> None:
     model = build_model(cfg, backbone_weights=path)
     assert torch.equal(model.backbone.body["layer3"][0].conv1.weight, reference.layer3[0].conv1.weight)
     torch.save({"not": torch.zeros(1)}, tmp_path / "bad.pth")
-    with pytest.raises(ValueError, match="not a torchvision resnet18 state dict"):
+    with pytest.raises(UsageError, match="not a torchvision resnet18 state dict"):
         build_model(cfg, backbone_weights=tmp_path / "bad.pth")

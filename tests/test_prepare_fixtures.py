@@ -16,6 +16,7 @@ from av2.geometry.camera.pinhole_camera import PinholeCamera
 from exelmap.data.av2_map import read_log_map
 from exelmap.data.poses import read_poses
 from exelmap.data.schema import SCHEMA_VERSION, map_elements_from_table, read_shard_metadata
+from exelmap.errors import UsageError
 from tests.helpers import AV2_LOG_IDS, CALIBRATED_LOG
 
 
@@ -152,8 +153,11 @@ def test_rerun_skips_and_overwrite_redoes(av2_val: Path, tmp_path: Path) -> None
     redo = prepare(av2_val, tmp_path, config, overwrite=True, progress=False)
     assert [r.status for r in redo.results] == ["ok"] * 3
     assert {p.name: p.read_bytes() for p in (tmp_path / "frames").iterdir()} == bytes_before  # deterministic
-    other = prepare(av2_val, tmp_path, PrepareConfig(rate_hz=1.0, fov_x=10, fov_y=10), progress=False)
-    assert [r.status for r in other.results] == ["ok"] * 3  # another config hash is not "done"
+    # Another config into the same dataset would mix configs: refused, unless --overwrite replaces the dataset.
+    with pytest.raises(UsageError, match="prepared with another config"):
+        prepare(av2_val, tmp_path, PrepareConfig(rate_hz=1.0, fov_x=10, fov_y=10), progress=False)
+    other = prepare(av2_val, tmp_path, PrepareConfig(rate_hz=1.0, fov_x=10, fov_y=10), overwrite=True, progress=False)
+    assert [r.status for r in other.results] == ["ok"] * 3
 
 
 def test_parallel_workers_give_identical_shards(av2_val: Path, prepared: Path, tmp_path: Path) -> None:

@@ -338,7 +338,7 @@ def test_shards_of_another_config_are_refused(prepared: Path, av2_val: Path, tmp
     shutil.copy(other / "frames" / f"{log}.parquet", mixed / "frames" / f"{log}.parquet")
     summary = synthesize(mixed, tmp_path / "p", progress=False)
     (failed,) = summary.failed
-    assert failed.log_id == log and "shards of different configs cannot be mixed" in failed.reason
+    assert failed.log_id == log and "differs from the SHA-256 in the manifest" in failed.reason
     assert len(summary.results) == 3 and not (tmp_path / "p" / "frames" / f"{log}.parquet").exists()
 
 

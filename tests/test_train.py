@@ -135,7 +135,7 @@ def test_undoing_every_change_gives_prior_equal_to_target(pairs: Path) -> None:
 
 def test_missing_images_are_named_or_skipped(pairs: Path, tmp_path: Path) -> None:
     ds = FrameDataset(pairs, TINY)
-    victim = ds.image_root / ds.cameras[5][2]["image_path"]
+    victim = ds.image_roots[5] / ds.cameras[5][2]["image_path"]
     backup = victim.read_bytes()
     victim.unlink()
     try:

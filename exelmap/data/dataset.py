@@ -9,47 +9,71 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 from av2.map.map_api import GroundHeightLayer
 
 from exelmap.data import schema
 from exelmap.data.elements import MapElements
-from exelmap.data.prepare import MANIFEST, PrepareConfig
+from exelmap.data.outputs import MANIFEST, check_log_id, file_sha256
+from exelmap.data.prepare import PrepareConfig
 from exelmap.errors import DataError, UsageError
 
 
 def read_manifest(folder: Path, kind: str) -> dict[str, Any]:
-    """The manifest of an exelmap output folder of the given kind (e.g. "exelmap.prepare").
+    """The manifest of an exelmap output folder of the given kind (e.g. "exelmap.prepare"), its log ids checked.
 
     Raises:
         UsageError: missing or unreadable manifest, another kind, or another schema version.
+        DataError: a log entry that is not well-formed, or a log id that is not a safe file name.
     """
     path = Path(folder) / MANIFEST
     if not path.is_file():
         raise UsageError(f"{folder}: not an exelmap dataset (no {MANIFEST})")
     try:
-        manifest = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise UsageError(f"{path}: unreadable manifest: {e}") from None
-    if manifest.get("kind") != kind:
-        raise UsageError(f"{path}: kind {manifest.get('kind')!r}, expected {kind!r}")
+    if not isinstance(manifest, dict) or manifest.get("kind") != kind:
+        found = manifest.get("kind") if isinstance(manifest, dict) else None
+        raise UsageError(f"{path}: kind {found!r}, expected {kind!r}")
     if manifest.get("schema_version") != schema.SCHEMA_VERSION:
         raise UsageError(
             f"{path}: schema version {manifest.get('schema_version')!r}, this exelmap reads "
             f"{schema.SCHEMA_VERSION!r}; rerun the command that wrote it"
         )
+    logs = manifest.get("logs")
+    if not isinstance(logs, dict):
+        raise DataError("not an object of log entries", path=path, field="logs")
+    for log_id, entry in logs.items():
+        check_log_id(log_id, path)
+        if not isinstance(entry, dict) or entry.get("status") not in ("ok", "failed"):
+            raise DataError("entry without status 'ok' or 'failed'", path=path, field=f"logs[{log_id!r}]")
+        if entry["status"] == "ok" and not isinstance(entry.get("shards"), dict):
+            raise DataError("converted log without shard hashes", path=path, field=f"logs[{log_id!r}].shards")
     return manifest
 
 
-def read_checked_shard(path: Path, config_hash: str, log_id: str, columns: list[str] | None = None) -> pa.Table:
-    """Read a shard after checking that it carries the expected schema version and config hash.
+def read_checked_shard(
+    path: Path, config_hash: str, log_id: str, columns: list[str] | None = None, sha256: str | None = None
+) -> pa.Table:
+    """Read a shard after checking its content hash, schema version, config hash, page checksums and row count.
+
+    Args:
+        sha256: the hash the manifest recorded for the file (None: not checked).
 
     Raises:
-        DataError: missing shard, or one written by another schema version or config (mixing is refused).
+        DataError: missing shard, one changed or corrupted since it was written, or one written by another schema
+            version or config (mixing is refused).
     """
     meta = schema.read_shard_metadata(path)
     if meta is None:
         raise DataError("missing or unreadable shard", log_id=log_id, path=path)
+    if sha256 is not None and file_sha256(path) != sha256:
+        raise DataError(
+            "content differs from the SHA-256 in the manifest: the shard was changed, replaced or corrupted after "
+            "it was written; rerun the command that wrote it",
+            log_id=log_id,
+            path=path,
+        )
     if meta.get("schema_version") != schema.SCHEMA_VERSION:
         raise DataError(
             f"schema version {meta.get('schema_version')!r}, expected {schema.SCHEMA_VERSION!r}",
@@ -65,51 +89,88 @@ def read_checked_shard(path: Path, config_hash: str, log_id: str, columns: list[
             path=path,
             field="exelmap.config_hash",
         )
-    return pq.read_table(path, columns=columns)
+    return schema.read_parquet(path, columns, log_id, check_rows=True)
 
 
-class PreparedDataset:
+class _ShardFolder:
+    """An exelmap output folder of per-log shards (`maps/`, `frames/`) described by its manifest."""
+
+    kind = ""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.manifest = read_manifest(self.path, self.kind)
+        self.config_hash: str = self.manifest["config_hash"]
+        self._verified: dict[Path, tuple[int, int]] = {}
+
+    def log_ids(self) -> list[str]:
+        """Ids of the logs written successfully, sorted."""
+        return sorted(k for k, v in self.manifest["logs"].items() if v["status"] == "ok")
+
+    def split(self, log_id: str) -> str | None:
+        return self.manifest["logs"][log_id].get("split")
+
+    def _read(self, folder: str, log_id: str, columns: list[str] | None = None) -> pa.Table:
+        path = self.path / folder / f"{log_id}.parquet"
+        entry = self.manifest["logs"].get(log_id)
+        if entry is None or entry["status"] != "ok":
+            raise DataError("not a converted log of the folder", log_id=log_id, path=self.path / MANIFEST)
+        return self._read_file(path, entry["shards"].get(folder), log_id, columns)
+
+    def _read_file(self, path: Path, sha256: str | None, log_id: str | None, columns: list[str] | None) -> pa.Table:
+        if sha256 is None:
+            raise DataError("no SHA-256 recorded in the manifest", log_id=log_id, path=path)
+        try:
+            stat = path.stat()
+            key = (stat.st_size, stat.st_mtime_ns)
+        except OSError:
+            key = None
+        checked = None if self._verified.get(path) == key else sha256  # hash each file once per reader
+        table = read_checked_shard(path, self.config_hash, log_id or "", columns, checked)
+        if key is not None:
+            self._verified[path] = key
+        return table
+
+    def map_table(self, log_id: str) -> pa.Table:
+        """The log's map table (city frame; for pairs, the stale map)."""
+        return self._read("maps", log_id)
+
+    def frames(self, log_id: str, columns: list[str] | None = None) -> pa.Table:
+        """The log's frames table (optionally only some columns)."""
+        return self._read("frames", log_id, columns)
+
+
+class PreparedDataset(_ShardFolder):
     """A `prepare` output folder.
 
     Args:
         path: the dataset folder holding `manifest.json`, `maps/` and `frames/`.
     """
 
+    kind = "exelmap.prepare"
+
     def __init__(self, path: Path) -> None:
-        self.path = Path(path)
-        self.manifest = read_manifest(self.path, "exelmap.prepare")
+        super().__init__(path)
         config = dict(self.manifest["config"])
         config["cameras"] = tuple(config["cameras"])
         self.config = PrepareConfig(**config)
-        self.config_hash: str = self.manifest["config_hash"]
-        self.root = Path(self.manifest["root"])
-
-    def log_ids(self) -> list[str]:
-        """Ids of the logs converted successfully, sorted."""
-        return sorted(k for k, v in self.manifest["logs"].items() if v["status"] == "ok")
-
-    def split(self, log_id: str) -> str | None:
-        return self.manifest["logs"][log_id].get("split")
 
     def city(self, log_id: str) -> str | None:
         """The log's AV2 city code (from its frames shard)."""
         city = self.frames(log_id, ["city"])["city"]
         return city[0].as_py() if len(city) else None
 
+    def log_root(self, log_id: str) -> Path:
+        """The `prepare --root` the log was converted from; the frames' image paths are relative to it."""
+        return Path(self.manifest["logs"][log_id]["root"])
+
     def log_dir(self, log_id: str) -> Path:
         """The raw log folder the log was converted from."""
-        return self.root / self.manifest["logs"][log_id].get("path", log_id)
-
-    def map_table(self, log_id: str) -> pa.Table:
-        return read_checked_shard(self.path / "maps" / f"{log_id}.parquet", self.config_hash, log_id)
+        return self.log_root(log_id) / self.manifest["logs"][log_id].get("path", log_id)
 
     def map_elements(self, log_id: str) -> MapElements:
         """The log's map elements (city frame, full resolution)."""
         return schema.map_elements_from_table(self.map_table(log_id))
-
-    def frames(self, log_id: str, columns: list[str] | None = None) -> pa.Table:
-        """The log's frames table (optionally only some columns)."""
-        return read_checked_shard(self.path / "frames" / f"{log_id}.parquet", self.config_hash, log_id, columns)
 
 
 class LogView:
@@ -156,30 +217,24 @@ class LogView:
         return z
 
 
-class PairsDataset:
+class PairsDataset(_ShardFolder):
     """A `synth` output folder (`PAIRS/`).
 
     Args:
-        path: the folder holding `manifest.json`, `maps/`, `frames/` and `changes.parquet`.
+        path: the folder holding `manifest.json`, `maps/` (stale maps), `frames/` and `changes.parquet`.
     """
 
+    kind = "exelmap.pairs"
+
     def __init__(self, path: Path) -> None:
-        self.path = Path(path)
-        self.manifest = read_manifest(self.path, "exelmap.pairs")
-        self.config_hash: str = self.manifest["config_hash"]
+        super().__init__(path)
         self.num_points: int = int(self.manifest["prepare_config"]["num_points"])
 
-    def log_ids(self) -> list[str]:
-        """Ids of the logs written successfully, sorted."""
-        return sorted(k for k, v in self.manifest["logs"].items() if v["status"] == "ok")
+    def data(self) -> PreparedDataset:
+        """The prepared dataset the pairs were made from."""
+        return PreparedDataset(Path(self.manifest["data"]))
 
-    def split(self, log_id: str) -> str | None:
-        return self.manifest["logs"][log_id].get("split")
-
-    def frames(self, log_id: str, columns: list[str] | None = None) -> pa.Table:
-        """The log's frames table (optionally only some columns)."""
-        return read_checked_shard(self.path / "frames" / f"{log_id}.parquet", self.config_hash, log_id, columns)
-
-    def stale_map_table(self, log_id: str) -> pa.Table:
-        """The log's stale map table (city frame; prepare's maps schema)."""
-        return read_checked_shard(self.path / "maps" / f"{log_id}.parquet", self.config_hash, log_id)
+    def changes(self) -> pa.Table:
+        """`changes.parquet`: one row per changed element."""
+        shards = self.manifest.get("shards") or {}
+        return self._read_file(self.path / "changes.parquet", shards.get("changes"), None, None)

@@ -25,6 +25,7 @@ from av2.map.lane_segment import LaneMarkType
 NONE: Final = 0
 SOLID: Final = 1
 DASHED: Final = 2
+BOUNDARY_TYPES: Final[tuple[int, ...]] = (NONE, SOLID, DASHED)  # every valid boundary type, for range checks
 
 _BOTH_SIDES: Final[dict[LaneMarkType, int]] = {
     LaneMarkType.NONE: NONE,

@@ -8,14 +8,16 @@ Per frame, in one vectorised batch for the whole log: transform, crop to the fie
     DATASET/maps/<log_id>.parquet     one row per element, city frame
     DATASET/frames/<log_id>.parquet   one row per frame, elements in the ego frame
 
-Shards are written atomically; a rerun skips logs whose shards carry the same config hash.
+Shards are written atomically. A rerun adds logs to the dataset and skips those already converted from the same
+input (fingerprint of the map, pose, calibration and image files) with the same config; a log whose input
+changed is converted again and reported.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from time import perf_counter
 from typing import Any
@@ -30,12 +32,21 @@ from exelmap.data.cameras import REFERENCE_CAMERA, RING_CAMERAS, CameraCalibrati
 from exelmap.data.elements import LANE, PED_CROSSING
 from exelmap.data.fov import crop_to_fov
 from exelmap.data.logs import LogRef, find_logs
+from exelmap.data.outputs import (
+    MANIFEST,
+    check_log_id,
+    check_output_folder,
+    file_sha256,
+    remove_own_temporaries,
+    writer_lock,
+)
 from exelmap.data.poses import interpolate_poses, nearest_index, read_poses, sample_timestamps
 from exelmap.data.resegment import resegment
 from exelmap.errors import DataError, UsageError
 from exelmap.parallel import LogResult, RunSummary, map_logs
 
-MANIFEST = "manifest.json"
+KIND = "exelmap.prepare"
+OUTPUT_NAMES = (MANIFEST, "maps", "frames")
 
 
 @dataclass(frozen=True)
@@ -78,6 +89,8 @@ class PrepareConfig:
             raise UsageError(f"field of view must be positive, got {self.fov_x} x {self.fov_y}")
         if self.rate_hz <= 0:
             raise UsageError(f"rate must be positive, got {self.rate_hz}")
+        if not self.min_piece_length >= 0:
+            raise UsageError(f"min_piece_length must be >= 0, got {self.min_piece_length}")
         if self.num_points < 2:
             raise UsageError(f"num_points must be at least 2, got {self.num_points}")
         if self.on_bad_element not in ("fail", "drop"):
@@ -95,6 +108,7 @@ class PrepareSummary(RunSummary):
     """What `prepare` did, with the config it used."""
 
     config: PrepareConfig = PRESETS["exelmap"]
+    kept: dict[str, Any] = field(default_factory=dict)  # manifest entries of earlier runs' logs, kept as they are
 
 
 def shard_paths(out: Path, log_id: str) -> tuple[Path, Path]:
@@ -128,23 +142,98 @@ def _camera_records(
     return [list(frame) for frame in zip(*per_camera, strict=True)] if rig else [[] for _ in frame_ns]
 
 
-def prepare_log(log: LogRef, root: Path, out: Path, config: PrepareConfig, overwrite: bool = False) -> LogResult:
+def input_fingerprint(log: LogRef) -> str:
+    """SHA-256 over everything `prepare_log` reads: the map folder, poses and calibration (content), and the
+    camera image file names (not their pixels). Hex, 16 digits."""
+    h = hashlib.sha256()
+    files = [
+        *sorted((log.path / "map").glob("*")),
+        log.path / "city_SE3_egovehicle.feather",
+        *sorted((log.path / "calibration").glob("*")),
+    ]
+    for path in files:
+        if path.is_file():
+            h.update(f"{path.relative_to(log.path).as_posix()}\0{file_sha256(path)}\0".encode())
+    cameras = log.path / "sensors" / "cameras"
+    if cameras.is_dir():
+        for folder in sorted(p for p in cameras.iterdir() if p.is_dir()):
+            names = sorted(p.name for p in folder.glob("*.jpg"))
+            h.update(f"{folder.name}\0{len(names)}\0{chr(0).join(names)}\0".encode())
+    return h.hexdigest()[:16]
+
+
+def _kept_shards(
+    paths: tuple[Path, Path], config_hash: str, fingerprint: str, recorded: dict[str, str] | None
+) -> tuple[dict[str, str], dict[str, Any]] | None:
+    """`(shard hashes, frames metadata)` when both shards are complete and current, else None."""
+    metas = [schema.read_shard_metadata(p) for p in paths]
+    if not all(
+        m
+        and m.get("config_hash") == config_hash
+        and m.get("schema_version") == schema.SCHEMA_VERSION
+        and m.get("input_fingerprint") == fingerprint
+        for m in metas
+    ):
+        return None
+    hashes = {"maps": file_sha256(paths[0]), "frames": file_sha256(paths[1])}
+    if recorded is not None and recorded != hashes:
+        return None  # changed since the manifest recorded it
+    if recorded is None:  # a killed run wrote them but no manifest: verify page checksums and row counts
+        try:
+            for p in paths:
+                schema.read_parquet(p, check_rows=True)
+        except DataError:
+            return None
+    return hashes, metas[1]
+
+
+def prepare_log(
+    log: LogRef,
+    root: Path,
+    out: Path,
+    config: PrepareConfig,
+    overwrite: bool = False,
+    recorded: dict[str, str] | None = None,
+) -> LogResult:
     """Convert one log into its `maps/` and `frames/` shards.
+
+    Args:
+        recorded: the shard hashes the dataset's manifest holds for the log, if any.
 
     Never raises for bad input: a `DataError` becomes a "failed" result naming log, file and field, and no
     shard of the log is left behind.
     """
     start = perf_counter()
+    try:
+        check_log_id(log.log_id, log.path)
+    except DataError as e:  # reported, but kept out of the manifest, where the id would be a path
+        shown = log.log_id if len(log.log_id) <= 60 else log.log_id[:60] + "..."
+        return LogResult(log.log_id, log.split, "failed", reason=f"log {shown}: {e}", extra={"unsafe_id": True})
     maps_path, frames_path = shard_paths(out, log.log_id)
     config_hash = config.hash()
+    extra = {"root": str(root), "path": log.path.relative_to(root).as_posix()}
+    warnings: list[str] = []
+    try:
+        fingerprint = input_fingerprint(log)
+    except OSError as e:
+        return LogResult(log.log_id, log.split, "failed", reason=f"log {log.log_id}: cannot read its files: {e}")
     if not overwrite:
-        metas = [schema.read_shard_metadata(p) for p in (maps_path, frames_path)]
-        if all(
-            m and m.get("config_hash") == config_hash and m.get("schema_version") == schema.SCHEMA_VERSION
-            for m in metas
-        ):
+        kept = _kept_shards((maps_path, frames_path), config_hash, fingerprint, recorded)
+        if kept is not None:
+            hashes, meta = kept
+            extra["images"] = meta.get("images") == "true"
             return LogResult(
-                log.log_id, log.split, "skipped", counts=metas[1]["counts"], seconds=perf_counter() - start
+                log.log_id,
+                log.split,
+                "skipped",
+                counts=meta["counts"],
+                seconds=perf_counter() - start,
+                shards=hashes,
+                extra=extra,
+            )
+        if recorded is not None or frames_path.exists():
+            warnings.append(
+                f"log {log.log_id}: its input or its shards changed since they were written: converted again"
             )
     try:
         log_map = read_log_map(log.path, config.on_bad_element)
@@ -185,12 +274,20 @@ def prepare_log(log: LogRef, root: Path, out: Path, config: PrepareConfig, overw
             schema=schema.frames_schema(config.num_points),
         )
         maps = schema.maps_table(log.log_id, elements, config.num_points)
-        metadata = schema.shard_metadata(config_hash, counts)
+        has_images = bool(len(reference_ns))
+        metadata = {
+            **schema.shard_metadata(config_hash, counts),
+            f"{schema.META_PREFIX}input_fingerprint": fingerprint,
+            f"{schema.META_PREFIX}images": str(has_images).lower(),
+        }
         # Frames last: a log counts as done only when its frames shard exists with this config hash.
         frames_path.unlink(missing_ok=True)
-        schema.write_parquet_atomic(maps, maps_path, metadata)
-        schema.write_parquet_atomic(frames, frames_path, metadata)
-    except DataError as e:
+        hashes = {"maps": schema.write_parquet_atomic(maps, maps_path, metadata)}
+        hashes["frames"] = schema.write_parquet_atomic(frames, frames_path, metadata)
+        extra["images"] = has_images
+    except (DataError, OSError) as e:
+        if isinstance(e, OSError):
+            e = DataError(f"cannot read or write: {e}")
         for path in (frames_path, maps_path):
             path.unlink(missing_ok=True)
         return LogResult(
@@ -201,7 +298,14 @@ def prepare_log(log: LogRef, root: Path, out: Path, config: PrepareConfig, overw
             seconds=perf_counter() - start,
         )
     return LogResult(
-        log.log_id, log.split, "ok", counts=counts, warnings=log_map.warnings, seconds=perf_counter() - start
+        log.log_id,
+        log.split,
+        "ok",
+        counts=counts,
+        warnings=warnings + log_map.warnings,
+        seconds=perf_counter() - start,
+        shards=hashes,
+        extra=extra,
     )
 
 
@@ -237,53 +341,93 @@ def prepare(
     config.validate()
     root, out = Path(root).resolve(), Path(out)
     logs = find_logs(root)
-    out.mkdir(parents=True, exist_ok=True)
-    schema.remove_stale_temporaries(out)  # left by a killed run; finished shards are kept and skipped
-    start = perf_counter()
-    jobs = [(log.log_id, log.split, (log, root, out, config, overwrite)) for log in logs]
-    results = map_logs(
-        prepare_log,
-        jobs,
-        workers=workers,
-        desc="prepare",
-        progress=progress,
-        executor=executor,
-        ray_address=ray_address,
-    )
-    summary = PrepareSummary(out=out, config=config, results=results, seconds=perf_counter() - start)
-    schema.write_json_atomic(_manifest(root, logs, summary), out / MANIFEST)
+    check_output_folder(out, KIND, OUTPUT_NAMES, inputs=[root])
+    with writer_lock(out):
+        remove_own_temporaries(out, ("", "maps", "frames"))  # left by a killed run; finished shards are kept
+        previous = _previous_logs(out, config, overwrite, {log.log_id for log in logs})
+        start = perf_counter()
+        jobs = [
+            (
+                log.log_id,
+                log.split,
+                (log, root, out, config, overwrite, (previous.get(log.log_id) or {}).get("shards")),
+            )
+            for log in logs
+        ]
+        results = map_logs(
+            prepare_log,
+            jobs,
+            workers=workers,
+            desc="prepare",
+            progress=progress,
+            executor=executor,
+            ray_address=ray_address,
+        )
+        summary = PrepareSummary(out=out, config=config, results=results, seconds=perf_counter() - start)
+        summary.kept = {k: v for k, v in previous.items() if k not in {r.log_id for r in results}}
+        schema.write_json_atomic(_manifest(summary), out / MANIFEST)
     return summary
 
 
-def _manifest(root: Path, logs_found: list[LogRef], summary: PrepareSummary) -> dict[str, Any]:
-    paths = {log.log_id: log.path.relative_to(root).as_posix() for log in logs_found}
-    logs = {}
+def _previous_logs(out: Path, config: PrepareConfig, overwrite: bool, this_run: set[str]) -> dict[str, Any]:
+    """The log entries of the dataset already at `out` (an incremental run adds to them).
+
+    A dataset of another config is refused unless `overwrite`; then its other logs' shards are removed.
+    """
+    path = out / MANIFEST
+    if not path.is_file():
+        return {}
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise UsageError(f"{path}: unreadable manifest ({e}); remove {out} or choose another --out") from None
+    logs = manifest.get("logs") if isinstance(manifest, dict) else None
+    if not isinstance(logs, dict):
+        raise UsageError(f"{path}: not an exelmap dataset manifest; remove {out} or choose another --out")
+    same = manifest.get("config_hash") == config.hash() and manifest.get("schema_version") == schema.SCHEMA_VERSION
+    if same:
+        return {check_log_id(k, path): v for k, v in logs.items() if isinstance(v, dict)}
+    if not overwrite:
+        raise UsageError(
+            f"{out} was prepared with another config or schema version (config hash {manifest.get('config_hash')}, "
+            f"now {config.hash()}): pass --overwrite to replace it, or choose another --out"
+        )
+    for log_id in logs:
+        if check_log_id(log_id, path) not in this_run:
+            for shard in shard_paths(out, log_id):
+                shard.unlink(missing_ok=True)
+    return {}
+
+
+def _manifest(summary: PrepareSummary) -> dict[str, Any]:
+    logs: dict[str, Any] = dict(summary.kept)
     for r in summary.results:
-        entry: dict[str, Any] = {
-            "status": "failed" if r.status == "failed" else "ok",
-            "split": r.split,
-            "path": paths[r.log_id],
-        }
+        if r.extra.get("unsafe_id"):
+            continue
+        entry: dict[str, Any] = {"status": "failed" if r.status == "failed" else "ok", "split": r.split, **r.extra}
         if r.status == "failed":
             entry["reason"] = r.reason
         else:
             entry["counts"] = dict(sorted(r.counts.items()))  # same bytes whether converted now or skipped
+            entry["shards"] = r.shards
         if r.warnings:
             entry["warnings"] = r.warnings
         logs[r.log_id] = entry
+    logs = dict(sorted(logs.items()))
+    ok = [v for v in logs.values() if v["status"] == "ok"]
     keys = ("frames", "frame_elements", "elements", "lanes", "ped_crossings", "av2_lane_segments", "av2_ped_crossings")
     return {
-        "kind": "exelmap.prepare",
+        "kind": KIND,
         "schema_version": schema.SCHEMA_VERSION,
         "exelmap_version": __version__,
-        "root": str(root),
         "config": summary.config.to_dict(),
         "config_hash": summary.config.hash(),
         "counts": {
-            "logs": len(summary.results),
-            "logs_ok": len(summary.results) - len(summary.failed),
-            "logs_failed": len(summary.failed),
-            **{k: summary.total(k) for k in keys},
+            "logs": len(logs),
+            "logs_ok": len(ok),
+            "logs_failed": len(logs) - len(ok),
+            "logs_map_only": sum(1 for v in ok if not v.get("images")),
+            **{k: sum(v["counts"].get(k, 0) for v in ok) for k in keys},
         },
         "logs": logs,
     }
@@ -298,9 +442,14 @@ def format_summary(summary: PrepareSummary) -> str:
         (
             "logs",
             f"{len(summary.results)} ({status.count('ok')} converted, {status.count('skipped')} already done, "
-            f"{status.count('failed')} failed)",
+            f"{status.count('failed')} failed)" + (f"; {len(summary.kept)} earlier logs kept" if summary.kept else ""),
         ),
         ("frames", f"{frames}"),
+        (
+            "map only",
+            f"{sum(1 for r in summary.results if r.status != 'failed' and not r.extra.get('images'))} logs without "
+            "camera images (train and predict need images)",
+        ),
         (
             "map elements",
             f"{summary.total('elements')} ({summary.total('lanes')} lanes, "

@@ -19,8 +19,10 @@ import pyarrow.parquet as pq
 from exelmap import __version__
 from exelmap.data.elements import MapElements
 from exelmap.data.fov import FrameCrops
+from exelmap.data.outputs import file_sha256, temporary_path
+from exelmap.errors import DataError
 
-SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION = "1.1"  # 1.1: page checksums, `exelmap.num_rows`, shard hashes and input fingerprints
 META_PREFIX = "exelmap."
 
 
@@ -206,41 +208,86 @@ def read_shard_metadata(path: Path) -> dict[str, Any] | None:
     """The exelmap metadata of a parquet shard (counts decoded), or None if it is missing or unreadable."""
     try:
         raw = pq.read_schema(path).metadata or {}
-    except (OSError, pa.ArrowInvalid):
+        meta = {
+            k.decode()[len(META_PREFIX) :]: v.decode() for k, v in raw.items() if k.decode().startswith(META_PREFIX)
+        }
+        if "counts" in meta:
+            meta["counts"] = json.loads(meta["counts"])
+    except (OSError, pa.ArrowException, UnicodeDecodeError, json.JSONDecodeError):
         return None
-    meta = {k.decode()[len(META_PREFIX) :]: v.decode() for k, v in raw.items() if k.decode().startswith(META_PREFIX)}
-    if "counts" in meta:
-        meta["counts"] = json.loads(meta["counts"])
     return meta
 
 
-def write_parquet_atomic(table: pa.Table, path: Path, metadata: dict[str, str]) -> None:
-    """Write `table` to `path` through a temporary file in the same folder and an atomic rename."""
+def read_parquet(
+    path: Path, columns: list[str] | None = None, log_id: str | None = None, check_rows: bool = False
+) -> pa.Table:
+    """Read a parquet file, verifying its page checksums (where it has them).
+
+    Args:
+        check_rows: also compare the row count with the `exelmap.num_rows` recorded at writing (for shards, which
+            nobody else rewrites; a table filtered by other tools may keep the metadata of its source).
+
+    Raises:
+        DataError: unreadable or corrupted file (a failed page checksum, a row count that differs from the one
+            recorded at writing), naming the file.
+    """
+    try:
+        table = pq.read_table(path, columns=columns, page_checksum_verification=True)
+        raw = table.schema.metadata or {}
+    except (OSError, pa.ArrowException) as e:
+        message = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise DataError(f"unreadable or corrupted parquet file: {message}", log_id=log_id, path=path) from None
+    recorded = raw.get(f"{META_PREFIX}num_rows".encode())
+    if check_rows and recorded != str(table.num_rows).encode():
+        raise DataError(
+            f"{table.num_rows} rows, {recorded.decode(errors='replace') if recorded else 'none'} recorded when it was "
+            "written: the file was changed or corrupted",
+            log_id=log_id,
+            path=path,
+            field="exelmap.num_rows",
+        )
+    return table
+
+
+def write_parquet_atomic(table: pa.Table, path: Path, metadata: dict[str, str]) -> str:
+    """Write `table` to `path` through a temporary file in the same folder and an atomic rename.
+
+    Pages carry CRC checksums (verified by `read_parquet`) and the metadata records the row count.
+
+    Returns:
+        The SHA-256 of the file written (hex), for the manifest.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = temporary_path(path)
+    metadata = {**metadata, f"{META_PREFIX}num_rows": str(table.num_rows)}
     table = table.replace_schema_metadata({**(table.schema.metadata or {}), **metadata})
     try:
         # Dictionary encoding only for the repeated strings: on float geometry it costs time and space.
-        pq.write_table(table, tmp, compression="zstd", use_dictionary=["log_id", "city", "lane_type"])
+        pq.write_table(
+            table,
+            tmp,
+            compression="zstd",
+            use_dictionary=["log_id", "city", "lane_type"],
+            write_page_checksum=True,
+        )
+        digest = file_sha256(tmp)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+    return digest
 
 
-def remove_stale_temporaries(folder: Path) -> int:
-    """Delete the temporary files (`.<name>.<pid>.tmp`) a killed run left in an output folder; returns how many."""
-    stale = [p for p in Path(folder).rglob(".*.tmp") if p.is_file()] if Path(folder).is_dir() else []
-    for p in stale:
-        p.unlink(missing_ok=True)
-    return len(stale)
+def write_text_atomic(text: str, path: Path) -> None:
+    """Write UTF-8 text through a temporary file and an atomic rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temporary_path(path)
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def write_json_atomic(obj: Any, path: Path) -> None:
     """Write JSON through a temporary file and an atomic rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_text_atomic(json.dumps(obj, indent=2, sort_keys=False) + "\n", path)

@@ -85,8 +85,9 @@ def merge_frames(a: FrameElements, b: FrameElements) -> FrameElements:
 def write_passthrough(pairs: Path, out: Path) -> int:
     """`exelmap predict --baseline passthrough`: write the prior of every frame as predictions; returns frames."""
     from exelmap.eval.evaluate import load_pairs
-    from exelmap.eval.predictions import write_predictions
+    from exelmap.eval.predictions import check_predictions_out, write_predictions
 
+    check_predictions_out(out, [pairs])
     data = load_pairs(pairs)
     write_predictions(out, data.frames, passthrough(data.prior), {"exelmap.baseline": "passthrough"})
     return len(data.frames)

@@ -16,7 +16,8 @@ from tqdm import tqdm
 
 from exelmap import __version__
 from exelmap.data.dataset import PairsDataset
-from exelmap.data.schema import write_json_atomic
+from exelmap.data.outputs import check_output_folder
+from exelmap.data.schema import write_json_atomic, write_text_atomic
 from exelmap.eval.baselines import diff_against_prior
 from exelmap.eval.predictions import FrameElements, frame_elements_from_lists, read_predictions
 from exelmap.eval.strategies import EvalConfig, all_strategies, frame_has
@@ -66,6 +67,9 @@ def load_pairs(path: Path, progress: bool = False) -> PairsFrames:
     )
 
 
+REPORT_NAMES = ("report.json", "report.md")
+
+
 @dataclass
 class Report:
     """An evaluation: its rows (`strategy`, `modality`, `change`, `object`, `epsilon`, `theta`, `metrics`)."""
@@ -107,6 +111,9 @@ def evaluate(
         DataError: unreadable or invalid predictions, or predictions for frames the pairs do not have.
     """
     config = config or EvalConfig()
+    config.validate()
+    if out is not None:
+        check_output_folder(Path(out), None, REPORT_NAMES, inputs=[pairs, predictions])
     data = load_pairs(pairs, progress)
     read = read_predictions(predictions, data.frames, data.num_points)
     pred = diff_against_prior(read.elements, data.prior) if diff_prior else read.elements
@@ -129,7 +136,7 @@ def evaluate(
     if out is not None:
         out = Path(out)
         write_json_atomic(report.to_json(), out / "report.json")
-        (out / "report.md").write_text(format_report(report) + "\n")
+        write_text_atomic(format_report(report) + "\n", out / "report.md")
     return report
 
 

@@ -14,13 +14,17 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
-from exelmap.data.schema import polyline_type
+from exelmap.data.elements import LANE, PED_CROSSING
+from exelmap.data.marks import BOUNDARY_TYPES
+from exelmap.data.outputs import check_output_file
+from exelmap.data.schema import polyline_type, read_parquet, read_shard_metadata, write_parquet_atomic
 from exelmap.errors import DataError
 
 FLAG_THRESHOLD = 0.5
+MAX_ELEMENTS_PER_FRAME = 1000  # predictions with more elements in a frame are refused (memory and time bound)
+MAX_EGO_DISTANCE_M = 1000.0  # ego-frame coordinates beyond this are refused (a city-frame mix-up, or corruption)
 _ELEMENT_ARRAYS = ("kind", "points", "left_type", "right_type", "score", "p_insert", "p_delete")
 PREDICTION_FIELDS = ("kind", "centerline", "left", "right", "left_type", "right_type", "score", "p_insert", "p_delete")
 
@@ -116,55 +120,135 @@ class FrameElements:
         )
 
 
+def _first(mask: NDArray[np.bool_]) -> int:
+    return int(np.argmax(mask))
+
+
+def _values(struct: pa.StructArray, name: str, where: str, integer: bool) -> NDArray:
+    """A numeric element field as numpy in its own dtype, refused if it has nulls or a non-numeric type."""
+    column = struct.field(name)
+    ok = pa.types.is_integer(column.type) or (not integer and pa.types.is_floating(column.type))
+    if not ok:
+        expected = "an integer" if integer else "a number"
+        raise DataError(f"is {column.type}, expected {expected}", path=where, field=f"elements.{name}")
+    if column.null_count:
+        bad = _first(column.is_null().to_numpy(zero_copy_only=False))
+        raise DataError(f"null value (element {bad}, flat index)", path=where, field=f"elements.{name}")
+    return column.to_numpy(zero_copy_only=False)
+
+
 def _polylines(struct: pa.StructArray, name: str, width: int, where: str) -> NDArray[np.float64]:
     column = struct.field(name)
+    field = f"elements.{name}"
     if not isinstance(column.type, pa.ListType | pa.FixedSizeListType | pa.LargeListType):
-        raise DataError(f"is {column.type}, expected a list of {width} floats", path=where, field=f"elements.{name}")
-    lengths = np.diff(column.offsets.to_numpy()) if not isinstance(column.type, pa.FixedSizeListType) else None
-    if lengths is not None and np.any(lengths != width):
-        bad = int(np.argmax(lengths != width))
+        raise DataError(f"is {column.type}, expected a list of {width} floats", path=where, field=field)
+    if not (pa.types.is_floating(column.type.value_type) or pa.types.is_integer(column.type.value_type)):
+        raise DataError(f"is {column.type}, expected a list of {width} floats", path=where, field=field)
+    if column.null_count:
+        bad = _first(column.is_null().to_numpy(zero_copy_only=False))
+        raise DataError(f"null polyline (element {bad}, flat index)", path=where, field=field)
+    if isinstance(column.type, pa.FixedSizeListType):
+        if column.type.list_size != width:
+            raise DataError(
+                f"has {column.type.list_size} values per element, expected {width}", path=where, field=field
+            )
+    else:
+        lengths = np.diff(column.offsets.to_numpy())
+        if np.any(lengths != width):
+            bad = _first(lengths != width)
+            raise DataError(
+                f"element {bad} (flat index) has {lengths[bad]} values, expected {width}", path=where, field=field
+            )
+    values = column.flatten()
+    if values.null_count:
+        bad = _first(values.is_null().to_numpy(zero_copy_only=False)) // width
+        raise DataError(f"null coordinate (element {bad}, flat index)", path=where, field=field)
+    return values.to_numpy(zero_copy_only=False).astype(np.float64).reshape(-1, width // 3, 3)
+
+
+def _in_range(values: NDArray, allowed: tuple[int, ...], where: str, field: str) -> None:
+    """Refuse values outside `allowed`, checked in the column's own dtype (before any narrowing cast)."""
+    bad = ~np.isin(values, allowed)
+    if bad.any():
+        i = _first(bad)
         raise DataError(
-            f"element {bad} (flat index) has {lengths[bad]} values, expected {width}",
+            f"value {values[i]!r} not one of {', '.join(map(str, allowed))} (element {i}, flat index)",
             path=where,
-            field=f"elements.{name}",
+            field=f"elements.{field}",
         )
-    if isinstance(column.type, pa.FixedSizeListType) and column.type.list_size != width:
-        raise DataError(
-            f"has {column.type.list_size} values per element, expected {width}", path=where, field=f"elements.{name}"
-        )
-    return column.flatten().to_numpy(zero_copy_only=False).astype(np.float64).reshape(-1, width // 3, 3)
 
 
 def frame_elements_from_lists(elements: pa.ListArray, num_points: int, where: str, truth: bool) -> FrameElements:
-    """Flatten a `list<element struct>` column into `FrameElements`.
+    """Flatten a `list<element struct>` column into `FrameElements`, validating raw values before any cast.
 
     Args:
         elements: one list of element structs per frame (prediction structs, or pairs' prior / target structs).
         num_points: points per polyline.
         where: file name for messages.
         truth: the structs are ground truth (no score; `change` gives the p_insert / p_delete flags).
+
+    Raises:
+        DataError: a column of another type, a null frame, element or value, more than `MAX_ELEMENTS_PER_FRAME`
+            elements in a frame, polylines of the wrong length, or a kind / boundary type out of range.
     """
     elements = elements.combine_chunks() if isinstance(elements, pa.ChunkedArray) else elements
-    struct = elements.flatten()
+    if not isinstance(elements.type, pa.ListType | pa.LargeListType) or not pa.types.is_struct(
+        elements.type.value_type
+    ):
+        raise DataError(f"is {elements.type}, expected a list of element structs", path=where, field="elements")
+    if elements.null_count:
+        raise DataError(
+            f"null element list (row {_first(elements.is_null().to_numpy(zero_copy_only=False))})",
+            path=where,
+            field="elements",
+        )
     offsets = elements.offsets.to_numpy().astype(np.int64)
     offsets = offsets - offsets[0]
+    sizes = np.diff(offsets)
+    if len(sizes) and sizes.max() > MAX_ELEMENTS_PER_FRAME:
+        raise DataError(
+            f"row {_first(sizes > MAX_ELEMENTS_PER_FRAME)} has {sizes.max()} elements, at most "
+            f"{MAX_ELEMENTS_PER_FRAME} per frame are accepted",
+            path=where,
+            field="elements",
+        )
+    struct = elements.flatten()
+    if struct.null_count:
+        bad = _first(struct.is_null().to_numpy(zero_copy_only=False))
+        raise DataError(f"null element (element {bad}, flat index)", path=where, field="elements")
     width = 3 * num_points
     points = np.stack([_polylines(struct, n, width, where) for n in ("centerline", "left", "right")], axis=1)
+    kind = _values(struct, "kind", where, integer=True)
+    _in_range(kind, (LANE, PED_CROSSING), where, "kind")
+    types = {}
+    for name in ("left_type", "right_type"):
+        types[name] = _values(struct, name, where, integer=True)
+        _in_range(types[name], BOUNDARY_TYPES, where, name)
     n = len(struct)
     if truth:
-        change = struct.field("change").to_numpy() if "change" in struct.type.names else np.zeros(n, np.int8)
+        change = _values(struct, "change", where, integer=True) if "change" in struct.type.names else np.zeros(n, int)
+        _in_range(change, (0, 1, 2), where, "change")
         score = np.ones(n, np.float32)
         p_insert, p_delete = (change == 1).astype(np.float32), (change == 2).astype(np.float32)
     else:
         score, p_insert, p_delete = (
-            struct.field(k).to_numpy(zero_copy_only=False).astype(np.float32) for k in ("score", "p_insert", "p_delete")
+            _values(struct, k, where, integer=False).astype(np.float64) for k in ("score", "p_insert", "p_delete")
         )
+        for name, values in (("score", score), ("p_insert", p_insert), ("p_delete", p_delete)):
+            bad = ~np.isfinite(values) | (values < 0) | (values > 1)
+            if bad.any():
+                raise DataError(
+                    f"{values[_first(bad)]!r} is not a probability in [0, 1] (element {_first(bad)}, flat index)",
+                    path=where,
+                    field=f"elements.{name}",
+                )
+        score, p_insert, p_delete = (v.astype(np.float32) for v in (score, p_insert, p_delete))
     return FrameElements(
         frame_offsets=offsets,
-        kind=struct.field("kind").to_numpy(zero_copy_only=False).astype(np.int8),
+        kind=kind.astype(np.int8),
         points=points,
-        left_type=struct.field("left_type").to_numpy(zero_copy_only=False).astype(np.int8),
-        right_type=struct.field("right_type").to_numpy(zero_copy_only=False).astype(np.int8),
+        left_type=types["left_type"].astype(np.int8),
+        right_type=types["right_type"].astype(np.int8),
         score=score,
         p_insert=p_insert,
         p_delete=p_delete,
@@ -197,16 +281,23 @@ def read_predictions(
             kinds or boundary types — each naming the file, the frame and the field.
     """
     path = Path(path)
-    try:
-        table = pq.read_table(path)
-    except (OSError, pa.ArrowInvalid) as e:
-        raise DataError(f"cannot read predictions: {e}", path=path) from None
-    for name in ("log_id", "timestamp_ns", "elements"):
+    if not path.is_file():
+        raise DataError("no such predictions file", path=path)
+    table = read_parquet(path)
+    for name, check in (("log_id", pa.types.is_string), ("timestamp_ns", pa.types.is_integer), ("elements", None)):
         if name not in table.column_names:
             raise DataError("missing column", path=path, field=name)
-    struct_type = table.schema.field("elements").type.value_type
+        if check is not None and not check(table.schema.field(name).type):
+            raise DataError(f"is {table.schema.field(name).type}", path=path, field=name)
+        if table[name].null_count:
+            raise DataError("null value", path=path, field=name)
+    elements_type = table.schema.field("elements").type
+    if not isinstance(elements_type, pa.ListType | pa.LargeListType) or not pa.types.is_struct(
+        elements_type.value_type
+    ):
+        raise DataError(f"is {elements_type}, expected a list of element structs", path=path, field="elements")
     for name in PREDICTION_FIELDS:
-        if name not in struct_type.names:
+        if name not in elements_type.value_type.names:
             raise DataError("missing element field", path=path, field=f"elements.{name}")
     keys = list(zip(table["log_id"].to_pylist(), table["timestamp_ns"].to_pylist(), strict=True))
     if len(set(keys)) != len(keys):
@@ -248,23 +339,30 @@ def _check_values(e: FrameElements, row: NDArray[np.int64], keys: list[tuple[str
         bad = ~np.isfinite(e.points[:, k]).all(axis=(1, 2))
         if bad.any():
             fail(bad, name, "non-finite coordinate")
-    for name in ("score", "p_insert", "p_delete"):
-        values = getattr(e, name)
-        bad = ~np.isfinite(values) | (values < 0) | (values > 1)
-        if bad.any():
-            fail(bad, name, "not a probability in [0, 1]")
-    if (bad := ~np.isin(e.kind, (0, 1))).any():
-        fail(bad, "kind", "kind not 0 (lane) or 1 (ped_crossing)")
-    for name in ("left_type", "right_type"):
-        if (bad := ~np.isin(getattr(e, name), (0, 1, 2))).any():
-            fail(bad, name, "boundary type not 0, 1 or 2")
+        far = np.abs(e.points[:, k]).max(axis=(1, 2)) > MAX_EGO_DISTANCE_M
+        if far.any():
+            fail(
+                far,
+                name,
+                f"coordinate more than {MAX_EGO_DISTANCE_M:g} m from the ego: predictions are in the ego frame "
+                "(x forward, y left), not the city frame",
+            )
+
+
+PREDICTIONS_KIND = "predictions"
+
+
+def check_predictions_out(out: Path, inputs: list[Path]) -> None:
+    """Refuse a predictions output that is a folder, an input or inside one, or an existing file not of this kind."""
+    out = Path(out)
+    meta = read_shard_metadata(out) if out.is_file() else None
+    check_output_file(out, inputs, is_ours=meta is not None and meta.get("kind") == PREDICTIONS_KIND)
 
 
 def write_predictions(
     path: Path, frames: list[tuple[str, int]], elements: FrameElements, metadata: dict[str, str] | None = None
 ) -> None:
     """Write `elements` (aligned to `frames`) as `predictions.parquet`, atomically."""
-    from exelmap.data.schema import write_parquet_atomic
 
     num_points = elements.points.shape[2]
     width = 3 * num_points
@@ -295,4 +393,4 @@ def write_predictions(
         ],
         schema=schema,
     )
-    write_parquet_atomic(table, Path(path), metadata or {})
+    write_parquet_atomic(table, Path(path), {"exelmap.kind": PREDICTIONS_KIND, **(metadata or {})})

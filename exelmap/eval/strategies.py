@@ -15,6 +15,7 @@ import shapely
 from numpy.typing import NDArray
 
 from exelmap.data.elements import KIND_NAMES, LANE, PED_CROSSING
+from exelmap.errors import UsageError
 from exelmap.eval.ap import THRESHOLDS, average_precision
 from exelmap.eval.distance import pair_distances
 from exelmap.eval.predictions import FrameElements
@@ -33,6 +34,17 @@ class EvalConfig:
     epsilons: tuple[float, ...] = (0.2, 0.3, 0.4)
     loc_epsilon: float = 0.3
     thetas: tuple[float, ...] = (0.3, 0.5, 0.8)
+
+    def validate(self) -> None:
+        """Raise `UsageError` for thresholds that mean nothing: ε outside [0, 1], θ outside (0, 1]."""
+        for eps in (*self.epsilons, self.loc_epsilon):
+            if not 0.0 <= eps <= 1.0:
+                raise UsageError(f"score threshold epsilon must be within [0, 1], got {eps}")
+        for theta in self.thetas:
+            if not 0.0 < theta <= 1.0:
+                raise UsageError(f"IoU threshold theta must be within (0, 1], got {theta}")
+        if not self.epsilons or not self.thetas:
+            raise UsageError("give at least one epsilon and one theta")
 
 
 def _flags(e: FrameElements, change: str) -> NDArray[np.bool_]:

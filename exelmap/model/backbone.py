@@ -17,6 +17,7 @@ from torch import Tensor, nn
 from torchvision.ops import FeaturePyramidNetwork
 from torchvision.ops.feature_pyramid_network import ExtraFPNBlock
 
+from exelmap.errors import UsageError, first_line
 from exelmap.model.config import ModelConfig
 
 
@@ -113,12 +114,17 @@ class Backbone(nn.Module):
     def load_resnet_weights(self, path: Path) -> None:
         """Load a torchvision ResNet state dict (e.g. `resnet50-*.pth`) into the backbone; `fc.*` is ignored."""
         if self.kind == "tiny":
-            raise ValueError("the tiny backbone has no torchvision weights")
-        state = torch.load(Path(path), map_location="cpu", weights_only=True)
+            raise UsageError("--backbone-weights: the tiny backbone has no torchvision weights (use a resnet preset)")
+        try:
+            state = torch.load(Path(path), map_location="cpu", weights_only=True)
+        except Exception as e:  # missing, corrupt, or holding more than tensors (refused by weights_only)
+            raise UsageError(f"{path}: not a readable torchvision state dict: {first_line(e)}") from None
+        if not isinstance(state, dict):
+            raise UsageError(f"{path}: not a torchvision state dict (a {type(state).__name__})")
         try:
             self.body.load_state_dict({k: v for k, v in state.items() if not k.startswith("fc.")}, strict=True)
-        except RuntimeError as e:
-            raise ValueError(f"{path}: not a torchvision {self.kind} state dict: {str(e).splitlines()[0]}") from None
+        except (RuntimeError, TypeError, AttributeError) as e:
+            raise UsageError(f"{path}: not a torchvision {self.kind} state dict: {first_line(e)}") from None
 
 
 def _out_channels(layer: nn.Sequential) -> int:

@@ -20,7 +20,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 from torchvision.io import decode_jpeg, read_file
 
-from exelmap.data.dataset import PairsDataset, PreparedDataset
+from exelmap.data.dataset import PairsDataset
 from exelmap.errors import DataError, UsageError
 from exelmap.eval.predictions import FrameElements, frame_elements_from_lists
 from exelmap.model.augment import FrameMaps, augment_frame
@@ -62,10 +62,11 @@ class FrameDataset(Dataset):
     Args:
         pairs: the folder.
         config: the model config (image size, number of points, prior cap, field of view).
-        image_root: folder the cameras' `image_path`s are relative to; default: the prepared dataset's root.
+        image_root: folder the cameras' `image_path`s are relative to; default: each log's `prepare --root`.
         logs: only these logs (default all).
         load_images: decode camera images (False: map-only samples, e.g. for benchmarks).
-        skip_missing: drop frames whose images are missing (counted in `skipped`) instead of raising.
+        skip_missing: drop frames whose images are missing, and those of logs without images (both counted in
+            `skipped`), instead of raising.
         augment: `(drop, move, undo)` chances of online prior changes (`exelmap.model.augment`), for training
             only; the draws come from `(seed, epoch, frame)`, with `epoch` set by the training loop.
         seed: seed of the online prior changes.
@@ -90,22 +91,23 @@ class FrameDataset(Dataset):
                 f"{pairs}: polylines of {self.pairs.num_points} points, the model expects {config.num_points}"
             )
         self.load_images = load_images
-        if image_root is None and load_images:
-            image_root = PreparedDataset(Path(self.pairs.manifest["data"])).root
-        self.image_root = Path(image_root) if image_root is not None else None
+        data = self.pairs.data() if image_root is None and load_images else None
         keys, cameras, priors, prior_ids, targets, topologies = [], [], [], [], [], []
+        self.image_roots: list[Path] = []  # per frame: the folder its image paths are relative to
         for log_id in logs or self.pairs.log_ids():
             table = self.pairs.frames(log_id, ["log_id", "timestamp_ns", "cameras", "prior", "target"])
             where = str(self.pairs.path / "frames" / f"{log_id}.parquet")
             keys += list(zip(table["log_id"].to_pylist(), table["timestamp_ns"].to_pylist(), strict=True))
             cameras += table["cameras"].to_pylist()
+            root = Path(image_root) if image_root is not None else data.log_root(log_id) if data else Path()
+            self.image_roots += [root] * table.num_rows
             priors.append(frame_elements_from_lists(table["prior"], config.num_points, where, truth=True))
             prior_ids.append(_element_ids(table["prior"]))
             target = frame_elements_from_lists(table["target"], config.num_points, where, truth=True)
             targets.append(target)
             successors = dict(
                 zip(
-                    *(self.pairs.stale_map_table(log_id)[c].to_pylist() for c in ("element_id", "successors")),
+                    *(self.pairs.map_table(log_id)[c].to_pylist() for c in ("element_id", "successors")),
                     strict=True,
                 )
             )
@@ -125,25 +127,33 @@ class FrameDataset(Dataset):
 
     def _check_images(self, skip_missing: bool) -> None:
         keep = []
+        imageless: dict[str, int] = {}
         for i, cams in enumerate(self.cameras):
             paths = [c["image_path"] for c in cams]
             if not cams or any(p is None for p in paths):
-                raise DataError(
-                    "frame has no camera images (prepare it from logs with sensors/cameras/)",
-                    log_id=self.keys[i][0],
-                    field=f"timestamp {self.keys[i][1]}",
-                )
-            missing = next((p for p in paths if not (self.image_root / p).is_file()), None)
+                imageless[self.keys[i][0]] = imageless.get(self.keys[i][0], 0) + 1
+                continue
+            missing = next((p for p in paths if not (self.image_roots[i] / p).is_file()), None)
             if missing is not None:
                 if not skip_missing:
                     raise DataError(
                         "missing camera image (--skip-missing drops such frames)",
                         log_id=self.keys[i][0],
-                        path=self.image_root / missing,
+                        path=self.image_roots[i] / missing,
                     )
                 self.skipped += 1
                 continue
             keep.append(i)
+        if imageless and not skip_missing:
+            first = next(iter(imageless))
+            raise DataError(
+                f"{len(imageless)} log(s) without camera images (map only), e.g. this one: the network needs images; "
+                "use AV2 sensor or TbV logs with sensors/cameras/ (--skip-missing skips such logs)",
+                log_id=first,
+                path=self.pairs.path,
+            )
+        self.skipped += sum(imageless.values())
+        self.skipped_logs = sorted(imageless)
         self.index = np.asarray(keep, dtype=np.int64)
 
     def __len__(self) -> int:
@@ -208,7 +218,7 @@ class FrameDataset(Dataset):
             h, w = cfg.image_size
             imgs = []
             for k, c in enumerate(cams):
-                img = _read_image(self.image_root / c["image_path"], self.keys[f][0])
+                img = _read_image(self.image_roots[f] / c["image_path"], self.keys[f][0])
                 # K is for the calibrated image size; the image is resized to the model's size.
                 scale = np.array([[w / c["width"], 0, 0], [0, h / c["height"], 0], [0, 0, 1]], np.float32)
                 K[k] = scale @ K[k]

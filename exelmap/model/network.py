@@ -19,6 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from exelmap import __version__
+from exelmap.errors import UsageError, first_line
 from exelmap.eval.predictions import FrameElements
 from exelmap.model.backbone import Backbone
 from exelmap.model.bev_encoder import BEVEncoder
@@ -125,9 +126,47 @@ def save_model(path: Path, model: ExelMap, extra: dict[str, Any] | None = None) 
     tmp.replace(path)
 
 
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    """A checkpoint dict, loaded with `weights_only=True`.
+
+    Raises:
+        UsageError: missing, unreadable, or not an exelmap checkpoint.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise UsageError(f"{path}: no such checkpoint")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises several types for corrupt, empty or unsafe files
+        raise UsageError(
+            f"{path}: not a readable checkpoint (or one holding more than weights): {first_line(e)}"
+        ) from None
+    if (
+        not isinstance(checkpoint, dict)
+        or not isinstance(checkpoint.get("config"), dict)
+        or not isinstance(checkpoint.get("model"), dict)
+    ):
+        raise UsageError(f"{path}: not an exelmap checkpoint (no model config and weights)")
+    return checkpoint
+
+
 def load_model(path: Path, map_location: str | torch.device = "cpu") -> tuple[ExelMap, dict[str, Any]]:
-    """Read a checkpoint with `weights_only=True`; returns the model and the whole checkpoint dict."""
-    checkpoint = torch.load(Path(path), map_location=map_location, weights_only=True)
-    model = ExelMap(ModelConfig.from_dict(checkpoint["config"]))
-    model.load_state_dict(checkpoint["model"])
+    """Read a checkpoint with `weights_only=True`; returns the model and the whole checkpoint dict.
+
+    Raises:
+        UsageError: a missing, unreadable or unsafe file, an invalid config, or weights that do not fit it.
+    """
+    checkpoint = read_checkpoint(path)
+    try:
+        config = ModelConfig.from_dict(checkpoint["config"])
+        config.validate()
+    except (TypeError, ValueError, KeyError) as e:
+        raise UsageError(f"{path}: invalid model config in the checkpoint: {first_line(e)}") from None
+    model = ExelMap(config)
+    try:
+        model.load_state_dict(checkpoint["model"])
+    except (RuntimeError, TypeError, KeyError) as e:
+        raise UsageError(f"{path}: weights do not match the checkpoint's model config: {first_line(e)}") from None
+    if map_location != "cpu":
+        model.to(map_location)
     return model, checkpoint

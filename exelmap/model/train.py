@@ -33,12 +33,20 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from exelmap import __version__
+from exelmap.data.outputs import check_output_folder, writer_lock
 from exelmap.errors import DataError, UsageError
-from exelmap.eval.predictions import FrameElements, write_predictions
+from exelmap.eval.predictions import FrameElements, check_predictions_out, write_predictions
 from exelmap.model.config import ModelConfig
 from exelmap.model.data import FrameDataset, collate
 from exelmap.model.losses import total_loss
-from exelmap.model.network import ExelMap, build_model, load_model, outputs_to_elements, save_model
+from exelmap.model.network import (
+    ExelMap,
+    build_model,
+    load_model,
+    outputs_to_elements,
+    read_checkpoint,
+    save_model,
+)
 
 
 @dataclass(frozen=True)
@@ -46,8 +54,8 @@ class TrainConfig:
     """Configuration of a training run (the model's is a `ModelConfig`).
 
     Args:
-        epochs: passes over the data (or give `steps`).
-        steps: optimizer steps; wins over `epochs`.
+        epochs: passes over the data (or give `steps`, not both).
+        steps: optimizer steps (or give `epochs`).
         batch_size: samples per step and process.
         lr: learning rate of everything but the backbone.
         backbone_lr_mult: the backbone's learning rate factor.
@@ -86,6 +94,33 @@ class TrainConfig:
     augment_drop: float = 0.0
     augment_move: float = 0.0
     augment_undo: float = 0.0
+
+    def validate(self) -> None:
+        """Raise `UsageError` for settings that cannot train: give exactly one of epochs and steps, counts >= 1,
+        rates > 0, chances within [0, 1]."""
+        if (self.epochs is None) == (self.steps is None):
+            raise UsageError("give either --epochs or --steps, not both" if self.epochs else "give --epochs or --steps")
+        positive = {"epochs": self.epochs, "steps": self.steps, "batch_size": self.batch_size}
+        positive |= {"checkpoint_every": self.checkpoint_every}
+        for name, value in positive.items():
+            if value is not None and value < 1:
+                raise UsageError(f"{name} must be at least 1, got {value}")
+        for name, value in (("warmup_steps", self.warmup_steps), ("val_every", self.val_every)):
+            if value < 0:
+                raise UsageError(f"{name} must be >= 0, got {value}")
+        if self.num_workers < 0:
+            raise UsageError(f"num_workers must be >= 0, got {self.num_workers}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise UsageError(f"lr must be a positive number, got {self.lr}")
+        drop, move, undo = self.augment_drop, self.augment_move, self.augment_undo
+        if min(drop, move) < 0 or drop + move > 1 or not 0 <= undo <= 1:
+            raise UsageError(
+                f"augment_drop ({drop}) and augment_move ({move}) must be chances that sum to at most 1, "
+                f"augment_undo ({undo}) a chance"
+            )
+
+
+RUN_NAMES = ("config.json", "metrics.jsonl", "checkpoints", "model.pt", "tensorboard", "validation")
 
 
 @dataclass
@@ -163,24 +198,6 @@ def _config_diff(a: ModelConfig, b: ModelConfig) -> list[str]:
     return [f.name for f in fields(ModelConfig) if getattr(a, f.name) != getattr(b, f.name)]
 
 
-def read_checkpoint(path: Path) -> dict[str, Any]:
-    """A checkpoint dict, loaded with `weights_only=True`.
-
-    Raises:
-        UsageError: missing, unreadable, or not an exelmap checkpoint.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise UsageError(f"{path}: no such checkpoint")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises several types for corrupt or unsafe files
-        raise UsageError(f"{path}: not a readable checkpoint: {str(e).splitlines()[0]}") from None
-    if not isinstance(checkpoint, dict) or "config" not in checkpoint or "model" not in checkpoint:
-        raise UsageError(f"{path}: not an exelmap checkpoint (no model config and weights)")
-    return checkpoint
-
-
 class _Log:
     """`metrics.jsonl` (and TensorBoard when installed), written by rank 0 only."""
 
@@ -224,6 +241,9 @@ def train(
 ) -> TrainResult:
     """Train the network on the frames of a `PAIRS` folder (see module docstring).
 
+    The run folder `out` is checked (not an input, holding only a run's files) and locked for the whole run
+    by rank 0, so two runs never write one folder.
+
     Args:
         pairs: training pairs (with camera images under `image_root`).
         out: the run folder: `config.json`, `metrics.jsonl`, `checkpoints/last.pt`, `model.pt`.
@@ -241,14 +261,28 @@ def train(
         DataError: missing images (without `skip_missing`), shards of another schema or config.
     """
     config = config or TrainConfig()
-    if config.epochs is None and config.steps is None:
-        raise UsageError("give --epochs or --steps")
+    config.validate()
+    rank, _ = _world()
+    out = Path(out)
+    if rank != 0:
+        return _train(pairs, out, model_config, config, image_root, val_pairs, resume, backbone_weights, progress)
+    check_output_folder(out, None, RUN_NAMES, inputs=[pairs, val_pairs, image_root, backbone_weights])
+    with writer_lock(out):
+        return _train(pairs, out, model_config, config, image_root, val_pairs, resume, backbone_weights, progress)
+
+
+def _train(
+    pairs: Path,
+    out: Path,
+    model_config: ModelConfig,
+    config: TrainConfig,
+    image_root: Path | None,
+    val_pairs: Path | None,
+    resume: bool,
+    backbone_weights: Path | None,
+    progress: bool,
+) -> TrainResult:
     drop, move, undo = config.augment_drop, config.augment_move, config.augment_undo
-    if min(drop, move) < 0 or drop + move > 1 or not 0 <= undo <= 1:
-        raise UsageError(
-            f"augment_drop ({drop}) and augment_move ({move}) must be chances that sum to at most 1, "
-            f"augment_undo ({undo}) a chance"
-        )
     rank, world = _world()
     device = _device()
     out = Path(out)
@@ -264,6 +298,8 @@ def train(
                 f"{', '.join(_config_diff(saved, model_config))}); resume with the same preset and --set"
             )
         config = TrainConfig(**{**checkpoint["train_config"], "num_workers": config.num_workers})
+        if rank == 0:
+            tqdm.write(f"resuming {out} from step {checkpoint['step']} of {last}")
 
     _seed(config.seed)
     dataset = FrameDataset(
@@ -436,7 +472,7 @@ def predict(
 
     Frames dropped for missing images (with `skip_missing`) get no row: evaluate reports them.
     """
-    read_checkpoint(checkpoint)
+    check_predictions_out(out, [pairs])
     model, _ = load_model(checkpoint)
     model.to(_device())
     dataset = FrameDataset(pairs, model.config, image_root, skip_missing=skip_missing)

@@ -8,7 +8,9 @@ city ↔ UTM ↔ WGS84 helpers for the log's city. Heights come from the log's g
 
 Validation (each failure is one line naming the file and the feature index):
 
-- a Polygon of exactly 4 distinct corners that does not intersect itself;
+- a Polygon of one ring with exactly 4 distinct corners that does not intersect itself: 4 positions, or 5 with the
+  last repeating the first exactly (RFC 7946); each position 2 or 3 JSON numbers (strings and booleans are refused,
+  not converted), WGS84 within ±180° / ±90°;
 - a `log_id` of the dataset and `change == "insert_crossing"`;
 - a plausible size: width (mean of the two shorter opposite sides) 1–10 m, length (mean of the two longer) 2–60 m;
 - visible: inside the field of view of at least one frame of the log;
@@ -27,6 +29,7 @@ import shapely
 from av2.geometry.utm import CITY_ORIGIN_LATLONG_DICT, CityName, convert_city_coords_to_wgs84, convert_gps_to_utm
 from numpy.typing import NDArray
 
+from exelmap.data.checks import positions, read_json
 from exelmap.data.dataset import LogView, PreparedDataset
 from exelmap.data.elements import PED_CROSSING, MapElements
 from exelmap.data.fov import crop_to_fov
@@ -83,27 +86,37 @@ def visible_in_frames(element: MapElements, city_SE3_ego: NDArray[np.float64], c
     return int(np.count_nonzero(np.diff(crops.frame_offsets)))
 
 
-def _corners(feature: Any, where: str, city_frame: bool, city: str | None) -> NDArray[np.float64]:
-    if not isinstance(feature, dict) or feature.get("type") != "Feature":
-        raise DataError("not a GeoJSON Feature", path=where)
+def _corners(feature: dict[str, Any], where: str, city_frame: bool, city: str | None) -> NDArray[np.float64]:
+    """`(4, 2)` city-frame corners of a feature's Polygon, validated on the raw JSON values."""
     geometry = feature.get("geometry")
     if not isinstance(geometry, dict) or geometry.get("type") != "Polygon":
-        raise DataError(
-            f"geometry is {None if not isinstance(geometry, dict) else geometry.get('type')}, expected a Polygon",
-            path=where,
-        )
+        found = geometry.get("type") if isinstance(geometry, dict) else type(geometry).__name__
+        raise DataError(f"geometry is {found!r}, expected a Polygon", path=where, field="geometry")
     rings = geometry.get("coordinates")
-    try:
-        ring = np.asarray(rings[0], dtype=float)
-    except (TypeError, ValueError, IndexError):
-        raise DataError("Polygon coordinates are not a list of [x, y] positions", path=where) from None
-    if ring.ndim != 2 or ring.shape[1] < 2 or not np.all(np.isfinite(ring)):
-        raise DataError("Polygon coordinates are not finite [x, y] positions", path=where)
-    ring = ring[:, :2]
-    if len(ring) == 5 and np.allclose(ring[0], ring[-1]):
+    if not isinstance(rings, list) or len(rings) != 1:
+        raise DataError(
+            "Polygon coordinates must be a list holding one ring (a crossing has no holes)",
+            path=where,
+            field="geometry.coordinates",
+        )
+    ring = positions(rings[0], (2, 3), where, "geometry.coordinates[0]")[:, :2]
+    # RFC 7946: a closed ring repeats its first position exactly. An open 4-corner ring is accepted too.
+    if len(ring) == 5 and np.array_equal(ring[0], ring[-1]):
         ring = ring[:4]
     if len(ring) != 4 or len(np.unique(ring, axis=0)) != 4:
-        raise DataError(f"a crossing needs exactly 4 distinct corners, got {len(ring)}", path=where)
+        closed = len(ring) > 1 and np.array_equal(ring[0], ring[-1])
+        raise DataError(
+            f"a crossing needs exactly 4 distinct corners, got {len(ring) - closed} positions"
+            + ("" if closed or len(ring) < 5 else " (an open ring: the last position does not repeat the first)"),
+            path=where,
+            field="geometry.coordinates[0]",
+        )
+    if not city_frame and not (np.all(np.abs(ring[:, 0]) <= 180) and np.all(np.abs(ring[:, 1]) <= 90)):
+        raise DataError(
+            'not WGS84 longitude/latitude (|lon| <= 180, |lat| <= 90); city-frame files need "frame": "city"',
+            path=where,
+            field="geometry.coordinates[0]",
+        )
     xy = ring if city_frame else wgs84_to_city(ring, city)
     polygon = shapely.Polygon(xy)
     if not polygon.is_valid or polygon.area <= 0:
@@ -111,70 +124,108 @@ def _corners(feature: Any, where: str, city_frame: bool, city: str | None) -> ND
     return xy
 
 
+@dataclass(frozen=True)
+class _Parsed:
+    log_id: str
+    xy: NDArray[np.float64]
+    where: str
+
+
+def _parse_file(path: Path, dataset: PreparedDataset, views: dict[str, LogView]) -> list[_Parsed]:
+    """Every feature of one file checked on its own (shape, log, kind of change, size)."""
+    doc = read_json(path, "GeoJSON")
+    if not isinstance(doc, dict) or doc.get("type") != "FeatureCollection" or not isinstance(doc.get("features"), list):
+        raise DataError("not a GeoJSON FeatureCollection", path=path)
+    frame = doc.get("frame", "wgs84")
+    if frame not in ("wgs84", "city"):
+        raise DataError(f"unknown frame {frame!r} (expected 'wgs84' or 'city')", path=path, field="frame")
+    logs = set(dataset.log_ids())
+    parsed = []
+    for index, feature in enumerate(doc["features"]):
+        where = f"{path}: feature {index}"
+        if not isinstance(feature, dict) or feature.get("type") != "Feature":
+            raise DataError("not a GeoJSON Feature", path=where)
+        props = feature.get("properties")
+        if not isinstance(props, dict):
+            raise DataError("no properties", path=where, field="properties")
+        log_id = props.get("log_id")
+        if not isinstance(log_id, str):
+            raise DataError(f"log_id is {json.dumps(log_id)[:60]}, expected a string", path=where, field="log_id")
+        if log_id not in logs:
+            raise DataError(
+                f"unknown log_id {log_id[:60]!r} (not a converted log of {dataset.path})", path=where, field="log_id"
+            )
+        if props.get("change") != INSERT_CROSSING:
+            raise DataError(
+                f"change is {json.dumps(props.get('change'))[:60]}, expected {INSERT_CROSSING!r}",
+                path=where,
+                field="change",
+            )
+        log = views.setdefault(log_id, LogView(dataset, log_id))
+        if frame == "wgs84" and log.city is None:
+            raise DataError("the log's city is unknown, so WGS84 cannot be converted", path=where)
+        xy = _corners(feature, where, frame == "city", log.city)
+        width, length = crossing_size(xy)
+        if not (WIDTH_RANGE_M[0] <= width <= WIDTH_RANGE_M[1] and LENGTH_RANGE_M[0] <= length <= LENGTH_RANGE_M[1]):
+            raise DataError(
+                f"implausible crossing size {width:.1f} m x {length:.1f} m (width {WIDTH_RANGE_M[0]:g}-"
+                f"{WIDTH_RANGE_M[1]:g} m, length {LENGTH_RANGE_M[0]:g}-{LENGTH_RANGE_M[1]:g} m)",
+                path=where,
+            )
+        parsed.append(_Parsed(log_id, xy, where))
+    return parsed
+
+
+def _check_log(log: LogView, edits: list[_Parsed], config: PrepareConfig) -> list[CrossingEdit]:
+    """Visibility and overlap of one log's edits, all at once (one crop for all of them, a spatial index)."""
+    poses = log.city_SE3_ego
+    # Visibility first (with the nearest ego height), so a far-off edit is reported as such.
+    centres = np.stack([e.xy.mean(axis=0) for e in edits])
+    nearest = np.argmin(np.linalg.norm(poses[None, :, :2, 3] - centres[:, None], axis=2), axis=1)
+    provisional = MapElements.concatenate(
+        [
+            polygon_crossing(np.concatenate([e.xy, np.full((4, 1), poses[n, 2, 3])], axis=1), k)
+            for k, (e, n) in enumerate(zip(edits, nearest, strict=True))
+        ]
+    )
+    crops = crop_to_fov(provisional, poses, config.fov_x, config.fov_y, config.num_points, config.min_piece_length)
+    for k in np.setdiff1d(np.arange(len(edits)), crops.element_index):
+        raise DataError("not visible from any frame of the log", path=edits[k].where)
+    existing = log.elements.take(np.nonzero(log.elements.kind == PED_CROSSING)[0]).polygons()
+    new = [shapely.Polygon(e.xy) for e in edits]
+    tree = shapely.STRtree(existing + new)
+    for k, polygon in enumerate(new):
+        # Existing crossings and the edits before this one (an edit never overlaps itself).
+        others = [int(j) for j in tree.query(polygon) if j < len(existing) or j - len(existing) < k]
+        worst = max((polygon_iou(polygon, tree.geometries[j]) for j in others), default=0.0)
+        if worst > MAX_OVERLAP_IOU:
+            raise DataError(
+                f"overlaps an existing crossing or edit (IoU {worst:.2f} > {MAX_OVERLAP_IOU})", path=edits[k].where
+            )
+    return [
+        CrossingEdit(
+            log_id=e.log_id, corners=np.concatenate([e.xy, log.heights(e.xy, e.where)[:, None]], axis=1), where=e.where
+        )
+        for e in edits
+    ]
+
+
 def read_edits(paths: list[Path], dataset: PreparedDataset) -> list[CrossingEdit]:
-    """Read and validate edit files against the dataset they apply to.
+    """Read and validate edit files against the dataset they apply to, in near-linear time.
+
+    Every feature is first checked on its own, in file order; then each log's edits are checked together for
+    visibility and overlap (one crop, a spatial index).
 
     Raises:
-        DataError: the first invalid feature, naming the file and the feature index.
+        DataError: the first invalid feature found, naming the file, the feature index and the field.
     """
-    edits: list[CrossingEdit] = []
-    polygons: dict[str, list[shapely.Polygon]] = {}
-    logs = set(dataset.log_ids())
     views: dict[str, LogView] = {}
-    for path in paths:
-        try:
-            doc = json.loads(Path(path).read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise DataError(f"unreadable GeoJSON: {e}", path=path) from None
-        if (
-            not isinstance(doc, dict)
-            or doc.get("type") != "FeatureCollection"
-            or not isinstance(doc.get("features"), list)
-        ):
-            raise DataError("not a GeoJSON FeatureCollection", path=path)
-        frame = doc.get("frame", "wgs84")
-        if frame not in ("wgs84", "city"):
-            raise DataError(f"unknown frame {frame!r} (expected 'wgs84' or 'city')", path=path, field="frame")
-        for index, feature in enumerate(doc["features"]):
-            where = f"{path}: feature {index}"
-            props = feature.get("properties") if isinstance(feature, dict) else None
-            if not isinstance(props, dict):
-                raise DataError("no properties", path=where)
-            log_id = props.get("log_id")
-            if log_id not in logs:
-                raise DataError(f"unknown log_id {log_id!r} (not a converted log of {dataset.path})", path=where)
-            if props.get("change") != INSERT_CROSSING:
-                raise DataError(f"change is {props.get('change')!r}, expected {INSERT_CROSSING!r}", path=where)
-            log = views.setdefault(log_id, LogView(dataset, log_id))
-            if frame == "wgs84" and log.city is None:
-                raise DataError("the log's city is unknown, so WGS84 cannot be converted", path=where)
-            xy = _corners(feature, where, frame == "city", log.city)
-            width, length = crossing_size(xy)
-            if not (WIDTH_RANGE_M[0] <= width <= WIDTH_RANGE_M[1] and LENGTH_RANGE_M[0] <= length <= LENGTH_RANGE_M[1]):
-                raise DataError(
-                    f"implausible crossing size {width:.1f} m x {length:.1f} m (width {WIDTH_RANGE_M[0]:g}-"
-                    f"{WIDTH_RANGE_M[1]:g} m, length {LENGTH_RANGE_M[0]:g}-{LENGTH_RANGE_M[1]:g} m)",
-                    path=where,
-                )
-            poses = log.city_SE3_ego
-            # Visibility first (with the nearest ego height), so a far-off edit is reported as such.
-            nearest = np.argmin(np.linalg.norm(poses[:, :2, 3] - xy.mean(axis=0), axis=1))
-            provisional = np.concatenate([xy, np.full((4, 1), poses[nearest, 2, 3])], axis=1)
-            if visible_in_frames(polygon_crossing(provisional, 0), poses, dataset.config) == 0:
-                raise DataError("not visible from any frame of the log", path=where)
-            corners = np.concatenate([xy, log.heights(xy, where)[:, None]], axis=1)
-            if log_id not in polygons:
-                crossings = log.elements.take(np.nonzero(log.elements.kind == PED_CROSSING)[0])
-                polygons[log_id] = crossings.polygons()
-            polygon = shapely.Polygon(xy)
-            worst = max((polygon_iou(polygon, p) for p in polygons[log_id]), default=0.0)
-            if worst > MAX_OVERLAP_IOU:
-                raise DataError(
-                    f"overlaps an existing crossing or edit (IoU {worst:.2f} > {MAX_OVERLAP_IOU})", path=where
-                )
-            polygons[log_id].append(polygon)
-            edits.append(CrossingEdit(log_id=log_id, corners=corners, where=where))
-    return edits
+    parsed = [p for path in paths for p in _parse_file(Path(path), dataset, views)]
+    by_log: dict[str, list[_Parsed]] = {}
+    for p in parsed:
+        by_log.setdefault(p.log_id, []).append(p)
+    checked = {log_id: iter(_check_log(views[log_id], edits, dataset.config)) for log_id, edits in by_log.items()}
+    return [next(checked[p.log_id]) for p in parsed]
 
 
 def write_crossing_geojson(path: Path, features: list[dict[str, Any]], cities: dict[str, str | None]) -> None:

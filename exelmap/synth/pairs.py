@@ -31,6 +31,7 @@ from exelmap.data import schema
 from exelmap.data.dataset import LogView, PreparedDataset
 from exelmap.data.elements import MapElements
 from exelmap.data.fov import crop_to_fov
+from exelmap.data.outputs import MANIFEST, check_output_folder, remove_own_temporaries, writer_lock
 from exelmap.errors import DataError, UsageError
 from exelmap.parallel import LogResult, RunSummary, map_logs
 from exelmap.synth.changes import (
@@ -47,9 +48,10 @@ from exelmap.synth.changes import (
 from exelmap.synth.edits import CrossingEdit, read_edits
 from exelmap.synth.tbv import CROSSWALK_EVENTS, TbvEvent, read_tbv_annotations, tbv_log_changes
 
-MANIFEST = "manifest.json"
+KIND = "exelmap.pairs"
 CHANGES = "changes.parquet"
 TBV_REPORT = "tbv_report.json"
+OUTPUT_NAMES = (MANIFEST, "maps", "frames", CHANGES, TBV_REPORT)
 
 
 @dataclass(frozen=True)
@@ -206,11 +208,15 @@ def synth_log(data: Path, log_id: str, out: Path, config_hash: str, build: Chang
         }
         metadata = schema.shard_metadata(config_hash, counts)
         frames_path.unlink(missing_ok=True)
-        schema.write_parquet_atomic(
-            schema.maps_table(log_id, change_map.stale_map(), cfg.num_points), maps_path, metadata
-        )
-        schema.write_parquet_atomic(frames, frames_path, metadata)
-    except DataError as e:
+        hashes = {
+            "maps": schema.write_parquet_atomic(
+                schema.maps_table(log_id, change_map.stale_map(), cfg.num_points), maps_path, metadata
+            )
+        }
+        hashes["frames"] = schema.write_parquet_atomic(frames, frames_path, metadata)
+    except (DataError, OSError) as e:
+        if isinstance(e, OSError):
+            e = DataError(f"cannot read or write: {e}")
         for path in (frames_path, maps_path):
             path.unlink(missing_ok=True)
         return LogResult(
@@ -223,6 +229,7 @@ def synth_log(data: Path, log_id: str, out: Path, config_hash: str, build: Chang
         counts=counts,
         seconds=perf_counter() - start,
         records={"changes": rows, "report": report},
+        shards=hashes,
     )
 
 
@@ -253,24 +260,46 @@ def _run(
 ) -> SynthSummary:
     start = perf_counter()
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    schema.remove_stale_temporaries(out)
+    if not builders:
+        raise UsageError(f"{dataset.path}: no converted log to make pairs from (every log failed in prepare)")
+    check_output_folder(out, KIND, OUTPUT_NAMES, inputs=[dataset.path, *dataset_roots(dataset)])
     config_hash = config.hash(dataset.config_hash)
-    jobs = [
-        (log_id, dataset.split(log_id), (dataset.path, log_id, out, config_hash, b)) for log_id, b in builders.items()
-    ]
-    results = map_logs(
-        synth_log, jobs, workers=workers, desc="synth", progress=progress, executor=executor, ray_address=ray_address
-    )
-    summary = SynthSummary(out=out, results=results, seconds=perf_counter() - start)
-    summary.report = summary.collected("report") + (extra_report or [])
-    rows = summary.collected("changes")
-    changes = pa.Table.from_pylist(rows, schema=CHANGES_SCHEMA)
-    schema.write_parquet_atomic(changes, out / CHANGES, schema.shard_metadata(config_hash, {"changes": len(rows)}))
-    if config.tbv_annotations is not None:
-        schema.write_json_atomic(summary.report, out / TBV_REPORT)
-    schema.write_json_atomic(_manifest(dataset, config, config_hash, summary), out / MANIFEST)
+    with writer_lock(out):
+        remove_own_temporaries(out, ("", "maps", "frames"))
+        # A synth run writes the whole folder: logs of an earlier run that this one does not write are removed.
+        for folder in ("maps", "frames"):
+            for shard in (out / folder).glob("*.parquet") if (out / folder).is_dir() else []:
+                if shard.stem not in builders:
+                    shard.unlink()
+        jobs = [
+            (log_id, dataset.split(log_id), (dataset.path, log_id, out, config_hash, b))
+            for log_id, b in builders.items()
+        ]
+        results = map_logs(
+            synth_log,
+            jobs,
+            workers=workers,
+            desc="synth",
+            progress=progress,
+            executor=executor,
+            ray_address=ray_address,
+        )
+        summary = SynthSummary(out=out, results=results, seconds=perf_counter() - start)
+        summary.report = summary.collected("report") + (extra_report or [])
+        rows = summary.collected("changes")
+        changes = pa.Table.from_pylist(rows, schema=CHANGES_SCHEMA)
+        digest = schema.write_parquet_atomic(
+            changes, out / CHANGES, schema.shard_metadata(config_hash, {"changes": len(rows)})
+        )
+        if config.tbv_annotations is not None:
+            schema.write_json_atomic(summary.report, out / TBV_REPORT)
+        schema.write_json_atomic(_manifest(dataset, config, config_hash, summary, digest), out / MANIFEST)
     return summary
+
+
+def dataset_roots(dataset: PreparedDataset) -> list[Path]:
+    """The raw log folders a prepared dataset was converted from (inputs that no output may touch)."""
+    return sorted({dataset.log_root(log_id) for log_id in dataset.log_ids()})
 
 
 def synthesize(
@@ -339,17 +368,23 @@ def synthesize_tbv(data: Path, annotations: Path, out: Path, workers: int = 1, p
         if e.log_id not in logs
     ]
     if not builders:
-        raise UsageError(f"{data}: none of the {len(by_log)} annotated TbV logs with crosswalk changes is in it")
+        with_crossings = sum(any(e.change_type in CROSSWALK_EVENTS for e in v) for v in by_log.values())
+        raise UsageError(f"{data}: none of the {with_crossings} annotated TbV logs with crosswalk changes is in it")
     return _run(dataset, out, config, builders, workers, progress, extra_report=missing)
 
 
-def _manifest(dataset: PreparedDataset, config: SynthConfig, config_hash: str, summary: SynthSummary) -> dict[str, Any]:
+def _manifest(
+    dataset: PreparedDataset, config: SynthConfig, config_hash: str, summary: SynthSummary, changes_sha256: str
+) -> dict[str, Any]:
     insertions, deletions = summary.total("insertions"), summary.total("deletions")
-    ratio = f"{insertions / deletions:.2f}:1" if deletions else ("inf" if insertions else "n/a")
+    ratio = f"{insertions / deletions:.2f}:1" if deletions else None  # undefined without deletions
     logs: dict[str, Any] = {}
     for r in summary.results:
         entry: dict[str, Any] = {"status": "failed" if r.status == "failed" else "ok", "split": r.split}
-        entry |= {"reason": r.reason} if r.status == "failed" else {"counts": dict(sorted(r.counts.items()))}
+        if r.status == "failed":
+            entry["reason"] = r.reason
+        else:
+            entry |= {"counts": dict(sorted(r.counts.items())), "shards": r.shards}
         logs[r.log_id] = entry
     keys = (
         "frames",
@@ -361,7 +396,7 @@ def _manifest(dataset: PreparedDataset, config: SynthConfig, config_hash: str, s
         "target_elements",
     )
     return {
-        "kind": "exelmap.pairs",
+        "kind": KIND,
         "schema_version": schema.SCHEMA_VERSION,
         "exelmap_version": __version__,
         "data": str(dataset.path.resolve()),
@@ -376,6 +411,7 @@ def _manifest(dataset: PreparedDataset, config: SynthConfig, config_hash: str, s
             **{k: summary.total(k) for k in keys},
             "insertion_to_deletion": ratio,
         },
+        "shards": {"changes": changes_sha256},
         "logs": logs,
     }
 

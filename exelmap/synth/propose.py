@@ -16,6 +16,7 @@ The output is a GeoJSON file in WGS84 that a reviewer edits in a GIS and feeds b
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,8 @@ from tqdm import tqdm
 from exelmap.data.dataset import LogView, PreparedDataset
 from exelmap.data.elements import LANE, PED_CROSSING, MapElements
 from exelmap.data.geometry import arc_params, interp_ragged
+from exelmap.data.outputs import check_output_file
+from exelmap.errors import UsageError
 from exelmap.synth.changes import log_rng, polygon_crossing
 from exelmap.synth.edits import visible_in_frames, write_crossing_geojson
 
@@ -119,6 +122,14 @@ def propose_log(dataset: PreparedDataset, log_id: str, per_log: int, seed: int, 
     return proposals
 
 
+def _is_proposals(path: Path) -> bool:
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(doc, dict) and doc.get("type") == "FeatureCollection"
+
+
 def propose(data: Path, out: Path, per_log: int = 3, seed: int = 0, progress: bool = True) -> list[Proposal]:
     """Write crossing proposals for every log of a prepared dataset as a WGS84 GeoJSON file (see module doc).
 
@@ -131,7 +142,15 @@ def propose(data: Path, out: Path, per_log: int = 3, seed: int = 0, progress: bo
 
     Returns:
         The proposals written.
+
+    Raises:
+        UsageError: `per_log` below 1, or an `out` that is an input or an existing file not a GeoJSON of ours.
     """
+    if per_log < 1:
+        raise UsageError(f"--per-log must be at least 1, got {per_log}")
+    out = Path(out)
+    ours = out.suffix.lower() in (".geojson", ".json") and out.is_file() and _is_proposals(out)
+    check_output_file(out, [data], is_ours=ours)
     dataset = PreparedDataset(data)
     proposals = []
     for log_id in tqdm(dataset.log_ids(), desc="propose", unit="log", disable=not progress):

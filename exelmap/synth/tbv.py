@@ -15,7 +15,6 @@ wrong negatives).
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,7 +23,9 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
+from exelmap.data.checks import positions, read_json
 from exelmap.data.elements import PED_CROSSING, MapElements
+from exelmap.data.outputs import check_log_id
 from exelmap.errors import DataError
 from exelmap.synth.changes import LogChanges, new_element_ids, polygon_crossing, polygon_iou
 
@@ -58,10 +59,7 @@ def read_tbv_annotations(path: Path) -> list[TbvEvent]:
     Raises:
         DataError: naming the file and the entry / event index.
     """
-    try:
-        entries = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise DataError(f"unreadable TbV annotations: {e}", path=path) from None
+    entries = read_json(path, "TbV annotations")
     if not isinstance(entries, list):
         raise DataError("expected a list of {log_id, events}", path=path)
     events = []
@@ -72,6 +70,7 @@ def read_tbv_annotations(path: Path) -> list[TbvEvent]:
             or not isinstance(entry.get("events"), list)
         ):
             raise DataError("needs a string log_id and a list of events", path=path, field=f"[{i}]")
+        check_log_id(entry["log_id"], f"{path}: [{i}]")
         for j, event in enumerate(entry["events"]):
             where = f"[{i}].events[{j}]"
             change = event.get("change_type") if isinstance(event, dict) else None
@@ -79,13 +78,10 @@ def read_tbv_annotations(path: Path) -> list[TbvEvent]:
                 raise DataError(f"unknown change_type {change!r}", path=path, field=where)
             polygon = None
             if change in CROSSWALK_EVENTS:
-                try:
-                    polygon = np.asarray(event["polygon"], dtype=np.float64)
-                except (KeyError, TypeError, ValueError):
-                    raise DataError("missing or malformed polygon", path=path, field=f"{where}.polygon") from None
-                if polygon.shape != (4, 2) or not np.all(np.isfinite(polygon)):
+                polygon = positions(event.get("polygon"), (2,), path, f"{where}.polygon")
+                if polygon.shape != (4, 2):
                     raise DataError(
-                        f"polygon of shape {polygon.shape}, expected 4 finite [x, y] corners",
+                        f"polygon of {len(polygon)} corners, expected 4",
                         path=path,
                         field=f"{where}.polygon",
                     )

@@ -17,12 +17,13 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
-import pyarrow.parquet as pq
+import pyarrow as pa
 from matplotlib.lines import Line2D
 from PIL import Image
 from tqdm import tqdm
 
-from exelmap.data.dataset import read_manifest
+from exelmap.data.dataset import PairsDataset, PreparedDataset
+from exelmap.data.outputs import check_not_an_input
 from exelmap.errors import UsageError
 from exelmap.eval.predictions import FrameElements, frame_elements_from_lists, read_predictions
 
@@ -42,28 +43,34 @@ RIG_LAYOUT = {  # (row, column) of each ring camera in a 3 x 3 grid, front at th
 @dataclass
 class _Source:
     kind: str  # "pairs" or "dataset"
-    path: Path
-    manifest: dict
-    image_root: Path | None
+    folder: PairsDataset | PreparedDataset
+    image_root: Path | None  # None: each log's `prepare --root`
 
-    def frames(self, log_id: str):
-        return pq.read_table(self.path / "frames" / f"{log_id}.parquet")
+    @property
+    def path(self) -> Path:
+        return self.folder.path
+
+    @property
+    def manifest(self) -> dict:
+        return self.folder.manifest
+
+    def frames(self, log_id: str) -> pa.Table:
+        return self.folder.frames(log_id)
+
+    def image_dir(self, log_id: str) -> Path:
+        if self.image_root is not None:
+            return self.image_root
+        data = self.folder.data() if isinstance(self.folder, PairsDataset) else self.folder
+        return data.log_root(log_id)
 
 
 def _open(data: Path, image_root: Path | None) -> _Source:
-    for kind, name in (("pairs", "exelmap.pairs"), ("dataset", "exelmap.prepare")):
+    for kind, cls in (("pairs", PairsDataset), ("dataset", PreparedDataset)):
         try:
-            manifest = read_manifest(data, name)
+            folder = cls(data)
         except UsageError:
             continue
-        if image_root is None:
-            root = (
-                manifest["root"]
-                if kind == "dataset"
-                else read_manifest(Path(manifest["data"]), "exelmap.prepare")["root"]
-            )
-            image_root = Path(root)
-        return _Source(kind, Path(data), manifest, image_root)
+        return _Source(kind, folder, image_root)
     raise UsageError(f"{data}: neither a synth PAIRS folder nor a prepare DATASET")
 
 
@@ -192,9 +199,10 @@ def show(
         progress: show a progress bar over frames.
     """
     src = _open(data, image_root)
-    if log_id not in src.manifest["logs"] or src.manifest["logs"][log_id]["status"] != "ok":
-        known = ", ".join(sorted(src.manifest["logs"])[:5])
-        raise UsageError(f"{data}: no converted log {log_id!r} (e.g. {known})")
+    if log_id not in src.folder.log_ids():
+        known = ", ".join(src.folder.log_ids()[:5])
+        raise UsageError(f"{data}: no converted log {log_id[:60]!r} (e.g. {known})")
+    check_not_an_input(Path(out), [src.path, src.image_dir(log_id)])
     table = src.frames(log_id)
     cfg = src.manifest["config"] if src.kind == "dataset" else src.manifest["prepare_config"]
     fov, num_points = (cfg["fov_x"], cfg["fov_y"]), cfg["num_points"]
@@ -219,7 +227,7 @@ def show(
         raise UsageError(f"log {log_id} has frames 0-{len(keys) - 1}, not {bad[0]}")
     written = []
     for f in tqdm(chosen, desc="show", unit="frame", disable=not progress):
-        images = [(c["name"], src.image_root / c["image_path"]) for c in cams[f] if c["image_path"]]
+        images = [(c["name"], src.image_dir(log_id) / c["image_path"]) for c in cams[f] if c["image_path"]]
         images = [(n, p) for n, p in images if p.is_file()]
         path = Path(out) / f"{log_id}_{f:04d}.png"
         render_frame(
@@ -243,7 +251,7 @@ def show(
 
 def overview(src: _Source, log_id: str, path: Path) -> Path:
     """The whole stale map of a log (city frame), its trajectory and every change."""
-    maps = pq.read_table(src.path / "maps" / f"{log_id}.parquet")
+    maps = src.folder.map_table(log_id)
     poses = np.asarray(src.frames(log_id)["city_SE3_ego"].to_pylist()).reshape(-1, 4, 4)
     fig, ax = plt.subplots(figsize=(8, 8), dpi=100)
     for left, right, kind in zip(
@@ -254,9 +262,8 @@ def overview(src: _Source, log_id: str, path: Path) -> Path:
             ax.plot(pts[:, 0], pts[:, 1], color=GREY if kind == 0 else "#555555", lw=0.8)
     ax.plot(poses[:, 0, 3], poses[:, 1, 3], color="#1f4fff", lw=2, label="trajectory")
     ax.plot(poses[0, 0, 3], poses[0, 1, 3], "o", color="#1f4fff")
-    changes = src.path / "changes.parquet"
-    if src.kind == "pairs" and changes.exists():
-        for row in pq.read_table(changes).to_pylist():
+    if isinstance(src.folder, PairsDataset):
+        for row in src.folder.changes().to_pylist():
             if row["log_id"] != log_id:
                 continue
             ring = np.asarray(row["polygon"]).reshape(-1, 3)

@@ -87,6 +87,14 @@ def _die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
+def check_executor(workers: int, executor: str) -> None:
+    """Raise `UsageError` for a worker count below 1 or an unknown executor (before anything is written)."""
+    if workers < 1:
+        raise UsageError(f"workers must be at least 1, got {workers}")
+    if executor not in ("local", "ray"):
+        raise UsageError(f"unknown executor {executor!r} (local or ray)")
+
+
 def map_logs(
     fn: Callable[..., LogResult],
     jobs: Sequence[tuple[str, str | None, tuple[Any, ...]]],
@@ -103,12 +111,9 @@ def map_logs(
             log; each writes its shards itself, on a filesystem all nodes share).
         ray_address: the Ray cluster to join (None: start a local instance with `workers` CPUs).
     """
-    if workers < 1:
-        raise UsageError(f"workers must be at least 1, got {workers}")
+    check_executor(workers, executor)
     if executor == "ray":
         return _map_logs_ray(fn, jobs, workers, desc, progress, ray_address)
-    if executor != "local":
-        raise UsageError(f"unknown executor {executor!r} (local or ray)")
     results: list[LogResult] = []
     bar = tqdm(total=len(jobs), desc=desc, unit="log", disable=not progress)
     if workers <= 1 or len(jobs) <= 1:

@@ -64,9 +64,8 @@ def read_checked_shard(
         DataError: missing shard, one changed or corrupted since it was written, or one written by another schema
             version or config (mixing is refused).
     """
-    meta = schema.read_shard_metadata(path)
-    if meta is None:
-        raise DataError("missing or unreadable shard", log_id=log_id, path=path)
+    if not path.is_file():
+        raise DataError("missing shard", log_id=log_id, path=path)
     if sha256 is not None and file_sha256(path) != sha256:
         raise DataError(
             "content differs from the SHA-256 in the manifest: the shard was changed, replaced or corrupted after "
@@ -74,6 +73,9 @@ def read_checked_shard(
             log_id=log_id,
             path=path,
         )
+    meta = schema.read_shard_metadata(path)
+    if meta is None:
+        raise DataError("unreadable shard", log_id=log_id, path=path)
     if meta.get("schema_version") != schema.SCHEMA_VERSION:
         raise DataError(
             f"schema version {meta.get('schema_version')!r}, expected {schema.SCHEMA_VERSION!r}",

@@ -43,7 +43,7 @@ from exelmap.data.outputs import (
 from exelmap.data.poses import interpolate_poses, nearest_index, read_poses, sample_timestamps
 from exelmap.data.resegment import resegment
 from exelmap.errors import DataError, UsageError
-from exelmap.parallel import LogResult, RunSummary, map_logs
+from exelmap.parallel import LogResult, RunSummary, check_executor, map_logs
 
 KIND = "exelmap.prepare"
 OUTPUT_NAMES = (MANIFEST, "maps", "frames")
@@ -339,6 +339,7 @@ def prepare(
     """
     config = config or PRESETS["exelmap"]
     config.validate()
+    check_executor(workers, executor)
     root, out = Path(root).resolve(), Path(out)
     logs = find_logs(root)
     check_output_folder(out, KIND, OUTPUT_NAMES, inputs=[root])

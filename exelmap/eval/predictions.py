@@ -172,7 +172,7 @@ def _in_range(values: NDArray, allowed: tuple[int, ...], where: str, field: str)
     if bad.any():
         i = _first(bad)
         raise DataError(
-            f"value {values[i]!r} not one of {', '.join(map(str, allowed))} (element {i}, flat index)",
+            f"value {values[i].item()!r} not one of {', '.join(map(str, allowed))} (element {i}, flat index)",
             path=where,
             field=f"elements.{field}",
         )
@@ -238,7 +238,7 @@ def frame_elements_from_lists(elements: pa.ListArray, num_points: int, where: st
             bad = ~np.isfinite(values) | (values < 0) | (values > 1)
             if bad.any():
                 raise DataError(
-                    f"{values[_first(bad)]!r} is not a probability in [0, 1] (element {_first(bad)}, flat index)",
+                    f"{values[_first(bad)].item()!r} is not a probability in [0, 1] (element {_first(bad)}, flat index)",
                     path=where,
                     field=f"elements.{name}",
                 )

@@ -10,6 +10,7 @@ config only (loaded with `torch.load(weights_only=True)`: nothing is unpickled).
 
 from __future__ import annotations
 
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -138,9 +139,9 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several types for corrupt, empty or unsafe files
-        raise UsageError(
-            f"{path}: not a readable checkpoint (or one holding more than weights): {first_line(e)}"
-        ) from None
+        unsafe = isinstance(e, pickle.UnpicklingError)
+        problem = "holds more than weights (refused by weights-only loading)" if unsafe else "not a readable checkpoint"
+        raise UsageError(f"{path}: {problem}: {first_line(e)[:160]}") from None
     if (
         not isinstance(checkpoint, dict)
         or not isinstance(checkpoint.get("config"), dict)

@@ -262,6 +262,8 @@ def train(
     """
     config = config or TrainConfig()
     config.validate()
+    if backbone_weights is not None and model_config.backbone == "tiny":
+        raise UsageError("--backbone-weights: the tiny backbone has no torchvision weights (use a resnet preset)")
     rank, _ = _world()
     out = Path(out)
     if rank != 0:

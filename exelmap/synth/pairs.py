@@ -33,7 +33,7 @@ from exelmap.data.elements import MapElements
 from exelmap.data.fov import crop_to_fov
 from exelmap.data.outputs import MANIFEST, check_output_folder, remove_own_temporaries, writer_lock
 from exelmap.errors import DataError, UsageError
-from exelmap.parallel import LogResult, RunSummary, map_logs
+from exelmap.parallel import LogResult, RunSummary, check_executor, map_logs
 from exelmap.synth.changes import (
     CHANGE_NAMES,
     DELETED,
@@ -260,6 +260,7 @@ def _run(
 ) -> SynthSummary:
     start = perf_counter()
     out = Path(out)
+    check_executor(workers, executor)
     if not builders:
         raise UsageError(f"{dataset.path}: no converted log to make pairs from (every log failed in prepare)")
     check_output_folder(out, KIND, OUTPUT_NAMES, inputs=[dataset.path, *dataset_roots(dataset)])

@@ -237,8 +237,9 @@ def frame_elements_from_lists(elements: pa.ListArray, num_points: int, where: st
         for name, values in (("score", score), ("p_insert", p_insert), ("p_delete", p_delete)):
             bad = ~np.isfinite(values) | (values < 0) | (values > 1)
             if bad.any():
+                i = _first(bad)
                 raise DataError(
-                    f"{values[_first(bad)].item()!r} is not a probability in [0, 1] (element {_first(bad)}, flat index)",
+                    f"{values[i].item()!r} is not a probability in [0, 1] (element {i}, flat index)",
                     path=where,
                     field=f"elements.{name}",
                 )

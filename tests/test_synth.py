@@ -353,6 +353,6 @@ def test_a_corrupt_shard_fails_its_log_only(prepared: Path, tmp_path: Path) -> N
     result = CliRunner().invoke(app, ["synth", "--data", str(broken), "--out", str(tmp_path / "p"), "--quiet"])
     assert result.exit_code == 1
     failed = [line for line in result.output.splitlines() if line.startswith("failed: ")]
-    assert len(failed) == 1 and log in failed[0] and "unreadable shard" in failed[0]
+    assert len(failed) == 1 and log in failed[0] and "differs from the SHA-256 in the manifest" in failed[0]
     assert sorted(p.stem for p in (tmp_path / "p" / "frames").iterdir()) == sorted(AV2_LOG_IDS[:2])
     assert not list((tmp_path / "p").rglob(".*tmp"))

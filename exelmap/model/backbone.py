@@ -118,7 +118,7 @@ class Backbone(nn.Module):
         try:
             state = torch.load(Path(path), map_location="cpu", weights_only=True)
         except Exception as e:  # missing, corrupt, or holding more than tensors (refused by weights_only)
-            raise UsageError(f"{path}: not a readable torchvision state dict: {first_line(e)}") from None
+            raise UsageError(f"{path}: not a readable torchvision state dict: {first_line(e)[:160]}") from None
         if not isinstance(state, dict):
             raise UsageError(f"{path}: not a torchvision state dict (a {type(state).__name__})")
         try:

@@ -10,7 +10,6 @@ config only (loaded with `torch.load(weights_only=True)`: nothing is unpickled).
 
 from __future__ import annotations
 
-import pickle
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -127,6 +126,16 @@ def save_model(path: Path, model: ExelMap, extra: dict[str, Any] | None = None) 
     tmp.replace(path)
 
 
+def torch_load_problem(error: Exception) -> str:
+    """One line for a failed `torch.load(weights_only=True)`: a pickle payload refused, or an unreadable file."""
+    message = str(error)
+    detail = message.split("WeightsUnpickler error:", 1)[-1].strip().splitlines() if message else []
+    detail_line = (detail[0] if detail else type(error).__name__)[:160]
+    if "unsupported global" in message.lower():
+        return f"holds more than weights (refused by weights-only loading): {detail_line}"
+    return f"not a readable checkpoint: {detail_line}"
+
+
 def read_checkpoint(path: Path) -> dict[str, Any]:
     """A checkpoint dict, loaded with `weights_only=True`.
 
@@ -139,9 +148,7 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several types for corrupt, empty or unsafe files
-        unsafe = isinstance(e, pickle.UnpicklingError)
-        problem = "holds more than weights (refused by weights-only loading)" if unsafe else "not a readable checkpoint"
-        raise UsageError(f"{path}: {problem}: {first_line(e)[:160]}") from None
+        raise UsageError(f"{path}: {torch_load_problem(e)}") from None
     if (
         not isinstance(checkpoint, dict)
         or not isinstance(checkpoint.get("config"), dict)

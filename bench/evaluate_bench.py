@@ -128,7 +128,10 @@ def main() -> None:
     n = args.devkit_frames
     sub_t, sub_p = take_frames(target, n), take_frames(pred, n)
     start = time.perf_counter()
-    ours = DetectionAP(sub_t, sub_p)(np.ones(len(sub_t), bool), np.ones(len(sub_p), bool))
+    ours = {
+        name: m["ap"]
+        for name, m in DetectionAP(sub_t, sub_p)(np.ones(len(sub_t), bool), np.ones(len(sub_p), bool)).items()
+    }
     t_ours = time.perf_counter() - start
     try:
         from tests.devkit import load_devkit

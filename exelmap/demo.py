@@ -77,22 +77,24 @@ def format_comparison(reports: dict[str, Report]) -> str:
     def pct(v: float | None) -> str:
         return "–" if v is None else f"{100 * v:.1f}"
 
-    lines = [
-        "| set | predictions | (a) SF mAcc ε=0.3 | (c) insertion mAcc | (c) deletion mAcc | (b) MF mAcc | "
-        "(i) AP lane | (i) AP crossing |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for name, report in reports.items():
+    columns = {
+        "(a) SF mAcc ε=0.3": lambda r: pick(r, "a", "all", 0.3)["macc"],
+        "(c) insertion mAcc": lambda r: pick(r, "c", "insertion", 0.3)["macc"],
+        "(c) deletion mAcc": lambda r: pick(r, "c", "deletion", 0.3)["macc"],
+        "(b) MF mAcc": lambda r: pick(r, "b", "all", 0.3)["macc"],
+        "(i) AP lane": lambda r: pick(r, "i", None, obj="lane")["ap"],
+        "(i) AP crossing": lambda r: pick(r, "i", None, obj="ped_crossing")["ap"],
+    }
+    values = {name: {c: f(report) for c, f in columns.items()} for name, report in reports.items()}
+    # A column undefined for every set (MF mAcc when every log has a change: no negative sequence) is left out.
+    shown = [c for c in columns if any(v[c] is not None for v in values.values())]
+    lines = ["| set | predictions | " + " | ".join(shown) + " |", "|---|---|" + "---|" * len(shown)]
+    for name, v in values.items():
         split, who = name.split("/")
-        cells = [
-            pct(pick(report, "a", "all", 0.3)["macc"]),
-            pct(pick(report, "c", "insertion", 0.3)["macc"]),
-            pct(pick(report, "c", "deletion", 0.3)["macc"]),
-            pct(pick(report, "b", "all", 0.3)["macc"]),
-            pct(pick(report, "i", None, obj="lane")["ap"]),
-            pct(pick(report, "i", None, obj="ped_crossing")["ap"]),
-        ]
-        lines.append(f"| {split} | {who} | " + " | ".join(cells) + " |")
+        lines.append(f"| {split} | {who} | " + " | ".join(pct(v[c]) for c in shown) + " |")
+    if len(shown) < len(columns):
+        left_out = ", ".join(c for c in columns if c not in shown)
+        lines.append(f"\n{left_out}: undefined on every set (no log without a change: no negative sequence).")
     return "\n".join(lines)
 
 

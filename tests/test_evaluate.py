@@ -76,13 +76,17 @@ def rows() -> list[dict]:
     return all_strategies(TARGET, PRED, LOG_OF_FRAME, EvalConfig())
 
 
-def pick(rows: list[dict], strategy: str, change: str | None, **keys: float | str) -> dict:
+RATES = ("acc_pos", "acc_neg", "macc", "acc_loca", "acc_loca_c", "ap")
+
+
+def pick(rows: list[dict], strategy: str, change: str | None, counts: bool = False, **keys: float | str) -> dict:
+    """The metrics of one row: its rates (and, with `counts`, the numbers they are taken over)."""
     (row,) = [
         r
         for r in rows
         if r["strategy"] == strategy and r["change"] == change and all(r[k] == v for k, v in keys.items())
     ]
-    return row["metrics"]
+    return {k: v for k, v in row["metrics"].items() if counts or k in RATES}
 
 
 def test_single_frame_type_agnostic(rows: list[dict]) -> None:
@@ -125,8 +129,34 @@ def test_row_layout(rows: list[dict]) -> None:
     assert pick(rows, "h", "insertion", object="ped_crossing")["ap"] == pytest.approx(2 / 3, abs=1e-6)
 
 
+def test_counts_behind_the_rates_and_vacuous_marks_in_the_report(rows: list[dict]) -> None:
+    from exelmap.eval.evaluate import Report, format_report
+
+    a = pick(rows, "a", "all", counts=True, epsilon=0.3)
+    assert (a["positives"], a["negatives"]) == (2, 3)  # frames with and without a change
+    h = pick(rows, "h", "insertion", counts=True, object="lane")
+    assert (h["gt"], h["predictions"], h["ap"]) == (0, 0, 1.0)  # the devkit's "nothing to find, nothing found"
+    assert pick(rows, "h", "deletion", counts=True, object="lane") == {"ap": 0.0, "gt": 0, "predictions": 1}
+    counts = dict.fromkeys(
+        ("frames", "logs", "frames_with_insertion", "frames_with_deletion", "gt_insertions", "gt_deletions"), 0
+    )
+    md = format_report(Report(rows, {**counts, "frames_without_predictions": 0}, {}))
+    assert "| (h) | inserted elements | 100.0⁴ |" in md and "| (h) | deleted elements | 0.0⁵ |" in md
+    assert "⁴ no ground truth and no prediction: AP 100 by the OpenLane-V2 devkit's rule, not a result." in md
+    only_changed = all_strategies(TARGET.select(np.ones(len(TARGET), bool)), PRED, np.zeros(5, np.int64), EvalConfig())
+    b = pick(only_changed, "b", "all", counts=True, epsilon=0.3)
+    assert b["negatives"] == 0 and b["acc_neg"] is None
+    assert "²" in format_report(Report(only_changed, {**counts, "frames_without_predictions": 0}, {}))
+
+
 def test_accuracies_undefined_when_a_set_is_empty() -> None:
-    assert accuracies(np.array([True]), np.array([True])) == {"acc_pos": 1.0, "acc_neg": None, "macc": None}
+    assert accuracies(np.array([True]), np.array([True])) == {
+        "acc_pos": 1.0,
+        "acc_neg": None,
+        "macc": None,
+        "positives": 1,
+        "negatives": 0,
+    }
 
 
 def test_passthrough_and_diff_prior() -> None:

@@ -18,7 +18,8 @@ from torch.utils.data import DataLoader
 from typer.testing import CliRunner
 
 from exelmap.cli import app
-from exelmap.data.prepare import prepare
+from exelmap.data.dataset import PreparedDataset
+from exelmap.data.prepare import format_summary, prepare
 from exelmap.errors import DataError
 from exelmap.model.config import PRESETS
 from exelmap.model.data import FrameDataset, collate
@@ -26,7 +27,7 @@ from exelmap.model.losses import match, total_loss
 from exelmap.model.network import build_model
 from exelmap.synth.pairs import SynthConfig, synthesize
 from exelmap.synth.propose import propose
-from exelmap.synth.world import generate_log
+from exelmap.synth.world import WorldConfig, generate_log
 from tests.helpers import REPO
 
 TINY = PRESETS["tiny"]
@@ -319,3 +320,21 @@ def test_bad_runs_and_checkpoints_give_one_clear_line(pairs: Path, tmp_path: Pat
     )
     wrong = runner.invoke(app, [*base[:-1], "--set", "no_such_field=1"])
     assert wrong.exit_code == 2 and "unknown model config keys" in wrong.output
+
+
+def test_logs_without_images_are_refused_up_front_or_skipped_with_a_count(pairs: Path, tmp_path: Path) -> None:
+    root = tmp_path / "logs"
+    generate_log(root, 7)  # with images
+    generate_log(root, 8, WorldConfig(render=False))  # map only
+    summary = prepare(root, tmp_path / "ds", progress=False)
+    (line,) = [ln for ln in format_summary(summary).splitlines() if ln.startswith("map only")]
+    assert line.split()[2:6] == ["1", "logs", "without", "camera"]
+    assert PreparedDataset(tmp_path / "ds").manifest["counts"]["logs_map_only"] == 1
+    synthesize(tmp_path / "ds", tmp_path / "pairs", progress=False)
+    with pytest.raises(DataError, match="1 log\\(s\\) without camera images"):
+        FrameDataset(tmp_path / "pairs", TINY)
+    ds = FrameDataset(tmp_path / "pairs", TINY, skip_missing=True)
+    assert len(ds) > 0 and len(ds.skipped_logs) == 1 and ds.skipped == ds.prior.num_frames - len(ds)
+    assert any("logs without camera images" in note for note in ds.notes())
+    result = run_cli("train", "--data", str(tmp_path / "pairs"), "--out", str(tmp_path / "run"), "--steps", "1")
+    assert result.returncode == 1 and result.stderr.count("\n") == 1 and "without camera images" in result.stderr

@@ -144,6 +144,32 @@ def _fmt(value: float | None) -> str:
     return "–" if value is None else f"{100 * value:.1f}"
 
 
+# Marks of values that are undefined or vacuous, explained under each table of report.md.
+VACUOUS = {
+    "¹": "no changed frame or sequence: Acc⁺ (and mAcc) undefined",
+    "²": "no unchanged frame or sequence: Acc⁻ (and mAcc) undefined",
+    "³": "no detection at this ε: undefined",
+    "⁴": "no ground truth and no prediction: AP 100 by the OpenLane-V2 devkit's rule, not a result",
+    "⁵": "no ground truth, only predictions: AP 0",
+}
+
+
+def _acc_cell(m: dict[str, Any]) -> str:
+    pos = _fmt(m["acc_pos"]) + ("¹" if m.get("positives") == 0 else "")
+    neg = _fmt(m["acc_neg"]) + ("²" if m.get("negatives") == 0 else "")
+    return f"{pos} / {neg} / **{_fmt(m['macc'])}**"
+
+
+def _ap_cell(m: dict[str, Any]) -> str:
+    mark = "⁴" if m.get("gt") == 0 and m.get("predictions") == 0 else "⁵" if m.get("gt") == 0 else ""
+    return _fmt(m["ap"]) + mark
+
+
+def _footnotes(cells: list[str]) -> list[str]:
+    used = [k for k in VACUOUS if any(k in c for c in cells)]
+    return ["", *[f"{k} {VACUOUS[k]}." for k in used]] if used else []
+
+
 def format_report(report: Report) -> str:
     """The report as Markdown tables (values in %), laid out like the paper's Table 2."""
     rows = report.rows
@@ -161,29 +187,33 @@ def format_report(report: Report) -> str:
     epsilons = sorted({r["epsilon"] for r in rows if r["strategy"] in "abcd"})
     lines.append("| strategy | modality | change | " + " | ".join(f"ε = {e:g}" for e in epsilons) + " |")
     lines.append("|---|---|---|" + "---|" * len(epsilons))
+    table: list[str] = []
     for strategy in "abcd":
         for change in ("all", "insertion", "deletion"):
             sel = [r for r in rows if r["strategy"] == strategy and r["change"] == change]
             if not sel:
                 continue
-            cells = []
-            for e in epsilons:
-                m = next(r["metrics"] for r in sel if r["epsilon"] == e)
-                cells.append(f"{_fmt(m['acc_pos'])} / {_fmt(m['acc_neg'])} / **{_fmt(m['macc'])}**")
+            cells = [_acc_cell(next(r["metrics"] for r in sel if r["epsilon"] == e)) for e in epsilons]
+            table += cells
             lines.append(f"| ({strategy}) | {sel[0]['modality']} | {change} | " + " | ".join(cells) + " |")
+    lines += _footnotes(table)
     loc = [r for r in rows if r["strategy"] in "ef"]
     thetas = sorted({r["theta"] for r in loc})
     lines += ["", f"## Change localisation (e), (f) at ε = {loc[0]['epsilon']:g}: Acc_loca / Acc_loca^c", ""]
     lines.append("| strategy | change | " + " | ".join(f"θ = {t:g}" for t in thetas) + " |")
     lines.append("|---|---|" + "---|" * len(thetas))
+    table = []
     for strategy, change in (("e", "all"), ("f", "insertion"), ("f", "deletion")):
         cells = []
         for t in thetas:
             m = next(
                 r["metrics"] for r in loc if r["strategy"] == strategy and r["change"] == change and r["theta"] == t
             )
-            cells.append(f"{_fmt(m['acc_loca'])} / {_fmt(m['acc_loca_c'])}")
+            none = "³" if m.get("detections") == 0 else ""
+            cells.append(f"{_fmt(m['acc_loca'])}{none} / {_fmt(m['acc_loca_c'])}{none}")
+        table += cells
         lines.append(f"| ({strategy}) | {change} | " + " | ".join(cells) + " |")
+    lines += _footnotes(table)
     lines += [
         "",
         "## Average precision (g)–(i), OpenLane-V2 lane-segment AP",
@@ -197,7 +227,11 @@ def format_report(report: Report) -> str:
         ("h", "deletion"): "deleted elements",
         ("i", None): "updated map vs current map",
     }
+    table = []
     for (strategy, change), label in what.items():
-        ap = {r["object"]: r["metrics"]["ap"] for r in rows if r["strategy"] == strategy and r["change"] == change}
-        lines.append(f"| ({strategy}) | {label} | {_fmt(ap['lane'])} | {_fmt(ap['ped_crossing'])} |")
+        ap = {r["object"]: r["metrics"] for r in rows if r["strategy"] == strategy and r["change"] == change}
+        cells = [_ap_cell(ap["lane"]), _ap_cell(ap["ped_crossing"])]
+        table += cells
+        lines.append(f"| ({strategy}) | {label} | {cells[0]} | {cells[1]} |")
+    lines += _footnotes(table)
     return "\n".join(lines)

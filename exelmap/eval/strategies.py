@@ -60,12 +60,19 @@ def frame_has(e: FrameElements, mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
     return np.bincount(e.frame_index()[mask], minlength=e.num_frames) > 0
 
 
-def accuracies(predicted: NDArray[np.bool_], truth: NDArray[np.bool_]) -> dict[str, float | None]:
-    """Acc⁺ over truly changed units, Acc⁻ over truly unchanged units, mAcc their mean (None when undefined)."""
+def accuracies(predicted: NDArray[np.bool_], truth: NDArray[np.bool_]) -> dict[str, float | int | None]:
+    """Acc⁺ over truly changed units, Acc⁻ over truly unchanged units, mAcc their mean (None when undefined), and
+    the numbers of changed (`positives`) and unchanged (`negatives`) units they are taken over."""
     pos = float(np.mean(predicted[truth])) if truth.any() else None
     neg = float(np.mean(~predicted[~truth])) if (~truth).any() else None
     macc = None if pos is None or neg is None else (pos + neg) / 2
-    return {"acc_pos": pos, "acc_neg": neg, "macc": macc}
+    return {
+        "acc_pos": pos,
+        "acc_neg": neg,
+        "macc": macc,
+        "positives": int(truth.sum()),
+        "negatives": int((~truth).sum()),
+    }
 
 
 def outlines(points: NDArray[np.float64]) -> NDArray[np.object_]:
@@ -108,6 +115,8 @@ def localisation(
         out[theta] = {
             "acc_loca": float(hit.mean()) if len(det) else None,
             "acc_loca_c": float(hit[in_changed].mean()) if in_changed.any() else None,
+            "detections": len(det),
+            "detections_in_changed_frames": int(in_changed.sum()),
         }
     return out
 
@@ -131,8 +140,9 @@ class DetectionAP:
             )
             self.index[kind] = (gt_idx, pred_idx, gt_frames, pred_frames, pairs)
 
-    def __call__(self, gt_select: NDArray[np.bool_], pred_select: NDArray[np.bool_]) -> dict[str, float]:
-        """Mean AP over each class's thresholds, keyed by class name."""
+    def __call__(self, gt_select: NDArray[np.bool_], pred_select: NDArray[np.bool_]) -> dict[str, dict[str, Any]]:
+        """Per class name: `ap` (mean over the class's thresholds) and the numbers of `gt` and `predictions` taking
+        part (with neither, the devkit's rule gives AP 1)."""
         out = {}
         for kind, (gt_idx, pred_idx, gt_frames, pred_frames, pairs) in self.index.items():
             ap = average_precision(
@@ -145,7 +155,11 @@ class DetectionAP:
                 THRESHOLDS[kind],
                 self.target.num_frames,
             )
-            out[KIND_NAMES[kind]] = float(ap.mean())
+            out[KIND_NAMES[kind]] = {
+                "ap": float(ap.mean()),
+                "gt": int(gt_select[gt_idx].sum()),
+                "predictions": int(pred_select[pred_idx].sum()),
+            }
         return out
 
 
@@ -196,6 +210,6 @@ def all_strategies(
     ]
     detection_ap = DetectionAP(target, pred)
     for strategy, change, gt_select, pred_select in variants:
-        for obj, ap in detection_ap(gt_select, pred_select).items():
-            rows.append(row(strategy, "SF", change, obj, None, None, {"ap": ap}))
+        for obj, metrics in detection_ap(gt_select, pred_select).items():
+            rows.append(row(strategy, "SF", change, obj, None, None, metrics))
     return rows

@@ -122,8 +122,31 @@ class FrameDataset(Dataset):
             self.successors += [successors] * t.num_frames
         self.change = (self.target.p_insert > 0) * 1 + (self.target.p_delete > 0) * 2
         self.skipped = 0
+        self.skipped_logs: list[str] = []
         if load_images:
             self._check_images(skip_missing)
+
+    def notes(self) -> list[str]:
+        """What the loader leaves out, one warning line each: frames skipped, prior elements beyond the cap."""
+        lines = []
+        if self.skipped:
+            lines.append(
+                f"{self.skipped} frames skipped (missing images"
+                + (f"; {len(self.skipped_logs)} logs without camera images" if self.skipped_logs else "")
+                + ")"
+            )
+        sizes = np.diff(self.prior.frame_offsets)
+        if len(self.keys) and self.load_images:
+            sizes = sizes[self.index]
+        over = sizes > self.config.max_prior_elements
+        if over.any():
+            lines.append(
+                f"{int(over.sum())} of {len(sizes)} frames have more than max_prior_elements = "
+                f"{self.config.max_prior_elements} prior elements (up to {int(sizes.max())}): the nearest are kept, "
+                f"{int((sizes[over] - self.config.max_prior_elements).sum())} elements left out; raise "
+                "max_prior_elements (--set) to keep them"
+            )
+        return lines
 
     def _check_images(self, skip_missing: bool) -> None:
         keep = []

@@ -19,6 +19,7 @@ import json
 import math
 import os
 import random
+import sys
 import tempfile
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, fields
@@ -301,7 +302,7 @@ def _train(
             )
         config = TrainConfig(**{**checkpoint["train_config"], "num_workers": config.num_workers})
         if rank == 0:
-            tqdm.write(f"resuming {out} from step {checkpoint['step']} of {last}")
+            tqdm.write(f"resuming {out} from step {checkpoint['step']} of {last}", file=sys.stderr)
 
     _seed(config.seed)
     dataset = FrameDataset(
@@ -314,6 +315,9 @@ def _train(
     )
     if len(dataset) == 0:
         raise DataError("no frames to train on", path=pairs)
+    if rank == 0:
+        for note in dataset.notes():
+            tqdm.write(f"warning: {note}", file=sys.stderr)
     model = build_model(model_config, backbone_weights if checkpoint is None else None).to(device)
     backbone = [p for p in model.backbone.parameters() if p.requires_grad]
     others = [p for n, p in model.named_parameters() if p.requires_grad and not n.startswith("backbone.")]
@@ -478,6 +482,8 @@ def predict(
     model, _ = load_model(checkpoint)
     model.to(_device())
     dataset = FrameDataset(pairs, model.config, image_root, skip_missing=skip_missing)
+    for note in dataset.notes():
+        tqdm.write(f"warning: {note}", file=sys.stderr)
     keys, parts = [], []
     for k, e in predict_elements(model, dataset, batch_size, progress):
         keys += k

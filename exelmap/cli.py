@@ -67,20 +67,32 @@ def prepare(
     preset: Annotated[
         str, typer.Option(help="Config preset: exelmap (±25 m, 2 Hz) or lanesegnet (±51.2 × ±25.6 m).")
     ] = "exelmap",
-    fov: Annotated[float | None, typer.Option(help="Half size of the square field of view, metres.")] = None,
-    rate: Annotated[float | None, typer.Option(help="Frames per second sampled from each log.")] = None,
-    min_length: Annotated[float | None, typer.Option(help="Drop cropped pieces shorter than this, metres.")] = None,
+    fov: Annotated[
+        float | None,
+        typer.Option(help="Half size of the square field of view, metres [default: the preset's, 25 for exelmap]."),
+    ] = None,
+    rate: Annotated[
+        float | None, typer.Option(help="Frames per second sampled from each log [default: the preset's, 2].")
+    ] = None,
+    min_length: Annotated[
+        float | None, typer.Option(help="Drop cropped pieces shorter than this, metres [default: the preset's, 1].")
+    ] = None,
     on_bad_element: Annotated[
         str | None,
-        typer.Option(help="fail: a bad lane or crossing fails its log; drop: drop the element and record a warning."),
+        typer.Option(
+            help="fail: a bad lane or crossing fails its log; drop: drop the element and record a warning "
+            "[default: the preset's, fail]."
+        ),
     ] = None,
     workers: Annotated[int, typer.Option(help="Processes working on logs in parallel.")] = 1,
     executor: Annotated[
-        str, typer.Option(help="local (processes here) or ray (one Ray task per log; needs exelmap[ray]).")
+        str, typer.Option(help="local (processes here) or ray (one Ray task per log; needs exelmap\\[ray]).")
     ] = "local",
     ray_address: Annotated[str | None, typer.Option(help="Ray cluster to join (default: a local instance).")] = None,
-    overwrite: Annotated[bool, typer.Option(help="Redo logs already converted with the same config.")] = False,
-    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Convert every log again; replaces a dataset of another config.")
+    ] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Convert AV2/TbV logs into per-frame lane-segment shards (lanes and crossings, ego frame, cropped)."""
     from exelmap.data.prepare import PRESETS, format_summary
@@ -109,7 +121,7 @@ def prepare(
 
 
 synth_app = typer.Typer(
-    help="Make stale/current map pairs with element-level change labels (see `exelmap synth --help`).",
+    help="Make stale/current map pairs with element-level change labels; subcommands propose and tbv.",
     no_args_is_help=False,
     invoke_without_command=True,
 )
@@ -136,7 +148,7 @@ def synth(
     workers: Annotated[int, typer.Option(help="Processes working on logs in parallel.")] = 1,
     executor: Annotated[str, typer.Option(help="local or ray (one Ray task per log).")] = "local",
     ray_address: Annotated[str | None, typer.Option(help="Ray cluster to join (default: a local instance).")] = None,
-    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Make stale/current pairs: random crossing deletions (insertions to detect) and GeoJSON crossing
     insertions (deletions to detect). Subcommands: `propose` (candidate edits), `tbv` (the real TbV changes)."""
@@ -175,7 +187,7 @@ def synth_propose(
     out: Annotated[Path, typer.Option(help="GeoJSON file to write (WGS84).")],
     per_log: Annotated[int, typer.Option(help="Proposals per log.")] = 3,
     seed: Annotated[int, typer.Option(help="Seed (same seed, same proposals).")] = 0,
-    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Propose crossing insertions for human review: edit them in a GIS, then pass the file to `synth --edits`."""
     from exelmap.synth.propose import propose
@@ -191,7 +203,7 @@ def synth_tbv(
     annotations: Annotated[Path, typer.Option(help="TbV labels, e.g. tbv_val_split_annotations.json.")],
     out: Annotated[Path, typer.Option(help="PAIRS folder to write.")],
     workers: Annotated[int, typer.Option(help="Processes working on logs in parallel.")] = 1,
-    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Build the real-change evaluation set from TbV's labelled crosswalk insertions and deletions."""
     from exelmap.synth.pairs import format_summary, synthesize_tbv
@@ -253,7 +265,7 @@ def train(
         Path | None, typer.Option(help="torchvision ResNet state dict for the backbone.")
     ] = None,
     workers: Annotated[int, typer.Option(help="DataLoader worker processes.")] = 0,
-    skip_missing: Annotated[bool, typer.Option(help="Drop frames whose images are missing.")] = False,
+    skip_missing: Annotated[bool, typer.Option("--skip-missing", help="Drop frames whose images are missing.")] = False,
     augment_drop: Annotated[
         float, typer.Option(help="Chance that each unchanged prior crossing is dropped (online insertion).")
     ] = 0.0,
@@ -263,8 +275,10 @@ def train(
     augment_undo: Annotated[
         float, typer.Option(help="Chance that each of the pairs' own changes is undone in a training sample.")
     ] = 0.0,
-    resume: Annotated[bool, typer.Option(help="Continue the run in --out from its last checkpoint.")] = False,
-    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")
+    ] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Train the ExelMap network on stale/current pairs (multi-GPU: torchrun --nproc_per_node N -m exelmap train)."""
     from exelmap.model.train import TrainConfig
@@ -315,8 +329,10 @@ def predict(
     ] = None,
     image_root: Annotated[Path | None, typer.Option(help="Folder image paths are relative to.")] = None,
     batch_size: Annotated[int, typer.Option(help="Frames per batch.")] = 1,
-    skip_missing: Annotated[bool, typer.Option(help="Skip frames whose images are missing (counted).")] = False,
-    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+    skip_missing: Annotated[
+        bool, typer.Option("--skip-missing", help="Skip frames whose images are missing (counted).")
+    ] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Write predictions in the interchange format: a trained model's, or a baseline's."""
     if (checkpoint is None) == (baseline is None):
@@ -358,9 +374,12 @@ def evaluate_command(
     ] = None,
     diff_prior: Annotated[
         bool,
-        typer.Option(help="Derive change flags by matching prior-less predictions to the prior (post-hoc baseline)."),
+        typer.Option(
+            "--diff-prior",
+            help="Derive change flags by matching prior-less predictions to the prior (post-hoc baseline).",
+        ),
     ] = False,
-    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Score predictions with the paper's nine change-detection strategies (a)-(i)."""
     from exelmap.eval.evaluate import evaluate, format_report
@@ -400,11 +419,13 @@ def show(
     data: Annotated[Path, typer.Option(help="A synth PAIRS folder or a prepare DATASET.")],
     log: Annotated[str, typer.Option(help="The log to show.")],
     out: Annotated[Path, typer.Option(help="Folder for the PNGs.")],
-    frame: Annotated[list[int] | None, typer.Option(help="Frame index to show (repeatable).")] = None,
+    frame: Annotated[
+        list[int] | None, typer.Option(help="Frame index to show (repeatable) [default: 0, the first frame].")
+    ] = None,
     all_frames: Annotated[bool, typer.Option("--all", help="Show every frame of the log.")] = False,
     pred: Annotated[Path | None, typer.Option(help="predictions.parquet to show beside the ground truth.")] = None,
     image_root: Annotated[Path | None, typer.Option(help="Folder camera image paths are relative to.")] = None,
-    gif: Annotated[bool, typer.Option(help="Also write an animated GIF of the frames.")] = False,
+    gif: Annotated[bool, typer.Option("--gif", help="Also write an animated GIF of the frames.")] = False,
 ) -> None:
     """Draw the stale prior, the cameras, the change map and the updated map of frames, and a log overview."""
     from exelmap.viz.show import show as run
@@ -427,8 +448,12 @@ def demo(
     ] = 16,
     seed: Annotated[int, typer.Option(help="Seed of the whole demo (same seed, same output).")] = 0,
     steps: Annotated[int, typer.Option(help="Training steps of the tiny network.")] = 3000,
-    no_train: Annotated[bool, typer.Option(help="Stop after making the pairs (a scale generator).")] = False,
-    no_images: Annotated[bool, typer.Option(help="Do not render camera images (implies --no-train).")] = False,
+    no_train: Annotated[
+        bool, typer.Option("--no-train", help="Stop after making the pairs (a scale generator).")
+    ] = False,
+    no_images: Annotated[
+        bool, typer.Option("--no-images", help="Do not render camera images (implies --no-train).")
+    ] = False,
     workers: Annotated[int, typer.Option(help="Processes for prepare and synth.")] = 1,
     set_: Annotated[
         list[str] | None,
@@ -439,7 +464,7 @@ def demo(
             "--set prior_mode=cross_attention for ExelMap's own).",
         ),
     ] = None,
-    quiet: Annotated[bool, typer.Option(help="No progress bars.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars.")] = False,
 ) -> None:
     """Run the whole pipeline on generated towns in AV2 layout (no dataset download needed)."""
     from exelmap.data.prepare import format_summary as prepare_summary

@@ -23,6 +23,15 @@ def green(png: Path, box: tuple[int, int, int, int] | None = None) -> int:
     return int(((img[..., 1] > 150) & (img[..., 0] < 90) & (img[..., 2] < 90)).sum())
 
 
+def crossing_fill(png: Path, box: tuple[int, int, int, int]) -> int:
+    from exelmap.viz.show import CROSSING_FILL
+
+    x0, y0, x1, y1 = box
+    img = np.asarray(Image.open(png).convert("RGB")).astype(int)[y0:y1, x0:x1]
+    rgb = np.array([int(CROSSING_FILL[i : i + 2], 16) for i in (1, 3, 5)])
+    return int((np.abs(img - rgb).max(axis=-1) <= 4).sum())
+
+
 def red(png: Path, box: tuple[int, int, int, int]) -> int:
     x0, y0, x1, y1 = box
     img = np.asarray(Image.open(png).convert("RGB")).astype(int)[y0:y1, x0:x1]
@@ -57,6 +66,15 @@ def test_change_panels_are_green_exactly_where_insertions_are(demo: Path, tmp_pa
         assert (green(png, gt_box) > 50) == expect_green
         assert green(png, boxes["stale prior"]) == 0  # the prior panel has no change colours
         assert red(png, boxes["updated map (ground truth)"]) == 0
+        # Crossings are filled polygons (the paper's Fig. 4), as many as the prior has in view.
+        has_crossing = bool((_slice(prior, f).kind == 1).any())
+        assert (crossing_fill(png, boxes["stale prior"]) > 30) == has_crossing
+    sizes = np.diff(prior.frame_offsets)
+    crossings = np.bincount(prior.frame_index()[prior.kind == 1], minlength=len(sizes))
+    assert crossings.max() > 0
+    png = tmp_path / "crossings.png"
+    boxes = render_frame(png, "t", (25.0, 25.0), _slice(prior, int(np.argmax(crossings))), None, None, None)
+    assert crossing_fill(png, boxes["stale prior"]) > 100
     deletion = has_del.index(True)
     png = tmp_path / "del.png"
     boxes = render_frame(png, "t", (25.0, 25.0), _slice(prior, deletion), _slice(target, deletion), None, None)

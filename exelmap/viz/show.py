@@ -19,25 +19,25 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pyarrow as pa
 from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
 from PIL import Image
 from tqdm import tqdm
 
 from exelmap.data.dataset import PairsDataset, PreparedDataset
+from exelmap.data.elements import PED_CROSSING
+from exelmap.data.marks import DASHED, NONE, SOLID
 from exelmap.data.outputs import check_not_an_input
 from exelmap.errors import UsageError
 from exelmap.eval.predictions import FrameElements, frame_elements_from_lists, read_predictions
 
-GREY, GREEN, RED = "#8a8a8a", "#00c800", "#e00000"
-SCORE_THRESHOLD = 0.3
-RIG_LAYOUT = {  # (row, column) of each ring camera in a 3 x 3 grid, front at the top
-    "ring_front_left": (0, 0),
-    "ring_front_center": (0, 1),
-    "ring_front_right": (0, 2),
-    "ring_side_left": (1, 0),
-    "ring_side_right": (1, 2),
-    "ring_rear_left": (2, 0),
-    "ring_rear_right": (2, 2),
-}
+GREY, LANE_GREY, GREEN, RED, EGO_BLUE = "#8a8a8a", "#6e6e6e", "#00c800", "#e00000", "#1f4fff"
+CROSSING_FILL, CROSSING_EDGE = "#a9c1e6", "#4d6fa8"
+BOUNDARY_STYLE = {NONE: ":", SOLID: "-", DASHED: "--"}
+SCORE_THRESHOLD = 0.3  # predictions below this score are not drawn (the panels say so)
+CAMERA_ROWS = (  # the ring cameras in the rig's order, front row first
+    ("ring_front_left", "ring_front_center", "ring_front_right"),
+    ("ring_side_left", "ring_rear_left", "ring_rear_right", "ring_side_right"),
+)
 
 
 @dataclass
@@ -74,21 +74,44 @@ def _open(data: Path, image_root: Path | None) -> _Source:
     raise UsageError(f"{data}: neither a synth PAIRS folder nor a prepare DATASET")
 
 
-def _draw(ax: plt.Axes, e: FrameElements, colour: np.ndarray | None = None, dashed: np.ndarray | None = None) -> None:
-    """Draw elements in the ego frame: boundaries solid (or dashed), centerline thin; plotted as (−y, x)."""
+def _draw(ax: plt.Axes, e: FrameElements, colour: np.ndarray | None = None) -> None:
+    """Draw elements in the ego frame, plotted as (−y, x), like the paper's Fig. 4: crossings as filled polygons,
+    lanes as their two boundaries in their type's style (solid, dashed, dotted for none). `colour` gives a change
+    colour per element (None: unchanged); deleted ones are drawn dashed."""
     for i in range(len(e)):
-        c = GREY if colour is None else colour[i]
-        style = "--" if dashed is not None and dashed[i] else "-"
-        width = 2.2 if c != GREY else 1.0
-        for k, lw in ((1, width), (2, width), (0, 0.5)):
-            pts = e.points[i, k]
-            ax.plot(pts[:, 1], pts[:, 0], style if k else ":", color=c, lw=lw, antialiased=False)
+        c = None if colour is None else colour[i]
+        left, right = e.points[i, 1], e.points[i, 2]
+        if e.kind[i] == PED_CROSSING:
+            ring = np.concatenate([left, right[::-1], left[:1]])
+            ax.fill(
+                ring[:, 1],
+                ring[:, 0],
+                facecolor=CROSSING_FILL if c is None else c,
+                alpha=1.0 if c is None else 0.45,
+                edgecolor=CROSSING_EDGE if c is None else c,
+                lw=1.0 if c is None else 2.4,
+                ls="--" if c == RED else "-",
+                antialiased=False,
+                zorder=2 if c is None else 4,
+            )
+            continue
+        for pts, boundary in ((left, e.left_type[i]), (right, e.right_type[i])):
+            style = "--" if c == RED else BOUNDARY_STYLE.get(int(boundary), "-")
+            ax.plot(
+                pts[:, 1],
+                pts[:, 0],
+                style,
+                color=LANE_GREY if c is None else c,
+                lw=1.0 if c is None else 2.4,
+                antialiased=False,
+                zorder=1 if c is None else 3,
+            )
 
 
 def _frame_axes(ax: plt.Axes, title: str, fov: tuple[float, float]) -> None:
     fx, fy = fov
     ax.plot([fy, -fy, -fy, fy, fy], [-fx, -fx, fx, fx, -fx], color="#444444", lw=0.8)
-    ax.plot([0], [0], marker=(3, 0, 0), markersize=9, color="#1f4fff")
+    ax.plot([0], [0], marker=(3, 0, 0), markersize=9, color=EGO_BLUE, zorder=5)
     ax.set_xlim(fy + 2, -fy - 2)  # left (+y) on the left
     ax.set_ylim(-fx - 2, fx + 2)
     ax.set_aspect("equal")
@@ -98,11 +121,33 @@ def _frame_axes(ax: plt.Axes, title: str, fov: tuple[float, float]) -> None:
     ax.tick_params(labelsize=6)
 
 
-def _change_colours(e: FrameElements) -> tuple[np.ndarray, np.ndarray]:
-    colour = np.full(len(e), GREY, dtype=object)
+def _change_colours(e: FrameElements) -> np.ndarray:
+    colour = np.full(len(e), None, dtype=object)
     colour[e.flagged_insert] = GREEN
     colour[e.flagged_delete] = RED
-    return colour, e.flagged_delete
+    return colour
+
+
+def _camera_strip(fig: plt.Figure, area: object, cameras: list[tuple[str, Path]]) -> None:
+    """The ring cameras as two rows in the rig's order (front left → front right, then the sides and the rear as
+    seen from the driver's seat), each labelled inside its own image."""
+    by_name = dict(cameras)
+    rows = [[c for c in row if c in by_name] for row in CAMERA_ROWS]
+    rows = [row for row in rows if row]
+    extra = [n for n in by_name if not any(n in row for row in CAMERA_ROWS)]
+    if extra:
+        rows.append(extra)
+    grid = area.subgridspec(len(rows), 1, hspace=0.04)
+    for r, row in enumerate(rows):
+        cells = grid[r].subgridspec(1, len(row), wspace=0.02)
+        for k, name in enumerate(row):
+            ax = fig.add_subplot(cells[0, k])
+            ax.imshow(Image.open(by_name[name]))
+            ax.text(
+                0.02, 0.97, name, transform=ax.transAxes, va="top", ha="left", fontsize=8,
+                bbox={"facecolor": "white", "alpha": 0.8, "linewidth": 0, "pad": 1.5},
+            )  # fmt: skip
+            ax.axis("off")
 
 
 def render_frame(
@@ -116,6 +161,8 @@ def render_frame(
 ) -> dict[str, tuple[int, int, int, int]]:
     """Write one frame's PNG (see module docstring); `prior`/`target`/`pred` hold this frame's elements.
 
+    Predictions are shown where their score reaches `SCORE_THRESHOLD`, as the prediction panels' titles say.
+
     Returns:
         Each bird's-eye panel's pixel box `(left, top, right, bottom)` in the PNG, by panel title.
     """
@@ -124,49 +171,50 @@ def render_frame(
         panels.append(("stale prior", prior, None))
     if target is not None:
         panels.append(("change map (ground truth)", target, _change_colours(target)))
-    if pred is not None:
-        confident = pred.select(pred.score >= SCORE_THRESHOLD)
-        panels.append(("change map (prediction)", confident, _change_colours(confident)))
+    confident = None if pred is None else pred.select(pred.score >= SCORE_THRESHOLD)
+    shown = f" (score ≥ {SCORE_THRESHOLD:g})"
+    if confident is not None:
+        panels.append(("change map (prediction)" + shown, confident, _change_colours(confident)))
     if target is not None:
         panels.append(("updated map (ground truth)", target.select(~target.flagged_delete), None))
-    if pred is not None:
-        confident = pred.select(pred.score >= SCORE_THRESHOLD)
-        panels.append(("updated map (prediction)", confident.select(~confident.flagged_delete), None))
+    if confident is not None:
+        panels.append(("updated map (prediction)" + shown, confident.select(~confident.flagged_delete), None))
     n = len(panels)
     has_cams = bool(cameras)
-    fig = plt.figure(figsize=(3.2 * max(n, 3), 3.4 + (4.2 if has_cams else 0)), dpi=100)
-    grid = fig.add_gridspec(2 if has_cams else 1, 1, height_ratios=[4.2, 3.4] if has_cams else [1])
+    width = 3.4 * max(n, 3)
+    heights = ([6.4] if has_cams else []) + [3.6, 0.5]
+    fig = plt.figure(figsize=(width, sum(heights)), dpi=100)
+    grid = fig.add_gridspec(len(heights), 1, height_ratios=heights, hspace=0.12)
     if has_cams:
-        cam_grid = grid[0].subgridspec(3, 3)
-        for name, image in cameras:
-            r, c = RIG_LAYOUT.get(name, (1, 1))
-            ax = fig.add_subplot(cam_grid[r, c])
-            ax.imshow(Image.open(image))
-            ax.set_title(name, fontsize=7)
-            ax.axis("off")
-    bev = (grid[1] if has_cams else grid[0]).subgridspec(1, n)
+        _camera_strip(fig, grid[0], cameras)
+    bev = grid[-2].subgridspec(1, n, wspace=0.3)
     axes = {}
-    for k, (name, elements, style) in enumerate(panels):
+    for k, (name, elements, colour) in enumerate(panels):
         ax = fig.add_subplot(bev[0, k])
-        _draw(ax, elements, *(style or (None, None)))
+        _draw(ax, elements, colour)
         _frame_axes(ax, name, fov)
         axes[name] = ax
     legend = [
-        Line2D([0], [0], color=GREY, lw=1.5, label="unchanged"),
-        Line2D([0], [0], color=GREEN, lw=2.5, label="inserted"),
-        Line2D([0], [0], color=RED, lw=2.5, ls="--", label="deleted"),
-        Line2D([0], [0], marker=(3, 0, 0), color="#1f4fff", lw=0, label="ego"),
+        Patch(facecolor=CROSSING_FILL, edgecolor=CROSSING_EDGE, label="crossing"),
+        Line2D([0], [0], color=LANE_GREY, lw=1.2, label="lane boundary: solid"),
+        Line2D([0], [0], color=LANE_GREY, lw=1.2, ls="--", label="dashed"),
+        Line2D([0], [0], color=LANE_GREY, lw=1.2, ls=":", label="none (virtual)"),
+        Patch(facecolor=GREEN, edgecolor=GREEN, alpha=0.7, label="inserted"),
+        Patch(facecolor=RED, edgecolor=RED, alpha=0.7, ls="--", label="deleted"),
+        Line2D([0], [0], marker=(3, 0, 0), color=EGO_BLUE, lw=0, label="ego"),
     ]
-    fig.legend(handles=legend, loc="lower center", ncol=4, fontsize=8, frameon=False)
+    legend_ax = fig.add_subplot(grid[-1])
+    legend_ax.axis("off")
+    legend_ax.legend(handles=legend, loc="center", ncol=len(legend), fontsize=8, frameon=False)
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout(rect=(0, 0.05, 1, 0.96))
+    fig.subplots_adjust(left=0.04, right=0.99, top=1 - 0.45 / sum(heights), bottom=0.01)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     height = fig.get_size_inches()[1] * fig.dpi
     boxes = {}
     for name, ax in axes.items():
         box = ax.get_window_extent()
-        boxes[name] = (int(box.x0), int(height - box.y1), int(box.x1), int(height - box.y0))
+        boxes[name.removesuffix(shown)] = (int(box.x0), int(height - box.y1), int(box.x1), int(height - box.y0))
     plt.close(fig)
     return boxes
 
@@ -257,9 +305,13 @@ def overview(src: _Source, log_id: str, path: Path) -> Path:
     for left, right, kind in zip(
         maps["left_full"].to_pylist(), maps["right_full"].to_pylist(), maps["kind"].to_pylist(), strict=True
     ):
-        for line in (left, right):
-            pts = np.asarray(line).reshape(-1, 3)
-            ax.plot(pts[:, 0], pts[:, 1], color=GREY if kind == 0 else "#555555", lw=0.8)
+        left, right = np.asarray(left).reshape(-1, 3), np.asarray(right).reshape(-1, 3)
+        if kind == PED_CROSSING:
+            ring = np.concatenate([left, right[::-1]])
+            ax.fill(ring[:, 0], ring[:, 1], facecolor=CROSSING_FILL, edgecolor=CROSSING_EDGE, lw=0.6)
+            continue
+        for pts in (left, right):
+            ax.plot(pts[:, 0], pts[:, 1], color=GREY, lw=0.8)
     ax.plot(poses[:, 0, 3], poses[:, 1, 3], color="#1f4fff", lw=2, label="trajectory")
     ax.plot(poses[0, 0, 3], poses[0, 1, 3], "o", color="#1f4fff")
     if isinstance(src.folder, PairsDataset):

@@ -22,7 +22,7 @@ from common import cpu_name  # bench/common.py (the script's folder is on sys.pa
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from exelmap.data.elements import LANE, PED_CROSSING
-from exelmap.eval.predictions import FrameElements, read_predictions, write_predictions
+from exelmap.data.predictions import FrameElements, read_predictions, write_predictions
 from exelmap.eval.strategies import DetectionAP, EvalConfig, all_strategies
 
 

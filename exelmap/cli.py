@@ -379,13 +379,20 @@ def evaluate_command(
             help="Derive change flags by matching prior-less predictions to the prior (post-hoc baseline).",
         ),
     ] = False,
+    visible_only: Annotated[
+        bool,
+        typer.Option(
+            "--visible-only",
+            help="In (a)-(f), count a change only where a camera of the frame sees it (TbV's frustum test).",
+        ),
+    ] = False,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Score predictions with the paper's nine change-detection strategies (a)-(i)."""
     from exelmap.eval.evaluate import evaluate, format_report
     from exelmap.eval.strategies import EvalConfig
 
-    config = EvalConfig()
+    config = EvalConfig(visible_only=visible_only)
     if epsilon:
         config = replace(config, epsilons=tuple(epsilon))
     if theta:

@@ -20,12 +20,11 @@ import torch
 from typer.testing import CliRunner
 
 from exelmap.cli import app
-from exelmap.data.dataset import PairsDataset, PreparedDataset
+from exelmap.data.dataset import PairsDataset, PreparedDataset, load_pairs
+from exelmap.data.predictions import MAX_ELEMENTS_PER_FRAME, read_predictions
 from exelmap.data.prepare import prepare
 from exelmap.errors import DataError, UsageError
 from exelmap.eval.baselines import write_passthrough
-from exelmap.eval.evaluate import load_pairs
-from exelmap.eval.predictions import MAX_ELEMENTS_PER_FRAME, read_predictions
 from exelmap.synth.pairs import synthesize
 from exelmap.synth.world import WorldConfig, generate_log
 from tests.helpers import AV2_LOG_IDS, REPO

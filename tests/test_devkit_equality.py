@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from exelmap.data.elements import LANE, PED_CROSSING
+from exelmap.data.predictions import FrameElements
 from exelmap.eval.ap import THRESHOLDS, average_precision
 from exelmap.eval.distance import chamfer, frechet, lane_distance, pair_distances
 from exelmap.eval.export import devkit_dicts
-from exelmap.eval.predictions import FrameElements
 from tests.devkit import load_devkit
 
 

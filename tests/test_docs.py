@@ -27,7 +27,7 @@ def field_names(t: pa.DataType | pa.Schema) -> set[str]:
 
 def test_format_doc_names_every_schema_field() -> None:
     doc = (REPO / "docs" / "format.md").read_text()
-    from exelmap.eval.predictions import predictions_schema
+    from exelmap.data.predictions import predictions_schema
     from exelmap.synth.pairs import CHANGES_SCHEMA, frames_schema
 
     schemas = (

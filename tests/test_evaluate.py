@@ -13,9 +13,10 @@ from typer.testing import CliRunner
 
 from exelmap.cli import app
 from exelmap.data.elements import LANE, PED_CROSSING
+from exelmap.data.predictions import FrameElements, read_predictions, write_predictions
 from exelmap.errors import DataError
 from exelmap.eval.baselines import diff_against_prior, passthrough
-from exelmap.eval.predictions import FrameElements, read_predictions, write_predictions
+from exelmap.eval.evaluate import evaluate
 from exelmap.eval.strategies import EvalConfig, accuracies, all_strategies
 
 
@@ -244,6 +245,14 @@ def test_evaluate_command_on_the_demo(tmp_path: Path) -> None:
     frames = pq.read_table(next((demo.pairs / "frames").iterdir())).num_rows
     assert report["metric_version"] == "1.0" and report["counts"]["frames"] == frames
     assert (tmp_path / "report" / "report.md").read_text().startswith("# exelmap evaluation")
+    # With TbV's frustum test, fewer (or as many) changes count, all of them among the field-of-view ones.
+    seen = evaluate(
+        demo.pairs, tmp_path / "p.parquet", tmp_path / "seen", EvalConfig(visible_only=True), progress=False
+    )
+    counts = seen.counts
+    assert 0 < counts["visible_insertions"] <= counts["gt_insertions"]
+    assert 0 < counts["visible_deletions"] <= counts["gt_deletions"]
+    assert "--visible-only" in (tmp_path / "seen" / "report.md").read_text()
     # The post-hoc baseline on the same predictions: the prior matched against itself flags nothing either.
     result = runner.invoke(
         app,
@@ -266,3 +275,35 @@ def test_evaluate_command_on_the_demo(tmp_path: Path) -> None:
         app, ["evaluate", "--pairs", str(demo.pairs), "--pred", str(bad), "--out", str(tmp_path / "r3"), "--quiet"]
     )
     assert result.exit_code == 1 and result.output.startswith("error: ") and "Traceback" not in result.output
+
+
+def test_camera_visibility_known_answer() -> None:
+    from exelmap.eval.visibility import visible_in_cameras
+
+    # A forward camera at the ego origin (camera z = ego x, camera x = -ego y, camera y = -ego z), 100 x 100 px.
+    ego_SE3_cam = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], float)
+    cam = {"K": [50, 0, 50, 0, 50, 50, 0, 0, 1], "ego_SE3_cam": ego_SE3_cam.reshape(-1).tolist(), "width": 100}
+    cam["height"] = 100
+    ahead = np.array([[[10.0, 0.0, 0.0]]])  # straight ahead: the image centre
+    behind = np.array([[[-10.0, 0.0, 0.0]]])
+    aside = np.array([[[10.0, 15.0, 0.0]]])  # 56° to the left, outside the 90° field of view
+    edge = np.array([[[10.0, 9.9, 0.0], [10.0, 30.0, 0.0]]])  # one point of two inside: seen
+    got = visible_in_cameras(np.concatenate([ahead, behind, aside, edge[:, :1]]), [cam])
+    assert got.tolist() == [True, False, False, True]
+    assert visible_in_cameras(edge, [cam]).tolist() == [True]
+    assert visible_in_cameras(ahead, []).tolist() == [False]
+
+
+def test_visible_only_counts_only_seen_changes() -> None:
+    visible = np.ones(len(TARGET), bool)
+    everything = all_strategies(TARGET, PRED, LOG_OF_FRAME, EvalConfig(visible_only=True), visible)
+    assert everything == rows_default()
+    unseen = TARGET.flagged_insert | TARGET.flagged_delete
+    nothing = all_strategies(TARGET, PRED, LOG_OF_FRAME, EvalConfig(visible_only=True), ~unseen)
+    a = pick(nothing, "a", "all", counts=True, epsilon=0.3)
+    assert a["positives"] == 0 and a["acc_pos"] is None  # no change seen: no changed frame
+    assert pick(nothing, "i", None, object="lane") == pick(rows_default(), "i", None, object="lane")  # AP untouched
+
+
+def rows_default() -> list[dict]:
+    return all_strategies(TARGET, PRED, LOG_OF_FRAME, EvalConfig())

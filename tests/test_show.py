@@ -11,7 +11,7 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from exelmap.cli import app
-from exelmap.eval.predictions import frame_elements_from_lists
+from exelmap.data.predictions import frame_elements_from_lists
 from exelmap.viz.show import render_frame, show
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -10,10 +11,13 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 from av2.map.map_api import GroundHeightLayer
+from numpy.typing import NDArray
+from tqdm import tqdm
 
 from exelmap.data import schema
 from exelmap.data.elements import MapElements
 from exelmap.data.outputs import MANIFEST, check_log_id, file_sha256
+from exelmap.data.predictions import FrameElements, frame_elements_from_lists
 from exelmap.data.prepare import PrepareConfig
 from exelmap.errors import DataError, UsageError
 
@@ -240,3 +244,50 @@ class PairsDataset(_ShardFolder):
         """`changes.parquet`: one row per changed element."""
         shards = self.manifest.get("shards") or {}
         return self._read_file(self.path / "changes.parquet", shards.get("changes"), None, None)
+
+
+@dataclass(frozen=True)
+class PairsFrames:
+    """Every frame of a `PAIRS` folder as flat arrays.
+
+    Args:
+        frames: `(log_id, timestamp_ns)` of each frame, logs sorted, frames in time order.
+        log_of_frame: `(F,)` index of each frame's log.
+        log_ids: the logs.
+        target: the change map (ground truth): current elements plus deleted stale elements, labels as flags.
+        prior: the stale map's elements.
+    """
+
+    frames: list[tuple[str, int]]
+    log_of_frame: NDArray[np.int64]
+    log_ids: list[str]
+    target: FrameElements
+    prior: FrameElements
+    num_points: int
+    cameras: list[list[dict[str, Any]]] | None = None
+
+
+def load_pairs(path: Path, progress: bool = False, cameras: bool = False) -> PairsFrames:
+    """Read all frames of a `PAIRS` folder (with `cameras`, also each frame's camera records)."""
+    pairs = PairsDataset(path)
+    frames, logs, targets, priors, rigs = [], [], [], [], []
+    log_ids = pairs.log_ids()
+    columns = ["log_id", "timestamp_ns", "prior", "target", *(["cameras"] if cameras else [])]
+    for i, log_id in enumerate(tqdm(log_ids, desc="read pairs", unit="log", disable=not progress)):
+        table = pairs.frames(log_id, columns)
+        if cameras:
+            rigs += table["cameras"].to_pylist()
+        frames += list(zip(table["log_id"].to_pylist(), table["timestamp_ns"].to_pylist(), strict=True))
+        logs.append(np.full(table.num_rows, i, dtype=np.int64))
+        where = str(pairs.path / "frames" / f"{log_id}.parquet")
+        targets.append(frame_elements_from_lists(table["target"], pairs.num_points, where, truth=True))
+        priors.append(frame_elements_from_lists(table["prior"], pairs.num_points, where, truth=True))
+    return PairsFrames(
+        frames=frames,
+        log_of_frame=np.concatenate(logs) if logs else np.zeros(0, np.int64),
+        log_ids=log_ids,
+        target=FrameElements.concatenate_frames(targets),
+        prior=FrameElements.concatenate_frames(priors),
+        num_points=pairs.num_points,
+        cameras=rigs if cameras else None,
+    )

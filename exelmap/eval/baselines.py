@@ -17,9 +17,10 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from exelmap.data.dataset import load_pairs
 from exelmap.data.elements import LANE, PED_CROSSING
+from exelmap.data.predictions import FrameElements, check_predictions_out, write_predictions
 from exelmap.eval.distance import FAR, pair_distances
-from exelmap.eval.predictions import FrameElements
 
 MATCH_M = {LANE: 2.0, PED_CROSSING: 1.0}
 MIN_SCORE = 0.3
@@ -84,8 +85,6 @@ def merge_frames(a: FrameElements, b: FrameElements) -> FrameElements:
 
 def write_passthrough(pairs: Path, out: Path) -> int:
     """`exelmap predict --baseline passthrough`: write the prior of every frame as predictions; returns frames."""
-    from exelmap.eval.evaluate import load_pairs
-    from exelmap.eval.predictions import check_predictions_out, write_predictions
 
     check_predictions_out(out, [pairs])
     data = load_pairs(pairs)

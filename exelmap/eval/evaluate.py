@@ -11,60 +11,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
-from tqdm import tqdm
 
 from exelmap import __version__
-from exelmap.data.dataset import PairsDataset
+from exelmap.data.dataset import load_pairs
 from exelmap.data.outputs import check_output_folder
+from exelmap.data.predictions import read_predictions
 from exelmap.data.schema import write_json_atomic, write_text_atomic
+from exelmap.errors import UsageError
 from exelmap.eval.baselines import diff_against_prior
-from exelmap.eval.predictions import FrameElements, frame_elements_from_lists, read_predictions
 from exelmap.eval.strategies import EvalConfig, all_strategies, frame_has
+from exelmap.eval.visibility import visible_elements
 
 METRIC_VERSION = "1.0"
-
-
-@dataclass(frozen=True)
-class PairsFrames:
-    """Every frame of a `PAIRS` folder as flat arrays.
-
-    Args:
-        frames: `(log_id, timestamp_ns)` of each frame, logs sorted, frames in time order.
-        log_of_frame: `(F,)` index of each frame's log.
-        log_ids: the logs.
-        target: the change map (ground truth): current elements plus deleted stale elements, labels as flags.
-        prior: the stale map's elements.
-    """
-
-    frames: list[tuple[str, int]]
-    log_of_frame: NDArray[np.int64]
-    log_ids: list[str]
-    target: FrameElements
-    prior: FrameElements
-    num_points: int
-
-
-def load_pairs(path: Path, progress: bool = False) -> PairsFrames:
-    """Read all frames of a `PAIRS` folder."""
-    pairs = PairsDataset(path)
-    frames, logs, targets, priors = [], [], [], []
-    log_ids = pairs.log_ids()
-    for i, log_id in enumerate(tqdm(log_ids, desc="read pairs", unit="log", disable=not progress)):
-        table = pairs.frames(log_id, ["log_id", "timestamp_ns", "prior", "target"])
-        frames += list(zip(table["log_id"].to_pylist(), table["timestamp_ns"].to_pylist(), strict=True))
-        logs.append(np.full(table.num_rows, i, dtype=np.int64))
-        where = str(pairs.path / "frames" / f"{log_id}.parquet")
-        targets.append(frame_elements_from_lists(table["target"], pairs.num_points, where, truth=True))
-        priors.append(frame_elements_from_lists(table["prior"], pairs.num_points, where, truth=True))
-    return PairsFrames(
-        frames=frames,
-        log_of_frame=np.concatenate(logs) if logs else np.zeros(0, np.int64),
-        log_ids=log_ids,
-        target=FrameElements.concatenate_frames(targets),
-        prior=FrameElements.concatenate_frames(priors),
-        num_points=pairs.num_points,
-    )
 
 
 REPORT_NAMES = ("report.json", "report.md")
@@ -100,7 +58,7 @@ def evaluate(
 
     Args:
         pairs: a `synth` output folder.
-        predictions: predictions in the interchange format (`exelmap.eval.predictions`).
+        predictions: predictions in the interchange format (`exelmap.data.predictions`).
         out: folder for `report.json` and `report.md` (nothing written when None).
         config: thresholds ε and θ.
         diff_prior: first turn the (prior-less) predictions into a change map by matching them to the prior
@@ -114,10 +72,13 @@ def evaluate(
     config.validate()
     if out is not None:
         check_output_folder(Path(out), None, REPORT_NAMES, inputs=[pairs, predictions])
-    data = load_pairs(pairs, progress)
+    data = load_pairs(pairs, progress, cameras=config.visible_only)
     read = read_predictions(predictions, data.frames, data.num_points)
     pred = diff_against_prior(read.elements, data.prior) if diff_prior else read.elements
-    rows = all_strategies(data.target, pred, data.log_of_frame, config)
+    visible = visible_elements(data.target, data.cameras) if config.visible_only else None
+    if visible is not None and not any(data.cameras):
+        raise UsageError(f"{pairs}: --visible-only needs camera calibrations, and these frames have none")
+    rows = all_strategies(data.target, pred, data.log_of_frame, config, visible)
     counts = {
         "logs": len(data.log_ids),
         "frames": len(data.frames),
@@ -127,6 +88,14 @@ def evaluate(
         "gt_insertions": int(data.target.flagged_insert.sum()),
         "gt_deletions": int(data.target.flagged_delete.sum()),
         "predicted_elements": len(pred),
+        **(
+            {
+                "visible_insertions": int((data.target.flagged_insert & visible).sum()),
+                "visible_deletions": int((data.target.flagged_delete & visible).sum()),
+            }
+            if visible is not None
+            else {}
+        ),
     }
     report = Report(
         rows=rows,
@@ -180,6 +149,15 @@ def format_report(report: Report) -> str:
         f"{c['frames']} frames in {c['logs']} logs ({c['frames_with_insertion']} with an insertion, "
         f"{c['frames_with_deletion']} with a deletion; {c['gt_insertions']} inserted and {c['gt_deletions']} "
         f"deleted elements); {c['frames_without_predictions']} frames without predictions.",
+        *(
+            [
+                "",
+                "(a)–(f) count only the changes a camera of the frame sees (`--visible-only`): "
+                f"{c['visible_insertions']} inserted and {c['visible_deletions']} deleted element pieces.",
+            ]
+            if "visible_insertions" in c
+            else []
+        ),
         "",
         "## Change detection accuracy (a)–(d): Acc⁺ / Acc⁻ / mAcc",
         "",

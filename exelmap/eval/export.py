@@ -24,9 +24,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from exelmap.data.dataset import PairsDataset, load_pairs
 from exelmap.data.elements import LANE
+from exelmap.data.outputs import check_output_file, temporary_path
+from exelmap.data.predictions import FrameElements, read_predictions
 from exelmap.eval.distance import area_points
-from exelmap.eval.predictions import FrameElements
 
 
 def devkit_annotations(
@@ -81,11 +83,13 @@ def devkit_dicts(
 
 
 def export_openlanev2(pairs: Path, out: Path, predictions: Path | None = None) -> int:
-    """Write the pairs' current map (and the predictions' updated map) as a devkit pickle; returns frames."""
-    from exelmap.data.dataset import PairsDataset
-    from exelmap.eval.evaluate import load_pairs
-    from exelmap.eval.predictions import read_predictions
+    """Write the pairs' current map (and the predictions' updated map) as a devkit pickle; returns frames.
 
+    Raises:
+        UsageError: an `out` that is an input, inside one, or an existing file other than a `.pkl` pickle.
+    """
+    out = Path(out)
+    check_output_file(out, [pairs, predictions], is_ours=out.suffix == ".pkl")
     data = load_pairs(pairs)
     dataset = PairsDataset(pairs)
     tokens = [(dataset.split(log_id) or "val", log_id, str(ts)) for log_id, ts in data.frames]
@@ -93,10 +97,12 @@ def export_openlanev2(pairs: Path, out: Path, predictions: Path | None = None) -
     gt, preds = devkit_dicts(
         tokens, data.target, ~data.target.flagged_delete, pred, None if pred is None else ~pred.flagged_delete
     )
-    out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    with tmp.open("wb") as f:
-        pickle.dump({"ground_truth": gt, "predictions": preds}, f)
-    tmp.replace(out)
+    tmp = temporary_path(out)
+    try:
+        with tmp.open("wb") as f:
+            pickle.dump({"ground_truth": gt, "predictions": preds}, f)
+        tmp.replace(out)
+    finally:
+        tmp.unlink(missing_ok=True)
     return len(tokens)

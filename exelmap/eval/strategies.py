@@ -15,10 +15,10 @@ import shapely
 from numpy.typing import NDArray
 
 from exelmap.data.elements import KIND_NAMES, LANE, PED_CROSSING
+from exelmap.data.predictions import FrameElements, outlines
 from exelmap.errors import UsageError
 from exelmap.eval.ap import THRESHOLDS, average_precision
 from exelmap.eval.distance import pair_distances
-from exelmap.eval.predictions import FrameElements
 
 
 @dataclass(frozen=True)
@@ -29,11 +29,14 @@ class EvalConfig:
         epsilons: element-score thresholds ε of the frame- and sequence-level accuracies (a)–(d).
         loc_epsilon: the score threshold of the localisation strategies (e), (f).
         thetas: polygon-IoU thresholds θ of (e), (f).
+        visible_only: in (a)–(f), count a ground-truth change only where a camera of the frame sees it (TbV's
+            frustum test, `exelmap.eval.visibility`); by default every change in the field of view counts.
     """
 
     epsilons: tuple[float, ...] = (0.2, 0.3, 0.4)
     loc_epsilon: float = 0.3
     thetas: tuple[float, ...] = (0.3, 0.5, 0.8)
+    visible_only: bool = False
 
     def validate(self) -> None:
         """Raise `UsageError` for thresholds that mean nothing: ε outside [0, 1], θ outside (0, 1]."""
@@ -75,22 +78,23 @@ def accuracies(predicted: NDArray[np.bool_], truth: NDArray[np.bool_]) -> dict[s
     }
 
 
-def outlines(points: NDArray[np.float64]) -> NDArray[np.object_]:
-    """Element polygons (left boundary + reversed right boundary) from `(N, 3, P, 3)` polylines, made valid."""
-    rings = np.concatenate([points[:, 1, :, :2], points[:, 2, ::-1, :2], points[:, 1, :1, :2]], axis=1)
-    return shapely.make_valid(shapely.polygons(rings)) if len(rings) else np.zeros(0, dtype=object)
-
-
 def localisation(
-    target: FrameElements, pred: FrameElements, change: str, epsilon: float, thetas: tuple[float, ...]
+    target: FrameElements,
+    pred: FrameElements,
+    change: str,
+    epsilon: float,
+    thetas: tuple[float, ...],
+    counted: NDArray[np.bool_] | None = None,
 ) -> dict[float, dict[str, float | None]]:
     """(e)/(f): share of detected changed elements that overlap a ground-truth changed element of the frame.
 
     A detection is a predicted element with score ≥ ε flagged with the change; it is localised at θ if its polygon
-    IoU with a ground-truth changed element of the same frame and class reaches θ.
+    IoU with a ground-truth changed element of the same frame and class reaches θ. `counted` (default all) selects
+    the ground-truth elements that count (e.g. the visible ones).
     """
+    truth = _flags(target, change) if counted is None else _flags(target, change) & counted
     det = np.nonzero((pred.score >= epsilon) & _flags(pred, change))[0]
-    gt = np.nonzero(_flags(target, change))[0]
+    gt = np.nonzero(truth)[0]
     det_frame, gt_frame = pred.frame_index()[det], target.frame_index()[gt]
     # All (detection, gt) pairs of the same frame and class.
     pairs_det, pairs_gt = [], []
@@ -107,7 +111,7 @@ def localisation(
         union = shapely.area(shapely.union(a, b))
         iou = np.where(union > 0, shapely.area(shapely.intersection(a, b)) / np.maximum(union, 1e-12), 0.0)
         np.maximum.at(best, pd_, iou)
-    changed_frames = frame_has(target, _flags(target, change))
+    changed_frames = frame_has(target, truth)
     in_changed = changed_frames[det_frame]
     out = {}
     for theta in thetas:
@@ -184,9 +188,21 @@ def row(
 
 
 def all_strategies(
-    target: FrameElements, pred: FrameElements, log_of_frame: NDArray[np.int64], config: EvalConfig
+    target: FrameElements,
+    pred: FrameElements,
+    log_of_frame: NDArray[np.int64],
+    config: EvalConfig,
+    visible: NDArray[np.bool_] | None = None,
 ) -> list[dict[str, Any]]:
-    """Every row of the report: strategies (a)–(i)."""
+    """Every row of the report: strategies (a)–(i).
+
+    Args:
+        visible: `(N,)` camera visibility of the target's elements; with `config.visible_only`, (a)–(f) count only
+            the visible ground-truth changes.
+    """
+    if config.visible_only and visible is None:
+        raise ValueError("visible_only needs the targets' camera visibility")
+    counted = visible if config.visible_only else None
     rows = []
     num_logs = int(log_of_frame.max(initial=-1)) + 1
 
@@ -194,13 +210,13 @@ def all_strategies(
         return np.bincount(log_of_frame[frame_flags], minlength=num_logs) > 0
 
     for change, sf, mf in (("all", "a", "b"), ("insertion", "c", "d"), ("deletion", "c", "d")):
-        truth = frame_has(target, _flags(target, change))
+        truth = frame_has(target, _flags(target, change) if counted is None else _flags(target, change) & counted)
         for eps in config.epsilons:
             predicted = frame_has(pred, (pred.score >= eps) & _flags(pred, change))
             rows.append(row(sf, "SF", change, None, eps, None, accuracies(predicted, truth)))
             rows.append(row(mf, "MF", change, None, eps, None, accuracies(per_log(predicted), per_log(truth))))
     for change, strategy in (("all", "e"), ("insertion", "f"), ("deletion", "f")):
-        for theta, metrics in localisation(target, pred, change, config.loc_epsilon, config.thetas).items():
+        for theta, metrics in localisation(target, pred, change, config.loc_epsilon, config.thetas, counted).items():
             rows.append(row(strategy, "SF", change, None, config.loc_epsilon, theta, metrics))
     variants = [
         ("g", "all", _flags(target, "all"), _flags(pred, "all")),

@@ -27,7 +27,7 @@ import shapely
 from numpy.typing import NDArray
 
 from exelmap.data.elements import PED_CROSSING
-from exelmap.eval.strategies import outlines
+from exelmap.data.predictions import outlines
 
 MOVE_M = (6.0, 20.0)
 CLEARANCE_M = 1.0

@@ -21,8 +21,8 @@ from torch.utils.data import Dataset
 from torchvision.io import decode_jpeg, read_file
 
 from exelmap.data.dataset import PairsDataset
+from exelmap.data.predictions import FrameElements, frame_elements_from_lists
 from exelmap.errors import DataError, UsageError
-from exelmap.eval.predictions import FrameElements, frame_elements_from_lists
 from exelmap.model.augment import FrameMaps, augment_frame
 from exelmap.model.config import ModelConfig
 from exelmap.model.geometry import bev_cell_targets

@@ -18,7 +18,7 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
-from exelmap.eval.strategies import outlines
+from exelmap.data.predictions import outlines
 from exelmap.model.config import ModelConfig
 
 

@@ -19,8 +19,9 @@ import torch
 from torch import Tensor, nn
 
 from exelmap import __version__
+from exelmap.data.outputs import temporary_path
+from exelmap.data.predictions import FrameElements
 from exelmap.errors import UsageError, first_line
-from exelmap.eval.predictions import FrameElements
 from exelmap.model.backbone import Backbone
 from exelmap.model.bev_encoder import BEVEncoder
 from exelmap.model.config import ModelConfig
@@ -113,17 +114,20 @@ def save_model(path: Path, model: ExelMap, extra: dict[str, Any] | None = None) 
     """Write weights and config (plain types only) atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(
-        {
-            "exelmap_version": __version__,
-            "config": model.config.to_dict(),
-            "model": model.state_dict(),
-            **(extra or {}),
-        },
-        tmp,
-    )
-    tmp.replace(path)
+    tmp = temporary_path(path)
+    try:
+        torch.save(
+            {
+                "exelmap_version": __version__,
+                "config": model.config.to_dict(),
+                "model": model.state_dict(),
+                **(extra or {}),
+            },
+            tmp,
+        )
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def torch_load_problem(error: Exception) -> str:

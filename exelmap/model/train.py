@@ -34,9 +34,9 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from exelmap import __version__
-from exelmap.data.outputs import check_output_folder, writer_lock
+from exelmap.data.outputs import check_output_folder, remove_own_temporaries, writer_lock
+from exelmap.data.predictions import FrameElements, check_predictions_out, write_predictions
 from exelmap.errors import DataError, UsageError
-from exelmap.eval.predictions import FrameElements, check_predictions_out, write_predictions
 from exelmap.model.config import ModelConfig
 from exelmap.model.data import FrameDataset, collate
 from exelmap.model.losses import total_loss
@@ -271,6 +271,7 @@ def train(
         return _train(pairs, out, model_config, config, image_root, val_pairs, resume, backbone_weights, progress)
     check_output_folder(out, None, RUN_NAMES, inputs=[pairs, val_pairs, image_root, backbone_weights])
     with writer_lock(out):
+        remove_own_temporaries(out, ("", "checkpoints"))  # a checkpoint a killed run did not finish
         return _train(pairs, out, model_config, config, image_root, val_pairs, resume, backbone_weights, progress)
 
 

@@ -27,8 +27,8 @@ from exelmap.data.dataset import PairsDataset, PreparedDataset
 from exelmap.data.elements import PED_CROSSING
 from exelmap.data.marks import DASHED, NONE, SOLID
 from exelmap.data.outputs import check_not_an_input
+from exelmap.data.predictions import FrameElements, frame_elements_from_lists, read_predictions
 from exelmap.errors import UsageError
-from exelmap.eval.predictions import FrameElements, frame_elements_from_lists, read_predictions
 
 GREY, LANE_GREY, GREEN, RED, EGO_BLUE = "#8a8a8a", "#6e6e6e", "#00c800", "#e00000", "#1f4fff"
 CROSSING_FILL, CROSSING_EDGE = "#a9c1e6", "#4d6fa8"

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import shapely
 from numpy.typing import NDArray
 
 from exelmap.data.elements import LANE, PED_CROSSING
@@ -118,6 +119,12 @@ class FrameElements:
             frame_offsets=np.concatenate(offsets),
             **{name: np.concatenate([getattr(p, name) for p in parts]) for name in _ELEMENT_ARRAYS},
         )
+
+
+def outlines(points: NDArray[np.float64]) -> NDArray[np.object_]:
+    """Element polygons (left boundary + reversed right boundary) from `(N, 3, P, 3)` polylines, made valid."""
+    rings = np.concatenate([points[:, 1, :, :2], points[:, 2, ::-1, :2], points[:, 1, :1, :2]], axis=1)
+    return shapely.make_valid(shapely.polygons(rings)) if len(rings) else np.zeros(0, dtype=object)
 
 
 def _first(mask: NDArray[np.bool_]) -> int:

@@ -278,6 +278,10 @@ def train(
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")
     ] = False,
+    threads: Annotated[
+        int,
+        typer.Option(help="CPU threads for torch (0: all cores this process may use but one, at least 1)."),
+    ] = 0,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Train the ExelMap network on stale/current pairs (multi-GPU: torchrun --nproc_per_node N -m exelmap train)."""
@@ -309,6 +313,7 @@ def train(
         resume=resume,
         backbone_weights=backbone_weights,
         progress=not quiet,
+        threads=threads,
     )
     if int(os.environ.get("RANK", "0")) == 0:
         typer.echo(
@@ -332,6 +337,10 @@ def predict(
     skip_missing: Annotated[
         bool, typer.Option("--skip-missing", help="Skip frames whose images are missing (counted).")
     ] = False,
+    threads: Annotated[
+        int,
+        typer.Option(help="CPU threads for torch (0: all cores this process may use but one, at least 1)."),
+    ] = 0,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Write predictions in the interchange format: a trained model's, or a baseline's."""
@@ -355,6 +364,7 @@ def predict(
         batch_size=batch_size,
         skip_missing=skip_missing,
         progress=not quiet,
+        threads=threads,
     )
     typer.echo(f"{frames} frames of predictions written to {out}")
 

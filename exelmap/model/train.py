@@ -229,6 +229,20 @@ class _Log:
                     self.tb.add_scalar(k, v, record["step"])
 
 
+def configure_threads(threads: int = 0) -> int:
+    """Set torch's CPU (intra-op) threads and return the number set.
+
+    With 0, all cores this process may run on but one, and at least one. On 2 cores, one thread trains the tiny
+    model 10 % slower than two on a quiet machine, but as fast beside another busy process, where two threads
+    run 2.8 times slower (docs/benchmarks.md, `bench/threads_bench.py`).
+    """
+    if threads < 0:
+        raise UsageError(f"threads must be >= 0, got {threads}")
+    n = threads or max(1, len(os.sched_getaffinity(0)) - 1)
+    torch.set_num_threads(n)
+    return n
+
+
 def train(
     pairs: Path,
     out: Path,
@@ -239,6 +253,7 @@ def train(
     resume: bool = False,
     backbone_weights: Path | None = None,
     progress: bool = True,
+    threads: int = 0,
 ) -> TrainResult:
     """Train the network on the frames of a `PAIRS` folder (see module docstring).
 
@@ -255,6 +270,7 @@ def train(
         resume: continue from `out/checkpoints/last.pt`.
         backbone_weights: a torchvision ResNet state dict for the backbone (fresh runs only).
         progress: show a progress bar.
+        threads: CPU threads for torch (`configure_threads`; 0: all cores but one).
 
     Raises:
         UsageError: conflicting settings, a run folder that exists without `resume`, a checkpoint of another
@@ -263,6 +279,7 @@ def train(
     """
     config = config or TrainConfig()
     config.validate()
+    configure_threads(threads)
     if backbone_weights is not None and model_config.backbone == "tiny":
         raise UsageError("--backbone-weights: the tiny backbone has no torchvision weights (use a resnet preset)")
     rank, _ = _world()
@@ -474,12 +491,14 @@ def predict(
     batch_size: int = 1,
     skip_missing: bool = False,
     progress: bool = True,
+    threads: int = 0,
 ) -> int:
     """`exelmap predict`: write the model's predictions for every frame of `pairs`; returns frames predicted.
 
     Frames dropped for missing images (with `skip_missing`) get no row: evaluate reports them.
     """
     check_predictions_out(out, [pairs])
+    configure_threads(threads)
     model, _ = load_model(checkpoint)
     model.to(_device())
     dataset = FrameDataset(pairs, model.config, image_root, skip_missing=skip_missing)

@@ -232,12 +232,15 @@ class _Log:
 def configure_threads(threads: int = 0) -> int:
     """Set torch's CPU (intra-op) threads and return the number set.
 
-    With 0, all cores this process may run on but one, and at least one. On 2 cores, one thread trains the tiny
+    With 0, `OMP_NUM_THREADS` when it is set (torchrun sets 1 per process), else all cores this process may run
+    on but one, and at least one. On 2 cores, one thread trains the tiny
     model 10 % slower than two on a quiet machine, but as fast beside another busy process, where two threads
     run 2.8 times slower (docs/benchmarks.md, `bench/threads_bench.py`).
     """
     if threads < 0:
         raise UsageError(f"threads must be >= 0, got {threads}")
+    if threads == 0 and os.environ.get("OMP_NUM_THREADS"):
+        return torch.get_num_threads()
     n = threads or max(1, len(os.sched_getaffinity(0)) - 1)
     torch.set_num_threads(n)
     return n

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import shapely
 from av2.geometry.camera.pinhole_camera import PinholeCamera
 from av2.map.map_api import ArgoverseStaticMap
@@ -15,6 +18,7 @@ from exelmap.cli import app
 from exelmap.data.poses import read_poses
 from exelmap.data.prepare import prepare
 from exelmap.synth.world import generate_log
+from tests.helpers import REPO
 
 
 def files(folder: Path) -> dict[str, bytes]:
@@ -108,20 +112,26 @@ def test_demo_command_runs_the_whole_pipeline(tmp_path: Path) -> None:
     assert len(pictures) >= 4 and all(Path(p).is_file() for p in pictures)
 
 
+@pytest.mark.slow
 def test_demo_model_beats_the_pass_through_prior(tmp_path: Path) -> None:
-    """Learning is shown, not assumed: the demo's trained model against the prior on held-out logs.
+    """Learning is shown, not assumed: the Quickstart's `exelmap demo` on its defaults, then its trained model
+    against the prior on the held-out logs (the demo runs once, here, in the slow tier).
 
-    Measured with the defaults (16 logs, 3000 steps, seed 0) on 2026-12-12: SF type-agnostic mAcc 62.7 (pass-through
-    50.0), deletion mAcc 75.8, insertion mAcc 50.0 (not learnt yet). The margins asserted leave room for other
-    machines' arithmetic.
+    Measured with the defaults (16 logs, 3000 steps, seed 0) in docs/benchmarks.md. The margins asserted leave room
+    for other machines' arithmetic.
     """
-    from exelmap.demo import run_demo
+    out = tmp_path / "demo"
+    done = subprocess.run(
+        [sys.executable, "-m", "exelmap", "demo", "--out", str(out)], cwd=REPO, capture_output=True, text=True
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "| val | model |" in done.stdout and "| val | passthrough |" in done.stdout
+    model, prior = (
+        json.loads((out / "reports" / "val" / who / "report.json").read_text()) for who in ("model", "passthrough")
+    )
 
-    summary = run_demo(tmp_path / "demo", progress=False)
-    model, prior = summary.reports["val/model"], summary.reports["val/passthrough"]
-
-    def macc(report, change: str) -> float:
-        (row,) = [r for r in report.rows if r["strategy"] in "ac" and r["change"] == change and r["epsilon"] == 0.3]
+    def macc(report: dict, change: str) -> float:
+        (row,) = [r for r in report["rows"] if r["strategy"] in "ac" and r["change"] == change and r["epsilon"] == 0.3]
         return row["metrics"]["macc"]
 
     assert macc(prior, "all") == 0.5

@@ -360,3 +360,9 @@ def test_backbone_weights_from_a_torchvision_state_dict(tmp_path: Path) -> None:
     torch.save({"not": torch.zeros(1)}, tmp_path / "bad.pth")
     with pytest.raises(UsageError, match="not a torchvision resnet18 state dict"):
         build_model(cfg, backbone_weights=tmp_path / "bad.pth")
+    torch.save({"conv1.weight": Path("payload")}, tmp_path / "pickled.pth")  # more than tensors: never unpickled
+    with pytest.raises(UsageError, match="not a readable torchvision state dict"):
+        build_model(cfg, backbone_weights=tmp_path / "pickled.pth")
+    (tmp_path / "empty.pth").write_bytes(b"")
+    with pytest.raises(UsageError, match="not a readable torchvision state dict"):
+        build_model(cfg, backbone_weights=tmp_path / "empty.pth")

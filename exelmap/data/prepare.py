@@ -216,7 +216,8 @@ def prepare_log(
     try:
         fingerprint = input_fingerprint(log)
     except OSError as e:
-        return LogResult(log.log_id, log.split, "failed", reason=f"log {log.log_id}: cannot read its files: {e}")
+        reason = f"log {log.log_id}: cannot read its files: {e}"
+        return LogResult(log.log_id, log.split, "failed", reason=reason, extra=extra)
     if not overwrite:
         kept = _kept_shards((maps_path, frames_path), config_hash, fingerprint, recorded)
         if kept is not None:
@@ -296,6 +297,7 @@ def prepare_log(
             "failed",
             reason=str(e.with_context(log_id=log.log_id)),
             seconds=perf_counter() - start,
+            extra=extra,
         )
     return LogResult(
         log.log_id,

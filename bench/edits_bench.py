@@ -21,7 +21,7 @@ from exelmap.data.dataset import PreparedDataset
 from exelmap.data.prepare import prepare
 from exelmap.synth.edits import read_edits
 from exelmap.synth.propose import propose
-from exelmap.synth.world import WorldConfig, generate_log
+from exelmap.world.town import WorldConfig, generate_log
 
 
 def main() -> None:

@@ -49,7 +49,7 @@ def main() -> None:
     parser.add_argument("--logs", type=int, nargs="+", default=[1, 10, 100, 1000])
     parser.add_argument("--no-ray", action="store_true")
     args = parser.parse_args()
-    from exelmap.synth.world import WorldConfig, generate_log
+    from exelmap.world.town import WorldConfig, generate_log
 
     print(f"# scale benchmark, {date.today()}, {cpu_name()}")
     with tempfile.TemporaryDirectory() as tmp:

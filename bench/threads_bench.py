@@ -19,7 +19,7 @@ from pathlib import Path
 
 from common import cpu_name  # bench/common.py (the script's folder is on sys.path)
 
-from exelmap.demo import run_demo
+from exelmap.world.demo import run_demo
 
 BUSY = "import time\nend = time.time() + 3600\nwhile time.time() < end:\n    pass\n"
 

@@ -23,12 +23,12 @@ from torch.utils.data import DataLoader
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from exelmap.data.prepare import prepare
-from exelmap.demo import DEMO_MODEL_OVERRIDES, DEMO_TRAINING
 from exelmap.model.config import PRESETS
 from exelmap.model.data import FrameDataset, collate
 from exelmap.model.train import TrainConfig, train
 from exelmap.synth.pairs import synthesize
-from exelmap.synth.world import generate_log
+from exelmap.world.demo import DEMO_MODEL_OVERRIDES, DEMO_TRAINING
+from exelmap.world.town import generate_log
 from tests.helpers import add_camera_images
 
 

@@ -485,12 +485,12 @@ def demo(
 ) -> None:
     """Run the whole pipeline on generated towns in AV2 layout (no dataset download needed)."""
     from exelmap.data.prepare import format_summary as prepare_summary
-    from exelmap.demo import format_comparison, run_demo
     from exelmap.synth.pairs import format_summary as synth_summary
+    from exelmap.world.demo import format_comparison, run_demo
 
     if logs < 1:
         raise UsageError(f"--logs must be at least 1, got {logs}")
-    from exelmap.demo import DEMO_MODEL_OVERRIDES
+    from exelmap.world.demo import DEMO_MODEL_OVERRIDES
 
     overrides = dict(DEMO_MODEL_OVERRIDES)
     if set_:

@@ -26,7 +26,7 @@ from exelmap.data.prepare import prepare
 from exelmap.errors import DataError, UsageError
 from exelmap.eval.baselines import write_passthrough
 from exelmap.synth.pairs import synthesize
-from exelmap.synth.world import WorldConfig, generate_log
+from exelmap.world.town import WorldConfig, generate_log
 from tests.helpers import AV2_LOG_IDS, REPO
 
 runner = CliRunner()

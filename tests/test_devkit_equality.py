@@ -237,9 +237,9 @@ def test_export_runs_in_the_devkit_evaluate(devkit, tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
     from exelmap.cli import app
-    from exelmap.demo import run_demo
     from exelmap.eval.baselines import write_passthrough
     from exelmap.eval.evaluate import evaluate
+    from exelmap.world.demo import run_demo
 
     demo = run_demo(tmp_path / "demo", logs=3, no_train=True, progress=False)
     preds = tmp_path / "pred.parquet"

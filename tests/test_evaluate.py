@@ -218,7 +218,7 @@ def test_predictions_round_trip_and_validation(tmp_path: Path) -> None:
 
 
 def test_evaluate_command_on_the_demo(tmp_path: Path) -> None:
-    from exelmap.demo import run_demo
+    from exelmap.world.demo import run_demo
 
     demo = run_demo(tmp_path / "demo", logs=3, no_train=True, progress=False)
     runner = CliRunner()

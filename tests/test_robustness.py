@@ -15,7 +15,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from exelmap.data.prepare import prepare
-from exelmap.synth.world import WorldConfig, generate_log
+from exelmap.world.town import WorldConfig, generate_log
 from tests.helpers import REPO, crossing, map_dict, straight_lane, write_log
 
 

@@ -40,7 +40,7 @@ def red(png: Path, box: tuple[int, int, int, int]) -> int:
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from exelmap.demo import run_demo
+    from exelmap.world.demo import run_demo
 
     out = tmp_path_factory.mktemp("show")
     run_demo(out, logs=3, no_train=True, progress=False)

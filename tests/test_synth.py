@@ -243,7 +243,7 @@ def test_invalid_edits_name_file_and_feature(prepared: Path, tmp_path: Path) -> 
 
 def test_synth_tbv_on_generated_logs(tmp_path: Path) -> None:
     from exelmap.data.prepare import prepare
-    from exelmap.synth.world import generate_log
+    from exelmap.world.town import generate_log
 
     log_dirs = [generate_log(tmp_path / "logs", seed) for seed in (11, 12)]
     prepare(tmp_path / "logs", tmp_path / "ds", progress=False)

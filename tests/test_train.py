@@ -27,7 +27,7 @@ from exelmap.model.losses import match, total_loss
 from exelmap.model.network import build_model
 from exelmap.synth.pairs import SynthConfig, synthesize
 from exelmap.synth.propose import propose
-from exelmap.synth.world import WorldConfig, generate_log
+from exelmap.world.town import WorldConfig, generate_log
 from tests.helpers import REPO
 
 TINY = PRESETS["tiny"]

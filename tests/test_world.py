@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 from exelmap.cli import app
 from exelmap.data.poses import read_poses
 from exelmap.data.prepare import prepare
-from exelmap.synth.world import generate_log
+from exelmap.world.town import generate_log
 from tests.helpers import REPO
 
 

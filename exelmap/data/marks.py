@@ -26,6 +26,8 @@ NONE: Final = 0
 SOLID: Final = 1
 DASHED: Final = 2
 BOUNDARY_TYPES: Final[tuple[int, ...]] = (NONE, SOLID, DASHED)  # every valid boundary type, for range checks
+# Bump when the mapping below changes: it is part of prepare's config hash, so converted shards are redone.
+MARK_MAPPING_VERSION: Final = "1"
 
 _BOTH_SIDES: Final[dict[LaneMarkType, int]] = {
     LaneMarkType.NONE: NONE,

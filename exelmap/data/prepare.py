@@ -32,6 +32,7 @@ from exelmap.data.cameras import REFERENCE_CAMERA, RING_CAMERAS, CameraCalibrati
 from exelmap.data.elements import LANE, PED_CROSSING
 from exelmap.data.fov import crop_to_fov
 from exelmap.data.logs import LogRef, find_logs
+from exelmap.data.marks import MARK_MAPPING_VERSION
 from exelmap.data.outputs import (
     MANIFEST,
     check_log_id,
@@ -79,8 +80,15 @@ class PrepareConfig:
         return d
 
     def hash(self) -> str:
-        """Stable 16-hex-digit hash of the config and the schema version."""
-        payload = json.dumps({"config": self.to_dict(), "schema_version": schema.SCHEMA_VERSION}, sort_keys=True)
+        """Stable 16-hex-digit hash of the config, the schema version and the mark-type mapping's version."""
+        payload = json.dumps(
+            {
+                "config": self.to_dict(),
+                "schema_version": schema.SCHEMA_VERSION,
+                "mark_mapping_version": MARK_MAPPING_VERSION,
+            },
+            sort_keys=True,
+        )
         return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
     def validate(self) -> None:

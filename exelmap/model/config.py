@@ -13,6 +13,8 @@ import json
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal
 
+from exelmap.data.marks import BOUNDARY_TYPES
+
 PriorMode = Literal["none", "cross_attention", "queries"]
 
 
@@ -87,7 +89,7 @@ class ModelConfig:
     lane_points_per_ref: int = 2
     num_points: int = 10
     num_classes: int = 2
-    num_boundary_types: int = 3
+    num_boundary_types: int = len(BOUNDARY_TYPES)
     prior_mode: PriorMode = "cross_attention"
     double_cross_attention: bool = True
     prior_layers: int = 6
@@ -110,6 +112,8 @@ class ModelConfig:
     def validate(self) -> None:
         if self.prior_mode not in ("none", "cross_attention", "queries"):
             raise ValueError(f"prior_mode must be none, cross_attention or queries, got {self.prior_mode!r}")
+        if self.num_boundary_types != len(BOUNDARY_TYPES):
+            raise ValueError(f"num_boundary_types must be {len(BOUNDARY_TYPES)} (exelmap.data.marks.BOUNDARY_TYPES)")
         if self.backbone not in ("resnet50", "resnet18", "tiny"):
             raise ValueError(f"unknown backbone {self.backbone!r}")
         if self.fpn_channels != self.dim:

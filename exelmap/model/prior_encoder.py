@@ -57,7 +57,8 @@ class PriorEncoder(nn.Module):
         x = (ordered[..., 0] + cfg.fov_x) / (2 * cfg.fov_x) * 2 * math.pi
         y = (ordered[..., 1] + cfg.fov_y) / (2 * cfg.fov_y) * 2 * math.pi
         enc = torch.cat([sinusoidal(x, cfg.prior_frequencies), sinusoidal(y, cfg.prior_frequencies)], -1)
-        one_hot = nn.functional.one_hot(types.long().clamp(0, cfg.num_boundary_types - 1), cfg.num_boundary_types)
+        # Types were range-checked when read (`exelmap.data.predictions`); one_hot refuses any other value.
+        one_hot = nn.functional.one_hot(types.long(), cfg.num_boundary_types)
         feats = torch.cat([enc.flatten(2), one_hot.flatten(2).to(enc.dtype)], -1)
         tokens = torch.cat([self.null.expand(b, 1, -1), self.input(feats)], 1)
         valid = torch.cat([mask.new_ones(b, 1), mask], 1)

@@ -1,1 +1,1 @@
-"""Map changes, GeoJSON edits and the generated demo world."""
+"""Map changes: synthetic and real (TbV) changes, GeoJSON edits and proposals, and the stale/current pairs."""

@@ -30,7 +30,7 @@ from av2.geometry.utm import CityName
 from pyarrow import feather
 
 from exelmap.data.cameras import RING_CAMERAS
-from exelmap.synth.render import Paint, write_camera_images
+from exelmap.world.render import Paint, write_camera_images
 
 # Ring camera yaw (degrees, ego frame, counter-clockwise from forward) and image size (width, height), as in AV2.
 _RIG: dict[str, tuple[float, tuple[int, int]]] = {
@@ -64,7 +64,7 @@ class WorldConfig:
         city: AV2 city whose frame the town is placed in (for city ↔ WGS84 conversion).
         origin_m: city-frame position of the town's first intersection.
         raster_resolution_m: ground-height raster cell size.
-        render: write camera images of the painted world (`exelmap.synth.render`).
+        render: write camera images of the painted world (`exelmap.world.render`).
         image_rate_hz: camera frame rate of the rendered images.
         image_scale: rendered image size relative to the calibrated size (the calibration keeps full size).
         real_changes: crossings near the drive that the map and the world disagree on, each way: this many are

@@ -1,6 +1,6 @@
 """`exelmap demo`: the whole pipeline on generated towns in AV2 layout, on a laptop in minutes.
 
-1. generate logs with rendered camera images (`exelmap.synth.world`, `exelmap.synth.render`): `train/` and `val/`
+1. generate logs with rendered camera images (`exelmap.world.town`, `exelmap.world.render`): `train/` and `val/`
    logs whose map matches the painted world, and `test/` logs where it does not (real changes, listed in the TbV
    label format);
 2. `prepare` each split;
@@ -33,7 +33,7 @@ from exelmap.model.config import PRESETS
 from exelmap.model.train import TrainConfig, TrainResult, predict, train
 from exelmap.synth.pairs import SynthConfig, SynthSummary, synthesize, synthesize_tbv
 from exelmap.synth.propose import propose
-from exelmap.synth.world import WorldConfig, generate_log
+from exelmap.world.town import WorldConfig, generate_log
 
 
 @dataclass

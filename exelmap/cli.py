@@ -396,6 +396,12 @@ def evaluate_command(
             help="In (a)-(f), count a change only where a camera of the frame sees it (TbV's frustum test).",
         ),
     ] = False,
+    update_dir: Annotated[
+        Path | None,
+        typer.Option(
+            "--update", help="An `exelmap update` output of these predictions: adds the log-level events (j)."
+        ),
+    ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Score predictions with the paper's nine change-detection strategies (a)-(i)."""
@@ -407,9 +413,45 @@ def evaluate_command(
         config = replace(config, epsilons=tuple(epsilon))
     if theta:
         config = replace(config, thetas=tuple(theta))
-    report = evaluate(pairs, pred, out, config, diff_prior=diff_prior, progress=not quiet)
+    report = evaluate(pairs, pred, out, config, diff_prior=diff_prior, progress=not quiet, update_dir=update_dir)
     typer.echo(format_report(report))
     typer.echo(f"\nreport written to {out / 'report.md'} and {out / 'report.json'}")
+
+
+@app.command("update")
+@_handle_errors
+def update_command(
+    pairs: Annotated[Path, typer.Option(help="PAIRS folder the predictions are for.")],
+    pred: Annotated[Path, typer.Option(help="predictions.parquet (interchange format, docs/format.md).")],
+    out: Annotated[
+        Path, typer.Option(help="UPDATE_DIR to write: changes.geojson, maps/, logs/, update.json, update.md.")
+    ],
+    min_frames: Annotated[int, typer.Option(help="Frames that must flag a change for it to be accepted.")] = 2,
+    min_confidence: Annotated[
+        float, typer.Option(help="Mean vote over the frames that see the element, needed to accept a change.")
+    ] = 0.5,
+    min_score: Annotated[float, typer.Option(help="Detections with a lower element score are ignored.")] = 0.3,
+    assoc_overlap: Annotated[
+        float, typer.Option(help="Overlap (intersection over the smaller polygon) that makes two detections one.")
+    ] = 0.5,
+    workers: Annotated[int, typer.Option(help="Processes working on logs in parallel.")] = 1,
+    executor: Annotated[str, typer.Option(help="local or ray (one Ray task per log).")] = "local",
+    ray_address: Annotated[str | None, typer.Option(help="Ray cluster to join (default: a local instance).")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
+) -> None:
+    """Fuse frame-level predictions per log into map changes: a GeoJSON change report and updated AV2 maps."""
+    from exelmap.update.fusion import FusionConfig
+    from exelmap.update.update import format_summary, update
+
+    config = FusionConfig(
+        min_score=min_score, assoc_overlap=assoc_overlap, min_frames=min_frames, min_confidence=min_confidence
+    )
+    summary = update(
+        pairs, pred, out, config, workers=workers, progress=not quiet, executor=executor, ray_address=ray_address
+    )
+    typer.echo(format_summary(summary))
+    if summary.failed:
+        raise typer.Exit(1)
 
 
 export_app = typer.Typer(help="Export exelmap data to other tools' formats.", no_args_is_help=True)

@@ -17,6 +17,7 @@ import pyarrow as pa
 import shapely
 from numpy.typing import NDArray
 
+from exelmap.data.change import CHANGE_VALUES, Change
 from exelmap.data.elements import LANE, PED_CROSSING
 from exelmap.data.marks import BOUNDARY_TYPES
 from exelmap.data.outputs import check_output_file
@@ -234,9 +235,12 @@ def frame_elements_from_lists(elements: pa.ListArray, num_points: int, where: st
     n = len(struct)
     if truth:
         change = _values(struct, "change", where, integer=True) if "change" in struct.type.names else np.zeros(n, int)
-        _in_range(change, (0, 1, 2), where, "change")
+        _in_range(change, CHANGE_VALUES, where, "change")
         score = np.ones(n, np.float32)
-        p_insert, p_delete = (change == 1).astype(np.float32), (change == 2).astype(np.float32)
+        p_insert, p_delete = (
+            (change == Change.INSERTED).astype(np.float32),
+            (change == Change.DELETED).astype(np.float32),
+        )
     else:
         score, p_insert, p_delete = (
             _values(struct, k, where, integer=False).astype(np.float64) for k in ("score", "p_insert", "p_delete")

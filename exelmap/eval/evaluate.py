@@ -13,19 +13,39 @@ from typing import Any
 import numpy as np
 
 from exelmap import __version__
-from exelmap.data.dataset import load_pairs
+from exelmap.data.change import ALL, CHANGE_TYPES, DETECTED
+from exelmap.data.checks import read_json
+from exelmap.data.dataset import PairsDataset, load_pairs
+from exelmap.data.elements import KIND_NAMES
 from exelmap.data.outputs import check_output_folder
 from exelmap.data.predictions import read_predictions
 from exelmap.data.schema import write_json_atomic, write_text_atomic
-from exelmap.errors import UsageError
+from exelmap.errors import DataError, UsageError
 from exelmap.eval.baselines import diff_against_prior
+from exelmap.eval.events import event_rows, truth_events
 from exelmap.eval.strategies import EvalConfig, all_strategies, frame_has
 from exelmap.eval.visibility import visible_elements
+from exelmap.update.fusion import FusedChange
+from exelmap.update.update import KIND as UPDATE_KIND
 
 METRIC_VERSION = "1.0"
 
 
 REPORT_NAMES = ("report.json", "report.md")
+
+
+def read_update(update_dir: Path, pairs: Path) -> list[FusedChange]:
+    """Every change hypothesis of an `exelmap update` output, which must be of these pairs."""
+    path = Path(update_dir) / "update.json"
+    doc = read_json(path, "update report")
+    if not isinstance(doc, dict) or doc.get("kind") != UPDATE_KIND:
+        raise UsageError(f"{update_dir}: not an exelmap update output (no update.json of kind {UPDATE_KIND!r})")
+    if doc.get("pairs_config_hash") != PairsDataset(pairs).config_hash:
+        raise UsageError(f"{update_dir} was made from other pairs than {pairs}")
+    try:
+        return [FusedChange.from_record(r) for entry in doc["logs"].values() for r in entry.get("changes", [])]
+    except (KeyError, TypeError, ValueError) as e:
+        raise DataError(f"malformed change record: {e}", path=path) from None
 
 
 @dataclass
@@ -53,6 +73,7 @@ def evaluate(
     config: EvalConfig | None = None,
     diff_prior: bool = False,
     progress: bool = True,
+    update_dir: Path | None = None,
 ) -> Report:
     """Score `predictions.parquet` against the pairs' change labels with strategies (a)–(i).
 
@@ -64,6 +85,8 @@ def evaluate(
         diff_prior: first turn the (prior-less) predictions into a change map by matching them to the prior
             (`exelmap.eval.baselines.diff_against_prior`).
         progress: show progress.
+        update_dir: an `exelmap update` output for these pairs: adds strategy (j), its log-level change events
+            against the ground-truth events (`exelmap.eval.events`).
 
     Raises:
         DataError: unreadable or invalid predictions, or predictions for frames the pairs do not have.
@@ -71,7 +94,7 @@ def evaluate(
     config = config or EvalConfig()
     config.validate()
     if out is not None:
-        check_output_folder(Path(out), None, REPORT_NAMES, inputs=[pairs, predictions])
+        check_output_folder(Path(out), None, REPORT_NAMES, inputs=[pairs, predictions, update_dir])
     data = load_pairs(pairs, progress, cameras=config.visible_only)
     read = read_predictions(predictions, data.frames, data.num_points)
     pred = diff_against_prior(read.elements, data.prior) if diff_prior else read.elements
@@ -79,6 +102,10 @@ def evaluate(
     if visible is not None and not any(data.cameras):
         raise UsageError(f"{pairs}: --visible-only needs camera calibrations, and these frames have none")
     rows = all_strategies(data.target, pred, data.log_of_frame, config, visible)
+    if update_dir is not None:
+        rows += event_rows(
+            read_update(Path(update_dir), pairs), truth_events(PairsDataset(pairs).changes().to_pylist())
+        )
     counts = {
         "logs": len(data.log_ids),
         "frames": len(data.frames),
@@ -100,7 +127,13 @@ def evaluate(
     report = Report(
         rows=rows,
         counts=counts,
-        config={**asdict(config), "diff_prior": diff_prior, "pairs": str(pairs), "predictions": str(predictions)},
+        config={
+            **asdict(config),
+            "diff_prior": diff_prior,
+            "pairs": str(pairs),
+            "predictions": str(predictions),
+            "update": None if update_dir is None else str(update_dir),
+        },
     )
     if out is not None:
         out = Path(out)
@@ -167,7 +200,7 @@ def format_report(report: Report) -> str:
     lines.append("|---|---|---|" + "---|" * len(epsilons))
     table: list[str] = []
     for strategy in "abcd":
-        for change in ("all", "insertion", "deletion"):
+        for change in CHANGE_TYPES:
             sel = [r for r in rows if r["strategy"] == strategy and r["change"] == change]
             if not sel:
                 continue
@@ -181,7 +214,8 @@ def format_report(report: Report) -> str:
     lines.append("| strategy | change | " + " | ".join(f"θ = {t:g}" for t in thetas) + " |")
     lines.append("|---|---|" + "---|" * len(thetas))
     table = []
-    for strategy, change in (("e", "all"), ("f", "insertion"), ("f", "deletion")):
+    for change in CHANGE_TYPES:
+        strategy = "e" if change == ALL else "f"
         cells = []
         for t in thetas:
             m = next(
@@ -200,9 +234,8 @@ def format_report(report: Report) -> str:
         "|---|---|---|---|",
     ]
     what = {
-        ("g", "all"): "changed elements",
-        ("h", "insertion"): "inserted elements",
-        ("h", "deletion"): "deleted elements",
+        ("g", ALL): "changed elements",
+        **{("h", c.noun): f"{c.name.lower()} elements" for c in DETECTED},
         ("i", None): "updated map vs current map",
     }
     table = []
@@ -212,4 +245,23 @@ def format_report(report: Report) -> str:
         table += cells
         lines.append(f"| ({strategy}) | {label} | {cells[0]} | {cells[1]} |")
     lines += _footnotes(table)
+    events = [r for r in rows if r["strategy"] == "j"]
+    if events:
+        lines += [
+            "",
+            "## Log-level change events (j), after `exelmap update`: precision / recall / F1, localisation error (m)",
+            "",
+            "| change | " + " | ".join(KIND_NAMES) + " |",
+            "|---|" + "---|" * len(KIND_NAMES),
+        ]
+        for change in CHANGE_TYPES:
+            cells = []
+            for name in KIND_NAMES:
+                m = next(r["metrics"] for r in events if r["change"] == change and r["object"] == name)
+                loc = "–" if m["loc_error_m"] is None else f"{m['loc_error_m']:.2f}"
+                cells.append(
+                    f"{_fmt(m['precision'])} / {_fmt(m['recall'])} / **{_fmt(m['f1'])}**, {loc} "
+                    f"({m['tp']} TP, {m['fp']} FP, {m['fn']} FN)"
+                )
+            lines.append(f"| {change} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

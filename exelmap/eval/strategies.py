@@ -14,6 +14,7 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
+from exelmap.data.change import ALL, CHANGE_TYPES, Change
 from exelmap.data.elements import KIND_NAMES, LANE, PED_CROSSING
 from exelmap.data.predictions import FrameElements, outlines
 from exelmap.errors import UsageError
@@ -51,11 +52,10 @@ class EvalConfig:
 
 
 def _flags(e: FrameElements, change: str) -> NDArray[np.bool_]:
-    if change == "insertion":
-        return e.flagged_insert
-    if change == "deletion":
-        return e.flagged_delete
-    return e.flagged_insert | e.flagged_delete
+    """Elements flagged with `change`, a `CHANGE_TYPES` name ("all": any detected change)."""
+    if change == ALL:
+        return e.flagged_insert | e.flagged_delete
+    return e.flagged_insert if Change.from_noun(change) == Change.INSERTED else e.flagged_delete
 
 
 def frame_has(e: FrameElements, mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
@@ -209,19 +209,22 @@ def all_strategies(
     def per_log(frame_flags: NDArray[np.bool_]) -> NDArray[np.bool_]:
         return np.bincount(log_of_frame[frame_flags], minlength=num_logs) > 0
 
-    for change, sf, mf in (("all", "a", "b"), ("insertion", "c", "d"), ("deletion", "c", "d")):
+    for change in CHANGE_TYPES:
+        sf, mf = ("a", "b") if change == ALL else ("c", "d")
         truth = frame_has(target, _flags(target, change) if counted is None else _flags(target, change) & counted)
         for eps in config.epsilons:
             predicted = frame_has(pred, (pred.score >= eps) & _flags(pred, change))
             rows.append(row(sf, "SF", change, None, eps, None, accuracies(predicted, truth)))
             rows.append(row(mf, "MF", change, None, eps, None, accuracies(per_log(predicted), per_log(truth))))
-    for change, strategy in (("all", "e"), ("insertion", "f"), ("deletion", "f")):
+    for change in CHANGE_TYPES:
+        strategy = "e" if change == ALL else "f"
         for theta, metrics in localisation(target, pred, change, config.loc_epsilon, config.thetas, counted).items():
             rows.append(row(strategy, "SF", change, None, config.loc_epsilon, theta, metrics))
     variants = [
-        ("g", "all", _flags(target, "all"), _flags(pred, "all")),
-        ("h", "insertion", target.flagged_insert, pred.flagged_insert),
-        ("h", "deletion", target.flagged_delete, pred.flagged_delete),
+        *(
+            ("g" if change == ALL else "h", change, _flags(target, change), _flags(pred, change))
+            for change in CHANGE_TYPES
+        ),
         ("i", None, ~target.flagged_delete, ~pred.flagged_delete),  # updated map against the current map
     ]
     detection_ap = DetectionAP(target, pred)

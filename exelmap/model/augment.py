@@ -26,13 +26,13 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
+from exelmap.data.change import Change
 from exelmap.data.elements import PED_CROSSING
 from exelmap.data.predictions import outlines
 
 MOVE_M = (6.0, 20.0)
 CLEARANCE_M = 1.0
 EDGE_M = 1e-3
-UNCHANGED, INSERTED, DELETED = 0, 1, 2
 
 
 @dataclass(frozen=True)
@@ -75,7 +75,7 @@ def augment_frame(
     candidates = [
         i
         for i, (kind, e) in enumerate(zip(maps.prior_kind.tolist(), maps.prior_ids.tolist(), strict=True))
-        if kind == PED_CROSSING and change_of.get(e) == UNCHANGED
+        if kind == PED_CROSSING and change_of.get(e) == Change.UNCHANGED
     ]
     if not candidates:
         return maps
@@ -89,13 +89,13 @@ def augment_frame(
         row = row_of[int(maps.prior_ids[i])]
         if u < drop:
             keep[i] = False
-            change[row] = INSERTED
+            change[row] = Change.INSERTED
         elif u < drop + move:
             moved = _moved(maps.prior_points[i], crossings, fov, rng)
             if moved is None:
                 continue
             prior_points[i] = moved
-            change[row] = INSERTED
+            change[row] = Change.INSERTED
             new_points.append(moved)
             crossings.append(outlines(moved[None])[0])
     if keep.all() and not new_points:
@@ -110,20 +110,20 @@ def augment_frame(
         target_points=np.concatenate([maps.target_points, np.asarray(new_points).reshape(k, *prior_points.shape[1:])]),
         target_types=np.concatenate([maps.target_types, np.zeros((k, 2), maps.target_types.dtype)]),
         target_kind=np.concatenate([maps.target_kind, np.full(k, PED_CROSSING, maps.target_kind.dtype)]),
-        target_change=np.concatenate([change, np.full(k, DELETED, change.dtype)]),
+        target_change=np.concatenate([change, np.full(k, Change.DELETED, change.dtype)]),
         target_ids=np.concatenate([maps.target_ids, np.full(k, -1, maps.target_ids.dtype)]),
     )
 
 
 def _undo(maps: FrameMaps, chance: float, rng: np.random.Generator) -> FrameMaps:
     """Each changed element of the target, with `chance`: inserted → put into the prior; deleted → removed."""
-    undone = (maps.target_change != UNCHANGED) & (rng.random(len(maps.target_change)) < chance)
+    undone = (maps.target_change != Change.UNCHANGED) & (rng.random(len(maps.target_change)) < chance)
     if not undone.any():
         return maps
-    restore = undone & (maps.target_change == INSERTED)
-    remove = undone & (maps.target_change == DELETED)
+    restore = undone & (maps.target_change == Change.INSERTED)
+    remove = undone & (maps.target_change == Change.DELETED)
     keep_prior = ~np.isin(maps.prior_ids, maps.target_ids[remove])
-    change = np.where(restore, UNCHANGED, maps.target_change)
+    change = np.where(restore, Change.UNCHANGED, maps.target_change)
     keep = ~remove
     return FrameMaps(
         prior_points=np.concatenate([maps.prior_points[keep_prior], maps.target_points[restore]]),

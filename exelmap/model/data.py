@@ -20,6 +20,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 from torchvision.io import decode_jpeg, read_file
 
+from exelmap.data.change import Change
 from exelmap.data.dataset import PairsDataset
 from exelmap.data.predictions import FrameElements, frame_elements_from_lists
 from exelmap.errors import DataError, UsageError
@@ -214,7 +215,7 @@ class FrameDataset(Dataset):
             dist = np.linalg.norm(prior_points[:, 0, :, :2], axis=-1).min(-1)
             near = np.sort(np.argsort(dist, kind="stable")[: cfg.max_prior_elements])
             prior_points, prior_types, prior_kind = prior_points[near], prior_types[near], prior_kind[near]
-        painted = maps.target_change != 2  # the current map: what the cameras see
+        painted = maps.target_change != Change.DELETED  # the current map: what the cameras see
         ids = maps.target_ids
         successors = self.successors[f]
         topology = np.zeros((len(ids), len(ids)), np.float32)

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
+from exelmap.data.change import Change
 from exelmap.model.config import ModelConfig
 
 
@@ -95,8 +96,8 @@ def layer_losses(out: dict[str, Tensor], targets: list[Target], config: ModelCon
         r, k = torch.as_tensor(rows, device=device), torch.as_tensor(cols, device=device)
         num_matched += len(rows)
         cls_target[i, r, t.kind[k]] = 1
-        ins_target[i, r] = (t.change[k] == 1).float()
-        del_target[i, r] = (t.change[k] == 2).float()
+        ins_target[i, r] = (t.change[k] == Change.INSERTED).float()
+        del_target[i, r] = (t.change[k] == Change.DELETED).float()
         reg.append((out["points"][i, r] - t.points[k]).abs().sum())
         types.append(
             F.cross_entropy(

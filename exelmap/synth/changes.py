@@ -30,11 +30,9 @@ from av2.map.map_primitives import Polyline
 from av2.map.pedestrian_crossing import PedestrianCrossing
 from numpy.typing import NDArray
 
+from exelmap.data.change import Change
 from exelmap.data.elements import PED_CROSSING, MapElements
 from exelmap.data.resegment import crossing_elements
-
-UNCHANGED, INSERTED, DELETED = 0, 1, 2
-CHANGE_NAMES: tuple[str, ...] = ("unchanged", "insertion", "deletion")
 
 
 @dataclass
@@ -62,7 +60,7 @@ class ChangeMap:
 
     Args:
         elements: all elements of either map (city frame): M first, then the added ones.
-        change: `(U,)` int8, 0 unchanged, 1 inserted, 2 deleted.
+        change: `(U,)` int8 `Change` labels.
     """
 
     elements: MapElements
@@ -71,7 +69,7 @@ class ChangeMap:
     @property
     def in_stale(self) -> NDArray[np.bool_]:
         """Elements of the stale map (the prior)."""
-        return self.change != INSERTED
+        return self.change != Change.INSERTED
 
     def stale_map(self) -> MapElements:
         return self.elements.take(np.nonzero(self.in_stale)[0])
@@ -82,9 +80,11 @@ def apply_changes(prepared: MapElements, changes: LogChanges) -> ChangeMap:
     added = [*changes.add_to_stale, *changes.add_to_current]
     union = MapElements.concatenate([prepared, *added]) if added else prepared
     change = np.zeros(len(union), dtype=np.int8)
-    change[np.isin(union.element_id, changes.remove_from_stale)] = INSERTED
-    change[np.isin(union.element_id, changes.remove_from_current)] = DELETED
-    for part, label in [(p, DELETED) for p in changes.add_to_stale] + [(p, INSERTED) for p in changes.add_to_current]:
+    change[np.isin(union.element_id, changes.remove_from_stale)] = Change.INSERTED
+    change[np.isin(union.element_id, changes.remove_from_current)] = Change.DELETED
+    for part, label in [(p, Change.DELETED) for p in changes.add_to_stale] + [
+        (p, Change.INSERTED) for p in changes.add_to_current
+    ]:
         change[np.isin(union.element_id, part.element_id)] = label
     return ChangeMap(elements=union, change=change)
 

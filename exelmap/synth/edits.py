@@ -11,7 +11,8 @@ Validation (each failure is one line naming the file and the feature index):
 - a Polygon of one ring with exactly 4 distinct corners that does not intersect itself: 4 positions, or 5 with the
   last repeating the first exactly (RFC 7946); each position 2 or 3 JSON numbers (strings and booleans are refused,
   not converted), WGS84 within ±180° / ±90°;
-- a `log_id` of the dataset and `change == "insert_crossing"`;
+- a `log_id` of the dataset and `change == "insert_crossing"` (or `"inserted"` with `kind: "ped_crossing"`: a
+  feature of `exelmap update`'s `changes.geojson` that a reviewer kept);
 - a plausible size: width (mean of the two shorter opposite sides) 1–10 m, length (mean of the two longer) 2–60 m;
 - visible: inside the field of view of at least one frame of the log;
 - no overlap with an existing crossing or another edit of the log (polygon IoU ≤ 0.05).
@@ -39,6 +40,7 @@ from exelmap.errors import DataError
 from exelmap.synth.changes import polygon_crossing, polygon_iou
 
 INSERT_CROSSING = "insert_crossing"
+DETECTED_INSERTION = "inserted"  # a crossing `exelmap update` detected (changes.geojson), kept by a reviewer
 WIDTH_RANGE_M = (1.0, 10.0)
 LENGTH_RANGE_M = (2.0, 60.0)
 MAX_OVERLAP_IOU = 0.05
@@ -155,9 +157,11 @@ def _parse_file(path: Path, dataset: PreparedDataset, views: dict[str, LogView])
             raise DataError(
                 f"unknown log_id {log_id[:60]!r} (not a converted log of {dataset.path})", path=where, field="log_id"
             )
-        if props.get("change") != INSERT_CROSSING:
+        change = props.get("change")
+        if change not in (INSERT_CROSSING, DETECTED_INSERTION) or props.get("kind", "ped_crossing") != "ped_crossing":
             raise DataError(
-                f"change is {json.dumps(props.get('change'))[:60]}, expected {INSERT_CROSSING!r}",
+                f"change is {json.dumps(change)[:60]} of kind {json.dumps(props.get('kind'))[:30]}, expected "
+                f"{INSERT_CROSSING!r} (or an 'inserted' ped_crossing of `exelmap update`; remove other features)",
                 path=where,
                 field="change",
             )

@@ -28,6 +28,7 @@ import pyarrow as pa
 
 from exelmap import __version__
 from exelmap.data import schema
+from exelmap.data.change import DETECTED, Change
 from exelmap.data.dataset import LogView, PreparedDataset
 from exelmap.data.elements import MapElements
 from exelmap.data.fov import crop_to_fov
@@ -35,9 +36,6 @@ from exelmap.data.outputs import MANIFEST, check_output_folder, remove_own_tempo
 from exelmap.errors import DataError, UsageError
 from exelmap.parallel import LogResult, RunSummary, check_executor, map_logs
 from exelmap.synth.changes import (
-    CHANGE_NAMES,
-    DELETED,
-    INSERTED,
     LogChanges,
     apply_changes,
     choose_deletions,
@@ -157,10 +155,10 @@ def synth_log(data: Path, log_id: str, out: Path, config_hash: str, build: Chang
         poses = base["city_SE3_ego"].combine_chunks().flatten().to_numpy().reshape(-1, 4, 4)
         crops = crop_to_fov(change_map.elements, poses, cfg.fov_x, cfg.fov_y, cfg.num_points, cfg.min_piece_length)
         label = change_map.change[crops.element_index]
-        prior = crops.select(label != INSERTED)
+        prior = crops.select(label != Change.INSERTED)
         frame_of_piece = crops.frame_of_piece()
         num_frames = base.num_rows
-        has = {c: np.bincount(frame_of_piece[label == c], minlength=num_frames) > 0 for c in (INSERTED, DELETED)}
+        has = {c: np.bincount(frame_of_piece[label == c], minlength=num_frames) > 0 for c in DETECTED}
         frames = pa.Table.from_arrays(
             [
                 *[base[c].combine_chunks() for c in ("log_id", "timestamp_ns", "city", "city_SE3_ego", "cameras")],
@@ -173,8 +171,8 @@ def synth_log(data: Path, log_id: str, out: Path, config_hash: str, build: Chang
                     ),
                     crops.frame_offsets,
                 ),
-                pa.array(has[INSERTED]),
-                pa.array(has[DELETED]),
+                pa.array(has[Change.INSERTED]),
+                pa.array(has[Change.DELETED]),
             ],
             schema=frames_schema(cfg.num_points),
         )
@@ -190,7 +188,7 @@ def synth_log(data: Path, log_id: str, out: Path, config_hash: str, build: Chang
                 {
                     "log_id": log_id,
                     "element_id": element_id,
-                    "type": CHANGE_NAMES[change_map.change[e]],
+                    "type": Change(int(change_map.change[e])).noun,
                     "kind": int(change_map.elements.kind[e]),
                     "polygon": ring.reshape(-1).tolist(),
                     "source": changes.source[element_id],
@@ -199,10 +197,10 @@ def synth_log(data: Path, log_id: str, out: Path, config_hash: str, build: Chang
             )
         counts = {
             "frames": num_frames,
-            "insertions": int(np.sum(change_map.change == INSERTED)),
-            "deletions": int(np.sum(change_map.change == DELETED)),
-            "frames_with_insertion": int(has[INSERTED].sum()),
-            "frames_with_deletion": int(has[DELETED].sum()),
+            "insertions": int(np.sum(change_map.change == Change.INSERTED)),
+            "deletions": int(np.sum(change_map.change == Change.DELETED)),
+            "frames_with_insertion": int(has[Change.INSERTED].sum()),
+            "frames_with_deletion": int(has[Change.DELETED].sum()),
             "prior_elements": len(prior),
             "target_elements": len(crops),
         }

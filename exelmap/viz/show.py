@@ -23,6 +23,7 @@ from matplotlib.patches import Patch
 from PIL import Image
 from tqdm import tqdm
 
+from exelmap.data.change import Change
 from exelmap.data.dataset import PairsDataset, PreparedDataset
 from exelmap.data.elements import PED_CROSSING
 from exelmap.data.marks import DASHED, NONE, SOLID
@@ -319,7 +320,7 @@ def overview(src: _Source, log_id: str, path: Path) -> Path:
             if row["log_id"] != log_id:
                 continue
             ring = np.asarray(row["polygon"]).reshape(-1, 3)
-            insertion = row["type"] == "insertion"
+            insertion = row["type"] == Change.INSERTED.noun
             ax.fill(
                 ring[:, 0],
                 ring[:, 1],

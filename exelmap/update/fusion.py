@@ -1,0 +1,324 @@
+"""Log-level fusion: frame-level change detections become one answer per physical element, in the city frame.
+
+The paper stops at per-frame outputs; a map maintainer wants, per drive, which elements changed, where, how sure,
+and seen in how many frames. Rules (`docs/format.md`, "update"):
+
+- **Detections.** A predicted element counts when its score σ ≥ `min_score` (the ε of strategies (a)–(f)); it
+  flags an insertion (deletion) when `p_insert` (`p_delete`) ≥ 0.5.
+- **Insertions** (elements the stale map lacks). Flagged detections are moved to the city frame with their frame's
+  `city_SE3_ego` and associated across frames greedily, in time order: a detection joins the hypothesis of the same
+  class whose outline it overlaps most, if the overlap reaches `assoc_overlap`, else it starts a new one. Overlap is
+  the intersection over the smaller polygon, so a piece the field of view cut off still joins its whole element.
+  A crossing hypothesis joins its detections into one crossing (each frame may see another part of it: each edge
+  runs between the extreme points of the pieces' edges); a lane one keeps its largest detection (the least cut by
+  the field of view).
+- **Deletions** (stale elements the world no longer has). Each stale element is matched, in every frame whose
+  prior holds it, to the predicted element of its class that overlaps it most (ego frame, overlap ≥
+  `assoc_overlap`).
+- **Evidence** comes only from the frames in whose field of view the element lies: the frames whose prior holds
+  it (deletions), or whose ±fov box holds the hypothesis' centroid (insertions). A crossing that has left the view
+  is no evidence either way.
+- **Votes.** In each of those frames: for an insertion, the highest `p_insert` among the frame's detections that
+  overlap the hypothesis (0 when nothing there: the model did not see it); for a deletion, `p_delete` of the matched
+  prediction (0 when none matched: nothing claims it is gone). Unflagged predictions and unmatched prior elements
+  thus argue for "unchanged".
+- **Confidence** = the mean vote over the frames of evidence; a hypothesis is **accepted** when at least
+  `min_frames` frames flag it and its confidence reaches `min_confidence`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import shapely
+from numpy.typing import NDArray
+
+from exelmap.data.change import Change
+from exelmap.data.elements import PED_CROSSING, MapElements
+from exelmap.data.predictions import FLAG_THRESHOLD, FrameElements, outlines
+from exelmap.errors import UsageError
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Settings of the log-level fusion (see module docstring).
+
+    Args:
+        min_score: detections with a lower element score are ignored.
+        assoc_overlap: overlap (intersection over the smaller polygon) that makes two detections, or a detection
+            and a stale element, one element.
+        min_frames: frames that must flag a change for it to be accepted.
+        min_confidence: mean vote over the frames of evidence needed to accept a change.
+    """
+
+    min_score: float = 0.3
+    assoc_overlap: float = 0.5
+    min_frames: int = 2
+    min_confidence: float = 0.5
+
+    def validate(self) -> None:
+        """Raise `UsageError` for values outside their ranges."""
+        for name in ("min_score", "assoc_overlap", "min_confidence"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise UsageError(f"{name} must be within [0, 1], got {value}")
+        if self.assoc_overlap == 0.0:
+            raise UsageError("assoc_overlap must be above 0")
+        if self.min_frames < 1:
+            raise UsageError(f"min_frames must be at least 1, got {self.min_frames}")
+
+    def hash(self) -> str:
+        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+
+
+@dataclass
+class FusedChange:
+    """One change hypothesis of a log, in the city frame.
+
+    Args:
+        log_id: the log.
+        change: `Change.INSERTED` or `Change.DELETED`.
+        kind: 0 lane, 1 ped_crossing.
+        element_id: the stale element (deletions), or -1 until the updated map gives it an id (insertions).
+        points: `(3, P, 3)` centerline, left and right boundary, city frame (the stale element's, or the largest
+            detection's).
+        confidence: mean vote over the frames of evidence.
+        votes: per frame of evidence, `(timestamp_ns, vote)`.
+        frames_seen: frames that flag the change.
+        accepted: whether the change passes `min_frames` and `min_confidence`.
+    """
+
+    log_id: str
+    change: Change
+    kind: int
+    element_id: int
+    points: NDArray[np.float64]
+    confidence: float = 0.0
+    votes: list[tuple[int, float]] = field(default_factory=list)
+    frames_seen: int = 0
+    accepted: bool = False
+
+    @property
+    def frames_visible(self) -> int:
+        return len(self.votes)
+
+    def seen_timestamps(self) -> list[int]:
+        return [t for t, v in self.votes if v >= FLAG_THRESHOLD]
+
+    def outline(self) -> shapely.Polygon:
+        """The element's polygon (left boundary, then the right one reversed), city frame."""
+        return outlines(self.points[None])[0]
+
+    def to_record(self) -> dict[str, Any]:
+        """A JSON-able record (`update.json`)."""
+        seen = self.seen_timestamps()
+        return {
+            "log_id": self.log_id,
+            "change": self.change.name.lower(),
+            "kind": int(self.kind),
+            "element_id": int(self.element_id),
+            "confidence": round(float(self.confidence), 6),
+            "frames_seen": self.frames_seen,
+            "frames_visible": self.frames_visible,
+            "first_timestamp_ns": seen[0] if seen else None,
+            "last_timestamp_ns": seen[-1] if seen else None,
+            "accepted": self.accepted,
+            "points": np.round(self.points, 4).tolist(),
+            "votes": [[int(t), round(float(v), 6)] for t, v in self.votes],
+        }
+
+    @staticmethod
+    def from_record(r: dict[str, Any]) -> FusedChange:
+        return FusedChange(
+            log_id=r["log_id"],
+            change=Change[r["change"].upper()],
+            kind=int(r["kind"]),
+            element_id=int(r["element_id"]),
+            points=np.asarray(r["points"], dtype=np.float64),
+            confidence=float(r["confidence"]),
+            votes=[(int(t), float(v)) for t, v in r["votes"]],
+            frames_seen=int(r["frames_seen"]),
+            accepted=bool(r["accepted"]),
+        )
+
+
+def to_city(points: NDArray[np.float64], city_SE3_ego: NDArray[np.float64]) -> NDArray[np.float64]:
+    """`(N, 3, P, 3)` ego-frame polylines → city frame, with `(N, 4, 4)` poses (one per element)."""
+    rotated = np.einsum("nij,nkpj->nkpi", city_SE3_ego[:, :3, :3], points)
+    return rotated + city_SE3_ego[:, None, None, :3, 3]
+
+
+def overlap(a: NDArray[np.object_], b: NDArray[np.object_]) -> NDArray[np.float64]:
+    """Element-wise intersection over the smaller area of two equally long polygon arrays (0 for empty ones)."""
+    smaller = np.minimum(shapely.area(a), shapely.area(b))
+    return np.where(smaller > 0, shapely.area(shapely.intersection(a, b)) / np.maximum(smaller, 1e-12), 0.0)
+
+
+def fuse_log(
+    log_id: str,
+    timestamps: NDArray[np.int64],
+    city_SE3_ego: NDArray[np.float64],
+    prior: FrameElements,
+    prior_ids: NDArray[np.int64],
+    pred: FrameElements,
+    stale: MapElements,
+    fov: tuple[float, float],
+    config: FusionConfig,
+) -> list[FusedChange]:
+    """The change hypotheses of one log (see module docstring), insertions first, each with its votes.
+
+    Args:
+        timestamps: `(F,)` frame times.
+        city_SE3_ego: `(F, 4, 4)` frame poses.
+        prior: the frames' stale-map pieces (ego frame); `prior_ids` `(N,)` their stale element ids.
+        pred: the frames' predicted elements (ego frame), aligned to the same frames.
+        stale: the stale map (city frame, full resolution).
+        fov: `(fov_x, fov_y)` half extents of the field of view.
+    """
+    detections = pred.score >= config.min_score
+    return [
+        *_insertions(log_id, timestamps, city_SE3_ego, pred, detections, fov, config),
+        *_deletions(log_id, timestamps, prior, prior_ids, pred, detections, stale, config),
+    ]
+
+
+def _insertions(
+    log_id: str,
+    timestamps: NDArray[np.int64],
+    poses: NDArray[np.float64],
+    pred: FrameElements,
+    detections: NDArray[np.bool_],
+    fov: tuple[float, float],
+    config: FusionConfig,
+) -> list[FusedChange]:
+    frame_of = pred.frame_index()
+    candidates = np.nonzero(detections)[0]
+    if len(candidates) == 0:
+        return []
+    city = to_city(pred.points[candidates], poses[frame_of[candidates]])
+    polygons = outlines(city)
+    areas = shapely.area(polygons)
+    flagged = pred.p_insert[candidates] >= FLAG_THRESHOLD
+    members: list[list[int]] = []  # per hypothesis, indices into `candidates`
+    representative: list[int] = []
+    for j in np.nonzero(flagged)[0]:  # frame-major: time order
+        same = [h for h, r in enumerate(representative) if pred.kind[candidates[r]] == pred.kind[candidates[j]]]
+        shared = overlap(np.full(len(same), polygons[j]), polygons[[representative[h] for h in same]]) if same else []
+        best = int(np.argmax(shared)) if len(shared) else -1
+        if best >= 0 and shared[best] >= config.assoc_overlap:
+            h = same[best]
+            members[h].append(j)
+            if areas[j] > areas[representative[h]]:
+                representative[h] = j
+        else:
+            members.append([j])
+            representative.append(int(j))
+    fused = []
+    ego_SE3_city = np.linalg.inv(poses)
+    for h, rep in enumerate(representative):
+        kind = int(pred.kind[candidates[rep]])
+        centroid = polygons[rep].centroid
+        c = np.array([centroid.x, centroid.y, city[rep][:, :, 2].mean(), 1.0])
+        in_view = np.abs((ego_SE3_city @ c)[:, :2]) <= np.asarray(fov)
+        visible = np.nonzero(in_view.all(axis=1))[0]
+        # Votes: in each frame of evidence, the highest p_insert among the detections overlapping the hypothesis.
+        same_kind = np.nonzero(pred.kind[candidates] == kind)[0]
+        near = same_kind[overlap(np.full(len(same_kind), polygons[rep]), polygons[same_kind]) >= config.assoc_overlap]
+        near = np.union1d(near, members[h])
+        vote = np.zeros(len(poses))
+        np.maximum.at(vote, frame_of[candidates[near]], pred.p_insert[candidates[near]])
+        seen_frames = set(frame_of[candidates[members[h]]].tolist())
+        evidence = sorted(set(visible.tolist()) | seen_frames)
+        mine = np.asarray(members[h])
+        geometry = city[rep] if kind != PED_CROSSING else _crossing_from_pieces(city[mine], int(np.argmax(areas[mine])))
+        change = FusedChange(log_id, Change.INSERTED, kind, -1, geometry)
+        change.votes = [(int(timestamps[f]), float(vote[f])) for f in evidence]
+        change.frames_seen = len(seen_frames)
+        _decide(change, config)
+        fused.append(change)
+    return fused
+
+
+def _deletions(
+    log_id: str,
+    timestamps: NDArray[np.int64],
+    prior: FrameElements,
+    prior_ids: NDArray[np.int64],
+    pred: FrameElements,
+    detections: NDArray[np.bool_],
+    stale: MapElements,
+    config: FusionConfig,
+) -> list[FusedChange]:
+    """Votes of every stale element that at least one frame flags deleted."""
+    prior_frame = prior.frame_index()
+    prior_polygons, pred_polygons = outlines(prior.points), outlines(pred.points)
+    # All (prior piece, prediction) pairs of the same frame and class, with their overlap.
+    pairs_prior, pairs_pred = [], []
+    for f in range(prior.num_frames):
+        p = np.arange(prior.frame_offsets[f], prior.frame_offsets[f + 1])
+        q = np.arange(pred.frame_offsets[f], pred.frame_offsets[f + 1])
+        q = q[detections[q]]
+        pp, qq = np.meshgrid(p, q, indexing="ij")
+        same = prior.kind[pp] == pred.kind[qq]
+        pairs_prior.append(pp[same])
+        pairs_pred.append(qq[same])
+    pairs_prior, pairs_pred = np.concatenate(pairs_prior), np.concatenate(pairs_pred)
+    amount = overlap(prior_polygons[pairs_prior], pred_polygons[pairs_pred]) if len(pairs_prior) else np.zeros(0)
+    # Each prior piece's best match (overlap >= assoc_overlap) gives its vote: that prediction's p_delete.
+    best_overlap = np.zeros(len(prior))
+    piece_vote = np.zeros(len(prior))
+    for a, b, v in zip(pairs_prior.tolist(), pairs_pred.tolist(), amount.tolist(), strict=True):
+        if v >= config.assoc_overlap and v > best_overlap[a]:
+            best_overlap[a], piece_vote[a] = v, pred.p_delete[b]
+    fused = []
+    row_of = {int(e): k for k, e in enumerate(stale.element_id.tolist())}
+    for element_id in np.unique(prior_ids[piece_vote >= FLAG_THRESHOLD]).tolist():
+        pieces = np.nonzero(prior_ids == element_id)[0]
+        frames = np.unique(prior_frame[pieces])
+        vote = np.zeros(prior.num_frames)
+        np.maximum.at(vote, prior_frame[pieces], piece_vote[pieces])
+        k = row_of[int(element_id)]
+        center, left, right = stale.take(np.array([k])).fixed_polylines(prior.points.shape[2])
+        change = FusedChange(
+            log_id, Change.DELETED, int(stale.kind[k]), int(element_id), np.stack([center[0], left[0], right[0]])
+        )
+        change.votes = [(int(timestamps[f]), float(vote[f])) for f in frames]
+        change.frames_seen = int(np.sum(vote[frames] >= FLAG_THRESHOLD))
+        _decide(change, config)
+        fused.append(change)
+    return fused
+
+
+def _crossing_from_pieces(pieces: NDArray[np.float64], largest: int) -> NDArray[np.float64]:
+    """`(3, P, 3)` polylines of a crossing seen in pieces `(M, 3, P, 3)` (city frame): each edge runs between the
+    extreme points, along the largest piece's direction, of all the pieces' points of that edge. Pieces the field
+    of view cut off, seen in different frames, so add up to the whole crossing; left and right follow the largest
+    piece (a piece with its sides swapped is turned round)."""
+    rep = pieces[largest]
+    direction = rep[1][-1, :2] - rep[1][0, :2]
+    direction /= max(float(np.linalg.norm(direction)), 1e-9)
+    side = {k: rep[k].mean(axis=0)[:2] for k in (1, 2)}
+    lefts, rights = [], []
+    for piece in pieces:
+        left, right = piece[1], piece[2]
+        if np.linalg.norm(left.mean(0)[:2] - side[2]) < np.linalg.norm(left.mean(0)[:2] - side[1]):
+            left, right = right, left
+        lefts.append(left)
+        rights.append(right)
+    edges = []
+    for points in (np.concatenate(lefts), np.concatenate(rights)):
+        t = (points[:, :2] - rep[1][0, :2]) @ direction
+        edges.append(np.stack([points[np.argmin(t)], points[np.argmax(t)]]))
+    share = np.linspace(0.0, 1.0, pieces.shape[2])[:, None]
+    left, right = (e[0] + share * (e[1] - e[0]) for e in edges)
+    return np.stack([(left + right) / 2, left, right])
+
+
+def _decide(change: FusedChange, config: FusionConfig) -> None:
+    votes = np.array([v for _, v in change.votes])
+    change.confidence = float(votes.mean()) if len(votes) else 0.0
+    change.accepted = change.frames_seen >= config.min_frames and change.confidence >= config.min_confidence

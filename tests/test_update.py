@@ -1,0 +1,316 @@
+"""`exelmap update`: log-level fusion, the GeoJSON change report, the updated AV2 map and the event-level metrics,
+on the demo world and on real fixture logs with synthetic changes."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+from av2.map.map_api import ArgoverseStaticMap
+from typer.testing import CliRunner
+
+from exelmap.cli import app
+from exelmap.data.change import Change
+from exelmap.data.dataset import PairsDataset, PreparedDataset, load_pairs
+from exelmap.data.elements import PED_CROSSING
+from exelmap.data.predictions import FrameElements, write_predictions
+from exelmap.data.prepare import prepare
+from exelmap.errors import DataError, UsageError
+from exelmap.eval.baselines import write_passthrough
+from exelmap.eval.evaluate import evaluate
+from exelmap.eval.events import event_rows, truth_events
+from exelmap.synth.edits import read_edits, wgs84_to_city
+from exelmap.synth.pairs import synthesize
+from exelmap.update.av2_map import top_level_spans
+from exelmap.update.fusion import FusedChange, FusionConfig, fuse_log
+from exelmap.update.update import stale_map_text, update
+from tests.helpers import AV2_LOG_IDS
+
+
+def oracle(pairs: Path, out: Path) -> Path:
+    """Perfect predictions: every frame's change map, flags as labelled, score 1."""
+    data = load_pairs(pairs)
+    write_predictions(out, data.frames, data.target)
+    return out
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from exelmap.world.demo import run_demo
+
+    out = tmp_path_factory.mktemp("update")
+    run_demo(out, logs=4, no_train=True, progress=False)
+    return out
+
+
+def crossings_of(log_dir: Path, tmp: Path) -> list[np.ndarray]:
+    """The crossings prepare makes of a log folder: `(4, 2)` rings (left start, left end, right end, right start)."""
+    summary = prepare(log_dir, tmp, progress=False)
+    assert not summary.failed, summary.failed[0].reason
+    elements = PreparedDataset(tmp).map_elements(summary.results[0].log_id)
+    out = []
+    for k in np.nonzero(elements.kind == PED_CROSSING)[0]:
+        a, b = elements.offsets[k], elements.offsets[k + 1]
+        left, right = elements.left[a:b], elements.right[a:b]
+        out.append(np.stack([left[0], left[-1], right[-1], right[0]])[:, :2])
+    return out
+
+
+def ends_seen(ring: np.ndarray, city_SE3_ego: np.ndarray, fov: float = 25.0) -> bool:
+    """Whether each end of a crossing (its two corners there) lay inside the field of view of some frame."""
+    ego = np.einsum("fij,cj->fci", np.linalg.inv(city_SE3_ego)[:, :2, [0, 1, 3]], np.c_[ring, np.ones(4)])
+    inside = np.all(np.abs(ego) <= fov, axis=2)  # (frames, corners)
+    return bool(np.any(inside[:, 0] & inside[:, 3]) and np.any(inside[:, 1] & inside[:, 2]))
+
+
+def with_map(log_dir: Path, text: str, name: str, dst: Path) -> Path:
+    """A copy of a log folder whose vector map is `text`."""
+    shutil.copytree(log_dir, dst, ignore=shutil.ignore_patterns("sensors"))
+    for old in (dst / "map").glob("log_map_archive_*.json"):
+        old.unlink()
+    (dst / "map" / name).write_text(text)
+    return dst
+
+
+def check_round_trip(pairs: Path, out: Path, tmp: Path) -> None:
+    """Every log's updated map loads in av2, differs from the stale map only in its crossings, and prepares into
+    the current map's crossings (the fusion of perfect predictions is right everywhere)."""
+    dataset = PairsDataset(pairs)
+    for log_id in dataset.log_ids():
+        (updated,) = (out / "maps" / log_id).glob("log_map_archive_*.json")
+        assert len(ArgoverseStaticMap.from_json(updated).vector_pedestrian_crossings) > 0
+        name, stale, _ = stale_map_text(dataset, log_id)
+        new = updated.read_text()
+        s, n = top_level_spans(stale, "stale"), top_level_spans(new, "new")
+        a, b = s["pedestrian_crossings"], n["pedestrian_crossings"]
+        assert stale[: a[0]] == new[: b[0]] and stale[a[1] :] == new[b[1] :]  # every other byte as it was
+        log_dir = dataset.data().log_dir(log_id)
+        current = crossings_of(log_dir, tmp / f"current-{log_id}")
+        got = crossings_of(with_map(log_dir, new, name, tmp / f"log-{log_id}" / log_id), tmp / f"updated-{log_id}")
+        assert len(got) == len(current)
+        poses = dataset.frames(log_id, ["city_SE3_ego"])["city_SE3_ego"].combine_chunks().flatten().to_numpy()
+        poses = poses.reshape(-1, 4, 4)
+        for ring in current:
+            match = max(got, key=lambda g: shapely.Polygon(g).intersection(shapely.Polygon(ring)).area)
+            if ends_seen(ring, poses):  # seen whole: the same crossing, to the centimetre
+                assert (
+                    np.abs(np.roll(match, -int(np.argmin(np.linalg.norm(match - ring[0], axis=1))), 0) - ring).max()
+                    < 0.01
+                )
+            else:  # re-inserted from the parts that were seen: inside the real one, and most of it
+                inside = shapely.Polygon(match).difference(shapely.Polygon(ring)).area
+                assert inside < 0.01 * shapely.Polygon(match).area
+                assert shapely.Polygon(match).area > 0.3 * shapely.Polygon(ring).area
+
+
+def test_perfect_predictions_on_the_demo_world(demo: Path, tmp_path: Path) -> None:
+    pairs = demo / "pairs" / "val"
+    pred = oracle(pairs, tmp_path / "oracle.parquet")
+    out = tmp_path / "update"
+    summary = update(pairs, pred, out, progress=False)
+    assert not summary.failed
+    accepted = [c for c in summary.changes if c.accepted]
+    truth = PairsDataset(pairs).changes().to_pylist()
+    assert sorted(c.change.noun for c in accepted) == sorted(r["type"] for r in truth)
+    check_round_trip(pairs, out, tmp_path)
+    # The report: RFC 7946 polygons (closed, counterclockwise, lon/lat), within 0.1 m of the city-frame outline.
+    doc = json.loads((out / "changes.geojson").read_text())
+    assert doc["type"] == "FeatureCollection" and len(doc["features"]) == len(accepted)
+    cities = {log_id: PairsDataset(pairs).data().city(log_id) for log_id in PairsDataset(pairs).log_ids()}
+    for feature, change in zip(doc["features"], accepted, strict=True):
+        props = feature["properties"]
+        assert set(props) >= {"log_id", "change", "kind", "confidence", "frames_seen", "frames_visible"}
+        assert props["first_timestamp_ns"] <= props["last_timestamp_ns"] and props["frames_seen"] >= 2
+        (ring,) = feature["geometry"]["coordinates"]
+        assert feature["geometry"]["type"] == "Polygon" and ring[0] == ring[-1] and len(ring) == 5
+        lonlat = np.asarray(ring)
+        assert np.all(np.abs(lonlat[:, 0]) <= 180) and np.all(np.abs(lonlat[:, 1]) <= 90)
+        assert shapely.Polygon(lonlat).exterior.is_ccw
+        xy = wgs84_to_city(lonlat[:-1], cities[props["log_id"]])
+        corners = np.concatenate([change.points[1][[0, -1]], change.points[2][[0, -1]]])[:, :2]
+        assert np.abs(np.sort(xy, axis=0) - np.sort(corners, axis=0)).max() < 0.1
+    # Event-level evaluation: perfect predictions find every event; the pass-through prior finds none.
+    report = evaluate(pairs, pred, tmp_path / "r", progress=False, update_dir=out)
+    (j,) = [r for r in report.rows if r["strategy"] == "j" and r["change"] == "all" and r["object"] == "ped_crossing"]
+    assert j["metrics"]["recall"] == 1.0 and j["metrics"]["precision"] == 1.0 and j["metrics"]["fn"] == 0
+    assert "Log-level change events (j)" in (tmp_path / "r" / "report.md").read_text()
+    write_passthrough(pairs, tmp_path / "prior.parquet")
+    update(pairs, tmp_path / "prior.parquet", tmp_path / "prior_update", progress=False)
+    prior = evaluate(
+        pairs, tmp_path / "prior.parquet", tmp_path / "r2", progress=False, update_dir=tmp_path / "prior_update"
+    )
+    (j,) = [r for r in prior.rows if r["strategy"] == "j" and r["change"] == "all" and r["object"] == "ped_crossing"]
+    assert j["metrics"]["recall"] == 0.0 and j["metrics"]["tp"] == 0
+    # A rerun skips every log fused from the same inputs; other settings fuse again.
+    again = update(pairs, pred, out, progress=False)
+    assert {r.status for r in again.results} == {"skipped"}
+    assert {r.status for r in update(pairs, pred, out, FusionConfig(min_frames=3), progress=False).results} == {"ok"}
+
+
+def test_a_reviewer_keeps_a_detected_insertion_and_synth_accepts_it(demo: Path, tmp_path: Path) -> None:
+    pairs = demo / "pairs" / "val"
+    out = tmp_path / "update"
+    update(pairs, oracle(pairs, tmp_path / "o.parquet"), out, progress=False)
+    doc = json.loads((out / "changes.geojson").read_text())
+    kept = [f for f in doc["features"] if f["properties"]["change"] == "inserted"]
+    assert kept
+    (tmp_path / "kept.geojson").write_text(json.dumps({**doc, "features": kept}))
+    # The maintainer's stale map lacks the detected crossing: prepare the logs from their stale maps, then edit.
+    dataset = PairsDataset(pairs)
+    root = tmp_path / "stale_logs"
+    for log_id in {f["properties"]["log_id"] for f in kept}:
+        name, text, _ = stale_map_text(dataset, log_id)
+        with_map(dataset.data().log_dir(log_id), text, name, root / log_id)
+    prepare(root, tmp_path / "stale_ds", progress=False)
+    edits = read_edits([tmp_path / "kept.geojson"], PreparedDataset(tmp_path / "stale_ds"))
+    assert len(edits) == len(kept)
+    (tmp_path / "all.geojson").write_text(json.dumps(doc))
+    if len(kept) < len(doc["features"]):  # a detected deletion is no edit: the reviewer removes it
+        with pytest.raises(DataError, match="remove other features"):
+            read_edits([tmp_path / "all.geojson"], PreparedDataset(tmp_path / "stale_ds"))
+
+
+def test_real_fixture_logs_with_synthetic_changes_round_trip(prepared: Path, tmp_path: Path) -> None:
+    log = AV2_LOG_IDS[0]
+    dataset = PreparedDataset(prepared)
+    pose = dataset.frames(log, ["city_SE3_ego"])["city_SE3_ego"][0].as_py()
+    x, y = pose[3] + 8.0, pose[7]
+    square = [[x, y - 5], [x + 3, y - 5], [x + 3, y + 5], [x, y + 5]]
+    edit = {
+        "type": "FeatureCollection",
+        "frame": "city",
+        "features": [
+            {
+                "type": "Feature",
+                "properties": {"log_id": log, "change": "insert_crossing"},
+                "geometry": {"type": "Polygon", "coordinates": [square]},
+            }
+        ],
+    }
+    (tmp_path / "edit.geojson").write_text(json.dumps(edit))
+    synthesize(prepared, tmp_path / "pairs", edits=[tmp_path / "edit.geojson"], progress=False)
+    pairs = tmp_path / "pairs"
+    out = tmp_path / "update"
+    summary = update(pairs, oracle(pairs, tmp_path / "o.parquet"), out, progress=False)
+    truth = PairsDataset(pairs).changes().to_pylist()
+    accepted = [c for c in summary.changes if c.accepted]
+    assert len(truth) >= 4 and sorted((c.log_id, c.change.noun) for c in accepted) == sorted(
+        (r["log_id"], r["type"]) for r in truth
+    )
+    check_round_trip(pairs, out, tmp_path)
+
+
+def _frames(points_per_frame: list[list[np.ndarray]], flags: list[list[tuple[float, float]]]) -> FrameElements:
+    sizes = [len(p) for p in points_per_frame]
+    n = sum(sizes)
+    pts = np.concatenate([np.stack(p) for p in points_per_frame if p]) if n else np.zeros((0, 3, 10, 3))
+    ins = np.array([f[0] for fs in flags for f in fs], np.float32)
+    dele = np.array([f[1] for fs in flags for f in fs], np.float32)
+    return FrameElements(
+        frame_offsets=np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64),
+        kind=np.full(n, PED_CROSSING, np.int8),
+        points=pts,
+        left_type=np.zeros(n, np.int8),
+        right_type=np.zeros(n, np.int8),
+        score=np.ones(n, np.float32),
+        p_insert=ins,
+        p_delete=dele,
+    )
+
+
+def crossing(x: float, y: float, length: float = 6.0, width: float = 3.0) -> np.ndarray:
+    t = np.linspace(-length / 2, length / 2, 10)
+    left = np.stack([np.full(10, x - width / 2), y + t, np.zeros(10)], 1)
+    right = np.stack([np.full(10, x + width / 2), y + t, np.zeros(10)], 1)
+    return np.stack([(left + right) / 2, left, right])
+
+
+def test_fusion_known_answer() -> None:
+    """Four frames, the ego still at the origin: a crossing ahead is flagged inserted in 3 of the 4 frames (0.9,
+    0.8, 0.7; unflagged 0.2 in the last), a second one once (0.6). Mean votes: 0.65 (accepted) and 0.15."""
+    a, b = crossing(10, 0), crossing(-10, 5)
+    pred = _frames([[a], [a], [a, b], [a]], [[(0.9, 0)], [(0.8, 0)], [(0.7, 0), (0.6, 0)], [(0.2, 0)]])
+    poses = np.repeat(np.eye(4)[None], 4, axis=0)
+    empty = _frames([[], [], [], []], [[], [], [], []])
+    from exelmap.synth.changes import polygon_crossing
+
+    stale = polygon_crossing(np.array([[0.0, 40, 0], [3, 40, 0], [3, 46, 0], [0, 46, 0]]), 7)
+    fused = fuse_log(
+        "log", np.arange(4) * 10, poses, empty, np.zeros(0, np.int64), pred, stale, (25.0, 25.0), FusionConfig()
+    )
+    by_frames = sorted(fused, key=lambda c: -c.frames_seen)
+    first, second = by_frames
+    assert first.change == Change.INSERTED and first.frames_seen == 3 and first.frames_visible == 4
+    assert first.confidence == pytest.approx((0.9 + 0.8 + 0.7 + 0.2) / 4) and first.accepted
+    assert second.frames_seen == 1 and second.confidence == pytest.approx(0.6 / 4) and not second.accepted
+    assert [t for t, _ in first.votes] == [0, 10, 20, 30]
+
+
+def test_deletion_evidence_only_from_frames_that_see_the_element() -> None:
+    """A stale crossing in the prior of frames 0-2 (it left the view in frame 3): flagged deleted in 2 of them."""
+    a = crossing(10, 0)
+    prior = _frames([[a], [a], [a], []], [[(0, 0)], [(0, 0)], [(0, 0)], []])
+    pred = _frames([[a], [a], [a], []], [[(0, 0.9)], [(0, 0.8)], [(0, 0.1)], []])
+    from exelmap.synth.changes import polygon_crossing
+
+    corners = np.array([[8.5, -3, 0], [11.5, -3, 0], [11.5, 3, 0], [8.5, 3, 0]])
+    stale = polygon_crossing(corners, 42)
+    poses = np.repeat(np.eye(4)[None], 4, axis=0)
+    (change,) = fuse_log("log", np.arange(4), poses, prior, np.full(3, 42), pred, stale, (25.0, 25.0), FusionConfig())
+    assert change.change == Change.DELETED and change.element_id == 42
+    assert change.frames_visible == 3 and change.frames_seen == 2
+    assert change.confidence == pytest.approx((0.9 + 0.8 + 0.1) / 3) and change.accepted
+
+
+def test_event_matching_known_answer() -> None:
+    box = crossing(0, 0)
+    events = truth_events(
+        [
+            {"log_id": "a", "type": "insertion", "kind": 1, "polygon": _ring(box)},
+            {"log_id": "a", "type": "deletion", "kind": 1, "polygon": _ring(crossing(20, 0))},
+        ]
+    )
+    hit = FusedChange("a", Change.INSERTED, 1, -1, box + np.array([0.5, 0, 0]), confidence=0.9, accepted=True)
+    wrong_log = FusedChange("b", Change.INSERTED, 1, -1, box, confidence=0.8, accepted=True)
+    wrong_type = FusedChange("a", Change.DELETED, 1, 3, box, confidence=0.7, accepted=True)
+    rejected = FusedChange("a", Change.DELETED, 1, 4, crossing(20, 0), confidence=0.2, accepted=False)
+    rows = {
+        (r["change"], r["object"]): r["metrics"] for r in event_rows([hit, wrong_log, wrong_type, rejected], events)
+    }
+    ins = rows[("insertion", "ped_crossing")]
+    assert (ins["tp"], ins["fp"], ins["fn"]) == (1, 1, 0) and ins["precision"] == 0.5 and ins["recall"] == 1.0
+    assert ins["loc_error_m"] == pytest.approx(0.5)
+    dels = rows[("deletion", "ped_crossing")]
+    assert (dels["tp"], dels["fp"], dels["fn"]) == (0, 1, 1) and dels["f1"] == 0.0
+    assert rows[("all", "ped_crossing")]["recall"] == 0.5
+    assert rows[("all", "lane")]["precision"] is None and rows[("all", "lane")]["recall"] is None
+
+
+def _ring(points: np.ndarray) -> list[float]:
+    ring = np.concatenate([points[1], points[2][::-1], points[1][:1]])
+    return ring.reshape(-1).tolist()
+
+
+def test_bad_input_gives_one_line_and_writes_nothing(demo: Path, tmp_path: Path) -> None:
+    pairs, other = demo / "pairs" / "val", demo / "pairs" / "train"
+    runner = CliRunner()
+    foreign = oracle(other, tmp_path / "other.parquet")  # frames not in these pairs
+    empty = tmp_path / "empty.parquet"
+    data = load_pairs(pairs)
+    write_predictions(empty, [], data.target.take(np.zeros(0, np.int64), np.zeros(0, np.int64)))
+    cases = [
+        (["--pred", str(foreign)], "frames not in the pairs", 1),
+        (["--pred", str(empty)], "no prediction for any frame", 1),
+        (["--pred", str(oracle(pairs, tmp_path / "o.parquet")), "--min-frames", "0"], "min_frames", 2),
+    ]
+    for args, needle, code in cases:
+        result = runner.invoke(app, ["update", "--pairs", str(pairs), "--out", str(tmp_path / "u"), *args, "--quiet"])
+        assert result.exit_code == code and needle in result.output, result.output
+        assert result.output.count("error: ") == 1 and "Traceback" not in result.output
+    assert not (tmp_path / "u").exists()
+    with pytest.raises(UsageError, match="is the input"):
+        update(pairs, tmp_path / "o.parquet", pairs, progress=False)

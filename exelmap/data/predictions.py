@@ -125,7 +125,12 @@ class FrameElements:
 def outlines(points: NDArray[np.float64]) -> NDArray[np.object_]:
     """Element polygons (left boundary + reversed right boundary) from `(N, 3, P, 3)` polylines, made valid."""
     rings = np.concatenate([points[:, 1, :, :2], points[:, 2, ::-1, :2], points[:, 1, :1, :2]], axis=1)
-    return shapely.make_valid(shapely.polygons(rings)) if len(rings) else np.zeros(0, dtype=object)
+    if len(rings) == 0:
+        return np.zeros(0, dtype=object)
+    polygons = shapely.polygons(rings)
+    invalid = ~shapely.is_valid(polygons)  # make_valid only where needed: it is the costly part
+    polygons[invalid] = shapely.make_valid(polygons[invalid])
+    return polygons
 
 
 def _first(mask: NDArray[np.bool_]) -> int:

@@ -255,7 +255,9 @@ def _deletions(
 ) -> list[FusedChange]:
     """Votes of every stale element that at least one frame flags deleted."""
     prior_frame = prior.frame_index()
-    prior_polygons, pred_polygons = outlines(prior.points), outlines(pred.points)
+    prior_polygons = outlines(prior.points)
+    pred_polygons = np.full(len(pred), None, dtype=object)
+    pred_polygons[detections] = outlines(pred.points[detections])  # only detections: make_valid is costly
     # All (prior piece, prediction) pairs of the same frame and class, with their overlap.
     pairs_prior, pairs_pred = [], []
     for f in range(prior.num_frames):

@@ -133,6 +133,11 @@ def test_perfect_predictions_on_the_demo_world(demo: Path, tmp_path: Path) -> No
         xy = wgs84_to_city(lonlat[:-1], cities[props["log_id"]])
         corners = np.concatenate([change.points[1][[0, -1]], change.points[2][[0, -1]]])[:, :2]
         assert np.abs(np.sort(xy, axis=0) - np.sort(corners, axis=0)).max() < 0.1
+    # GIS tools read it: geopandas (GDAL underneath, as QGIS) with its WGS84 CRS, every polygon valid.
+    gpd = pytest.importorskip("geopandas", reason="geopandas is in the test extra")
+    frame = gpd.read_file(out / "changes.geojson")
+    assert frame.crs.to_epsg() == 4326 and len(frame) == len(accepted) and frame.geometry.is_valid.all()
+    assert set(frame["change"]) == {"inserted", "deleted"}
     # Event-level evaluation: perfect predictions find every event; the pass-through prior finds none.
     report = evaluate(pairs, pred, tmp_path / "r", progress=False, update_dir=out)
     (j,) = [r for r in report.rows if r["strategy"] == "j" and r["change"] == "all" and r["object"] == "ped_crossing"]

@@ -203,12 +203,20 @@ def synth_tbv(
     annotations: Annotated[Path, typer.Option(help="TbV labels, e.g. tbv_val_split_annotations.json.")],
     out: Annotated[Path, typer.Option(help="PAIRS folder to write.")],
     workers: Annotated[int, typer.Option(help="Processes working on logs in parallel.")] = 1,
+    no_change_logs: Annotated[
+        str,
+        typer.Option(
+            help="Annotated logs without any change, written as negatives: all (TbV val: 6), summer2020 (4 of them, "
+            "a guess at the paper's four), none."
+        ),
+    ] = "all",
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
-    """Build the real-change evaluation set from TbV's labelled crosswalk insertions and deletions."""
+    """Build the real-change evaluation set from TbV's labelled crosswalk insertions and deletions, and the
+    annotated logs without any change."""
     from exelmap.synth.pairs import format_summary, synthesize_tbv
 
-    summary = synthesize_tbv(data, annotations, out, workers=workers, progress=not quiet)
+    summary = synthesize_tbv(data, annotations, out, workers=workers, progress=not quiet, no_change_logs=no_change_logs)
     typer.echo(format_summary(summary))
     if summary.failed:
         raise typer.Exit(1)

@@ -14,12 +14,12 @@ from typer.testing import CliRunner
 from exelmap.cli import app
 from exelmap.data.av2_map import read_log_map
 from exelmap.data.dataset import PreparedDataset
-from exelmap.errors import DataError
+from exelmap.errors import DataError, UsageError
 from exelmap.synth.changes import polygon_iou
 from exelmap.synth.edits import city_to_wgs84, wgs84_to_city
 from exelmap.synth.pairs import SynthConfig, synthesize, synthesize_tbv
 from exelmap.synth.propose import propose
-from exelmap.synth.tbv import read_tbv_annotations
+from exelmap.synth.tbv import read_tbv_annotations, tbv_log_ids
 from tests.helpers import AV2_LOG_IDS
 
 
@@ -175,6 +175,14 @@ def test_tbv_label_file_parses_completely(fixtures: Path) -> None:
     assert kinds.count("lane_geometry_change") == 147
     assert len({e.log_id for e in events if e.polygon is not None}) == 33
     assert all(e.polygon.shape == (4, 2) for e in events if e.polygon is not None)
+    ids = tbv_log_ids(fixtures / "tbv" / "tbv_val_split_annotations.json")
+    without = [i for i in ids if i not in {e.log_id for e in events}]
+    assert len(ids) == 111 and len(without) == 6 and sum(i.endswith("__Summer_2020") for i in without) == 4
+
+
+def test_synth_tbv_on_a_dataset_without_its_logs_names_the_right_count(prepared: Path, fixtures: Path) -> None:
+    with pytest.raises(UsageError, match="none of the 33 annotated TbV logs with crosswalk changes"):
+        synthesize_tbv(prepared, fixtures / "tbv" / "tbv_val_split_annotations.json", Path("unused"), progress=False)
 
 
 def test_proposals_on_drivable_area_non_overlapping_and_visible(prepared: Path, av2_val: Path, edit_file: Path) -> None:
@@ -245,7 +253,7 @@ def test_synth_tbv_on_generated_logs(tmp_path: Path) -> None:
     from exelmap.data.prepare import prepare
     from exelmap.world.town import generate_log
 
-    log_dirs = [generate_log(tmp_path / "logs", seed) for seed in (11, 12)]
+    log_dirs = [generate_log(tmp_path / "logs", seed) for seed in (11, 12, 13)]
     prepare(tmp_path / "logs", tmp_path / "ds", progress=False)
     dataset = PreparedDataset(tmp_path / "ds")
     log = log_dirs[0].name
@@ -276,11 +284,17 @@ def test_synth_tbv_on_generated_logs(tmp_path: Path) -> None:
         },
         {"log_id": log_dirs[1].name, "events": [{"change_type": "lane_geometry_change", "change_endpoints": []}]},
         {"log_id": "absent-log", "events": [{"change_type": "insert_crosswalk", "polygon": new.tolist()}]},
+        {"log_id": log_dirs[2].name, "events": []},  # a log without any change: a negative sequence
     ]
     path = tmp_path / "annotations.json"
     path.write_text(json.dumps(annotations))
     summary = synthesize_tbv(tmp_path / "ds", path, tmp_path / "pairs", progress=False)
-    assert [r.log_id for r in summary.results] == [log]  # only logs with crosswalk events
+    # Logs with crosswalk events, and those without any event; not the one with lane changes only.
+    assert [r.log_id for r in summary.results] == sorted([log, log_dirs[2].name])
+    negative = next(r for r in summary.results if r.log_id == log_dirs[2].name)
+    assert negative.counts["insertions"] == negative.counts["deletions"] == 0
+    only = synthesize_tbv(tmp_path / "ds", path, tmp_path / "pairs_none", progress=False, no_change_logs="none")
+    assert [r.log_id for r in only.results] == [log]
     report = json.loads((tmp_path / "pairs" / "tbv_report.json").read_text())
     statuses = [r["status"].split(":")[0] for r in report]
     assert statuses == [

@@ -44,7 +44,7 @@ from exelmap.synth.changes import (
     polygon_crossing,
 )
 from exelmap.synth.edits import CrossingEdit, read_edits
-from exelmap.synth.tbv import CROSSWALK_EVENTS, TbvEvent, read_tbv_annotations, tbv_log_changes
+from exelmap.synth.tbv import CROSSWALK_EVENTS, TbvEvent, read_tbv_annotations, tbv_log_changes, tbv_log_ids
 
 KIND = "exelmap.pairs"
 CHANGES = "changes.parquet"
@@ -343,23 +343,44 @@ def synthesize(
     return _run(dataset, out, config, builders, workers, progress, executor=executor, ray_address=ray_address)
 
 
-def synthesize_tbv(data: Path, annotations: Path, out: Path, workers: int = 1, progress: bool = True) -> SynthSummary:
+NO_CHANGE_LOGS = ("all", "summer2020", "none")
+
+
+def synthesize_tbv(
+    data: Path,
+    annotations: Path,
+    out: Path,
+    workers: int = 1,
+    progress: bool = True,
+    no_change_logs: str = "all",
+) -> SynthSummary:
     """Build the real-change evaluation set from TbV's labelled crosswalk changes (`exelmap.synth.tbv`).
 
-    Logs of the dataset with at least one crosswalk event are written; every event is reported in
-    `tbv_report.json` (labelled, unmatched, not labelled, or its log not in the dataset).
+    Logs of the dataset with at least one crosswalk event are written, and the annotated logs without any event
+    (no change at all) as negatives, so that sequence-level Acc⁻ is defined. The TbV val split has 6 such logs; the
+    paper evaluates on "all four sequences with no change" without naming them. `no_change_logs` chooses: "all"
+    (the 6), "summer2020" (the 4 of them captured in summer 2020; the other two are from autumn 2020 and winter
+    2021 — the only split of the 6 into 4 and 2 the data suggests, a guess the paper does not confirm) or "none".
+    Every event is reported in `tbv_report.json` (labelled, unmatched, not labelled, or its log not in the dataset).
     """
+    if no_change_logs not in NO_CHANGE_LOGS:
+        raise UsageError(f"no_change_logs must be one of {', '.join(NO_CHANGE_LOGS)}, got {no_change_logs!r}")
     dataset = PreparedDataset(data)
     events = read_tbv_annotations(annotations)
     config = SynthConfig(deletions_per_log=None, tbv_annotations=_sha256(annotations))
     logs = set(dataset.log_ids())
-    by_log: dict[str, list[TbvEvent]] = {}
+    by_log: dict[str, list[TbvEvent]] = {log_id: [] for log_id in tbv_log_ids(annotations)}
     for event in events:
-        by_log.setdefault(event.log_id, []).append(event)
+        by_log[event.log_id].append(event)
+    with_crossings = {log_id for log_id, v in by_log.items() if any(e.change_type in CROSSWALK_EVENTS for e in v)}
+    without_change = {log_id for log_id, v in by_log.items() if not v}
+    if no_change_logs == "summer2020":
+        without_change = {log_id for log_id in without_change if log_id.endswith("__Summer_2020")}
+    elif no_change_logs == "none":
+        without_change = set()
     builders: dict[str, ChangeBuilder] = {
-        log_id: partial(tbv_changes, events=log_events)
-        for log_id, log_events in sorted(by_log.items())
-        if log_id in logs and any(e.change_type in CROSSWALK_EVENTS for e in log_events)
+        log_id: partial(tbv_changes, events=by_log[log_id])
+        for log_id in sorted((with_crossings | without_change) & logs)
     }
     missing = [
         {"log_id": e.log_id, "event": e.index, "change_type": e.change_type, "status": "log not in the dataset"}
@@ -367,8 +388,9 @@ def synthesize_tbv(data: Path, annotations: Path, out: Path, workers: int = 1, p
         if e.log_id not in logs
     ]
     if not builders:
-        with_crossings = sum(any(e.change_type in CROSSWALK_EVENTS for e in v) for v in by_log.values())
-        raise UsageError(f"{data}: none of the {with_crossings} annotated TbV logs with crosswalk changes is in it")
+        raise UsageError(
+            f"{data}: none of the {len(with_crossings)} annotated TbV logs with crosswalk changes is in it"
+        )
     return _run(dataset, out, config, builders, workers, progress, extra_report=missing)
 
 

@@ -89,6 +89,12 @@ def read_tbv_annotations(path: Path) -> list[TbvEvent]:
     return events
 
 
+def tbv_log_ids(path: Path) -> list[str]:
+    """Every log id of a TbV annotation file, in file order, with or without events (checked by
+    `read_tbv_annotations`, which should be called first)."""
+    return [entry["log_id"] for entry in read_json(path, "TbV annotations")]
+
+
 def tbv_log_changes(
     events: list[TbvEvent], elements: MapElements, heights: Any
 ) -> tuple[LogChanges, list[dict[str, Any]]]:

@@ -483,9 +483,9 @@ def export_openlanev2(
 @app.command()
 @_handle_errors
 def show(
-    data: Annotated[Path, typer.Option(help="A synth PAIRS folder or a prepare DATASET.")],
     log: Annotated[str, typer.Option(help="The log to show.")],
     out: Annotated[Path, typer.Option(help="Folder for the PNGs.")],
+    data: Annotated[Path | None, typer.Option(help="A synth PAIRS folder or a prepare DATASET.")] = None,
     frame: Annotated[
         list[int] | None, typer.Option(help="Frame index to show (repeatable) [default: 0, the first frame].")
     ] = None,
@@ -493,10 +493,23 @@ def show(
     pred: Annotated[Path | None, typer.Option(help="predictions.parquet to show beside the ground truth.")] = None,
     image_root: Annotated[Path | None, typer.Option(help="Folder camera image paths are relative to.")] = None,
     gif: Annotated[bool, typer.Option("--gif", help="Also write an animated GIF of the frames.")] = False,
+    update_dir: Annotated[
+        Path | None,
+        typer.Option("--update", help="An `exelmap update` output: draw the log's fused changes (instead of --data)."),
+    ] = None,
 ) -> None:
-    """Draw the stale prior, the cameras, the change map and the updated map of frames, and a log overview."""
+    """Draw the stale prior, the cameras, the change map and the updated map of frames, and a log overview; or,
+    with --update, the log's fused changes over its stale map."""
     from exelmap.viz.show import show as run
+    from exelmap.viz.show import show_update
 
+    if update_dir is not None:
+        if data is not None or frame or all_frames or pred is not None or gif:
+            raise UsageError("--update draws the log overview of an update; give it with --log and --out only")
+        typer.echo(str(show_update(update_dir, log, out)))
+        return
+    if data is None:
+        raise UsageError("give --data (a PAIRS folder or a DATASET) or --update")
     if frame and all_frames:
         raise UsageError("give --frame or --all, not both")
     frames = None if all_frames else (frame or [0])

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import shapely
 from av2.map.map_api import ArgoverseStaticMap
+from PIL import Image
 from typer.testing import CliRunner
 
 from exelmap.cli import app
@@ -150,6 +151,14 @@ def test_perfect_predictions_on_the_demo_world(demo: Path, tmp_path: Path) -> No
     )
     (j,) = [r for r in prior.rows if r["strategy"] == "j" and r["change"] == "all" and r["object"] == "ped_crossing"]
     assert j["metrics"]["recall"] == 0.0 and j["metrics"]["tp"] == 0
+    # The picture of the update: the fused changes in their colours over the stale map.
+    result = CliRunner().invoke(
+        app, ["show", "--update", str(out), "--log", accepted[0].log_id, "--out", str(tmp_path / "s")]
+    )
+    assert result.exit_code == 0, result.output
+    img = np.asarray(Image.open(result.output.strip()).convert("RGB")).astype(int)
+    strong = (img[..., 1] > 150) & (img[..., 0] < 90) | (img[..., 0] > 180) & (img[..., 1] < 80) & (img[..., 2] < 80)
+    assert strong.sum() > 50
     # A rerun skips every log fused from the same inputs; other settings fuse again.
     again = update(pairs, pred, out, progress=False)
     assert {r.status for r in again.results} == {"skipped"}

@@ -14,7 +14,6 @@ import numpy as np
 
 from exelmap import __version__
 from exelmap.data.change import ALL, CHANGE_TYPES, DETECTED
-from exelmap.data.checks import read_json
 from exelmap.data.dataset import PairsDataset, load_pairs
 from exelmap.data.elements import KIND_NAMES
 from exelmap.data.outputs import check_output_folder
@@ -26,7 +25,7 @@ from exelmap.eval.events import event_rows, truth_events
 from exelmap.eval.strategies import EvalConfig, all_strategies, frame_has
 from exelmap.eval.visibility import visible_elements
 from exelmap.update.fusion import FusedChange
-from exelmap.update.update import KIND as UPDATE_KIND
+from exelmap.update.update import read_update_report
 
 METRIC_VERSION = "1.0"
 
@@ -36,16 +35,13 @@ REPORT_NAMES = ("report.json", "report.md")
 
 def read_update(update_dir: Path, pairs: Path) -> list[FusedChange]:
     """Every change hypothesis of an `exelmap update` output, which must be of these pairs."""
-    path = Path(update_dir) / "update.json"
-    doc = read_json(path, "update report")
-    if not isinstance(doc, dict) or doc.get("kind") != UPDATE_KIND:
-        raise UsageError(f"{update_dir}: not an exelmap update output (no update.json of kind {UPDATE_KIND!r})")
+    doc = read_update_report(Path(update_dir))
     if doc.get("pairs_config_hash") != PairsDataset(pairs).config_hash:
         raise UsageError(f"{update_dir} was made from other pairs than {pairs}")
     try:
         return [FusedChange.from_record(r) for entry in doc["logs"].values() for r in entry.get("changes", [])]
     except (KeyError, TypeError, ValueError) as e:
-        raise DataError(f"malformed change record: {e}", path=path) from None
+        raise DataError(f"malformed change record: {e}", path=Path(update_dir) / "update.json") from None
 
 
 @dataclass

@@ -24,11 +24,12 @@ import pyarrow as pa
 from exelmap import __version__
 from exelmap.data import schema
 from exelmap.data.change import Change
+from exelmap.data.checks import read_json
 from exelmap.data.dataset import PairsDataset, load_pairs
 from exelmap.data.elements import KIND_NAMES, PED_CROSSING
 from exelmap.data.outputs import check_log_id, check_output_folder, remove_own_temporaries, writer_lock
 from exelmap.data.predictions import FrameElements, frame_elements_from_lists, read_predictions
-from exelmap.errors import DataError
+from exelmap.errors import DataError, UsageError
 from exelmap.parallel import LogResult, RunSummary, check_executor, map_logs
 from exelmap.synth.edits import city_to_wgs84
 from exelmap.update.av2_map import apply_crossing_changes, max_id, read_map_text
@@ -221,6 +222,21 @@ def update(
         schema.write_json_atomic(report, out / "update.json")
         schema.write_text_atomic(format_update(report) + "\n", out / "update.md")
     return summary
+
+
+def read_update_report(update_dir: Path) -> dict[str, Any]:
+    """`update.json` of an UPDATE_DIR, checked to be one.
+
+    Raises:
+        UsageError: no `update.json` of kind "exelmap.update" there.
+    """
+    path = Path(update_dir) / "update.json"
+    doc = read_json(path, "update report") if path.is_file() else None
+    if not isinstance(doc, dict) or doc.get("kind") != KIND or not isinstance(doc.get("logs"), dict):
+        raise UsageError(f"{update_dir}: not an exelmap update output (no update.json of kind {KIND!r})")
+    for log_id in doc["logs"]:
+        check_log_id(log_id, path)
+    return doc
 
 
 def change_feature(change: FusedChange, city: str | None) -> dict[str, Any]:

@@ -30,6 +30,7 @@ from exelmap.data.marks import DASHED, NONE, SOLID
 from exelmap.data.outputs import check_not_an_input
 from exelmap.data.predictions import FrameElements, frame_elements_from_lists, read_predictions
 from exelmap.errors import UsageError
+from exelmap.update.update import read_update_report
 
 GREY, LANE_GREY, GREEN, RED, EGO_BLUE = "#8a8a8a", "#6e6e6e", "#00c800", "#e00000", "#1f4fff"
 CROSSING_FILL, CROSSING_EDGE = "#a9c1e6", "#4d6fa8"
@@ -298,11 +299,11 @@ def show(
     return written
 
 
-def overview(src: _Source, log_id: str, path: Path) -> Path:
-    """The whole stale map of a log (city frame), its trajectory and every change."""
+def _stale_map_axes(src: _Source, log_id: str, size: float = 8.0) -> tuple[plt.Figure, plt.Axes]:
+    """A figure with the log's whole stale map (city frame; crossings filled) and its trajectory."""
     maps = src.folder.map_table(log_id)
     poses = np.asarray(src.frames(log_id)["city_SE3_ego"].to_pylist()).reshape(-1, 4, 4)
-    fig, ax = plt.subplots(figsize=(8, 8), dpi=100)
+    fig, ax = plt.subplots(figsize=(size, size), dpi=100)
     for left, right, kind in zip(
         maps["left_full"].to_pylist(), maps["right_full"].to_pylist(), maps["kind"].to_pylist(), strict=True
     ):
@@ -313,8 +314,25 @@ def overview(src: _Source, log_id: str, path: Path) -> Path:
             continue
         for pts in (left, right):
             ax.plot(pts[:, 0], pts[:, 1], color=GREY, lw=0.8)
-    ax.plot(poses[:, 0, 3], poses[:, 1, 3], color="#1f4fff", lw=2, label="trajectory")
-    ax.plot(poses[0, 0, 3], poses[0, 1, 3], "o", color="#1f4fff")
+    ax.plot(poses[:, 0, 3], poses[:, 1, 3], color=EGO_BLUE, lw=2, label="trajectory")
+    ax.plot(poses[0, 0, 3], poses[0, 1, 3], "o", color=EGO_BLUE)
+    ax.set_aspect("equal")
+    ax.set_xlabel("city x (m)")
+    ax.set_ylabel("city y (m)")
+    return fig, ax
+
+
+def _save(fig: plt.Figure, path: Path) -> Path:
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def overview(src: _Source, log_id: str, path: Path) -> Path:
+    """The whole stale map of a log (city frame), its trajectory and every change."""
+    fig, ax = _stale_map_axes(src, log_id)
     if isinstance(src.folder, PairsDataset):
         for row in src.folder.changes().to_pylist():
             if row["log_id"] != log_id:
@@ -330,12 +348,47 @@ def overview(src: _Source, log_id: str, path: Path) -> Path:
                 lw=1.5,
                 ec=GREEN if insertion else RED,
             )
-    ax.set_aspect("equal")
-    ax.set_xlabel("city x (m)")
-    ax.set_ylabel("city y (m)")
     ax.set_title(f"log {log_id}: stale map, trajectory, changes (green inserted, red deleted)", fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
+
+
+def show_update(update_dir: Path, log_id: str, out: Path) -> Path:
+    """The log overview of an `exelmap update`: the stale map, the trajectory and every fused change hypothesis,
+    green inserted / red deleted, shaded by confidence (accepted ones solid-edged, rejected ones dotted), each with
+    its frames flagging it / frames that see it. Returns the PNG's path (`<log_id>_update.png`)."""
+    report = read_update_report(Path(update_dir))
+    if log_id not in report["logs"]:
+        known = ", ".join(sorted(report["logs"])[:5])
+        raise UsageError(f"{update_dir}: no log {log_id[:60]!r} (e.g. {known})")
+    src = _open(Path(report["pairs"]), None)
+    check_not_an_input(Path(out), [src.path, Path(update_dir)])
+    fig, ax = _stale_map_axes(src, log_id)
+    changes = report["logs"][log_id].get("changes", [])
+    for r in changes:
+        points = np.asarray(r["points"], dtype=np.float64)
+        ring = np.concatenate([points[1], points[2][::-1], points[1][:1]])
+        colour = GREEN if r["change"] == "inserted" else RED
+        ax.fill(
+            ring[:, 0],
+            ring[:, 1],
+            facecolor=colour,
+            alpha=0.15 + 0.75 * float(r["confidence"]),
+            edgecolor=colour,
+            lw=2.0 if r["accepted"] else 1.0,
+            ls="-" if r["accepted"] else ":",
+        )
+        ax.annotate(
+            f"{r['frames_seen']}/{r['frames_visible']}",
+            ring[:, :2].mean(axis=0),
+            fontsize=7,
+            ha="center",
+            va="center",
+            bbox={"facecolor": "white", "alpha": 0.7, "linewidth": 0, "pad": 1},
+        )
+    accepted = sum(r["accepted"] for r in changes)
+    ax.set_title(
+        f"log {log_id}: {accepted} of {len(changes)} fused changes accepted\n(green inserted, red deleted; "
+        "shade = confidence; label = frames flagging it / frames seeing it; rejected ones dotted)",
+        fontsize=8,
+    )
+    return _save(fig, Path(out) / f"{log_id}_update.png")

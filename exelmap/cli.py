@@ -23,6 +23,11 @@ app = typer.Typer(
 )
 
 
+ThreadsOption = Annotated[
+    int, typer.Option(help="CPU threads for torch (0: all cores this process may use but one, at least 1).")
+]
+
+
 @app.callback()
 def _root() -> None:
     """exelmap: explainable, element-based HD-map change detection and update (Argoverse 2 / TbV).
@@ -286,10 +291,7 @@ def train(
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")
     ] = False,
-    threads: Annotated[
-        int,
-        typer.Option(help="CPU threads for torch (0: all cores this process may use but one, at least 1)."),
-    ] = 0,
+    threads: ThreadsOption = 0,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Train the ExelMap network on stale/current pairs (multi-GPU: torchrun --nproc_per_node N -m exelmap train)."""
@@ -345,10 +347,7 @@ def predict(
     skip_missing: Annotated[
         bool, typer.Option("--skip-missing", help="Skip frames whose images are missing (counted).")
     ] = False,
-    threads: Annotated[
-        int,
-        typer.Option(help="CPU threads for torch (0: all cores this process may use but one, at least 1)."),
-    ] = 0,
+    threads: ThreadsOption = 0,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Write predictions in the interchange format: a trained model's, or a baseline's."""

@@ -179,16 +179,18 @@ def _polylines(struct: pa.StructArray, name: str, width: int, where: str) -> NDA
     return values.to_numpy(zero_copy_only=False).astype(np.float64).reshape(-1, width // 3, 3)
 
 
-def _in_range(values: NDArray, allowed: tuple[int, ...], where: str, field: str) -> None:
-    """Refuse values outside `allowed`, checked in the column's own dtype (before any narrowing cast)."""
-    bad = ~np.isin(values, allowed)
+def _refuse(bad: NDArray[np.bool_], values: NDArray, problem: str, where: str, field: str) -> None:
+    """Raise for the first element where `bad` holds: its value, `problem`, its flat index."""
     if bad.any():
         i = _first(bad)
         raise DataError(
-            f"value {values[i].item()!r} not one of {', '.join(map(str, allowed))} (element {i}, flat index)",
-            path=where,
-            field=f"elements.{field}",
+            f"value {values[i].item()!r} {problem} (element {i}, flat index)", path=where, field=f"elements.{field}"
         )
+
+
+def _in_range(values: NDArray, allowed: tuple[int, ...], where: str, field: str) -> None:
+    """Refuse values outside `allowed`, checked in the column's own dtype (before any narrowing cast)."""
+    _refuse(~np.isin(values, allowed), values, f"not one of {', '.join(map(str, allowed))}", where, field)
 
 
 def frame_elements_from_lists(elements: pa.ListArray, num_points: int, where: str, truth: bool) -> FrameElements:
@@ -252,13 +254,7 @@ def frame_elements_from_lists(elements: pa.ListArray, num_points: int, where: st
         )
         for name, values in (("score", score), ("p_insert", p_insert), ("p_delete", p_delete)):
             bad = ~np.isfinite(values) | (values < 0) | (values > 1)
-            if bad.any():
-                i = _first(bad)
-                raise DataError(
-                    f"{values[i].item()!r} is not a probability in [0, 1] (element {i}, flat index)",
-                    path=where,
-                    field=f"elements.{name}",
-                )
+            _refuse(bad, values, "is not a probability in [0, 1]", where, name)
         score, p_insert, p_delete = (v.astype(np.float32) for v in (score, p_insert, p_delete))
     return FrameElements(
         frame_offsets=offsets,

@@ -27,15 +27,12 @@ def field_names(t: pa.DataType | pa.Schema) -> set[str]:
 
 def test_format_doc_names_every_schema_field() -> None:
     doc = (REPO / "docs" / "format.md").read_text()
-    from exelmap.data.predictions import predictions_schema
-    from exelmap.synth.pairs import CHANGES_SCHEMA, frames_schema
-
     schemas = (
         schema.frames_schema(10),
         schema.maps_schema(10),
-        frames_schema(10),
-        CHANGES_SCHEMA,
-        predictions_schema(),
+        schema.pairs_frames_schema(10),
+        schema.CHANGES_SCHEMA,
+        schema.predictions_schema(),
     )
     for s in schemas:
         for name in field_names(s):

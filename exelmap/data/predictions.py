@@ -21,7 +21,7 @@ from exelmap.data.change import CHANGE_VALUES, Change
 from exelmap.data.elements import LANE, PED_CROSSING
 from exelmap.data.marks import BOUNDARY_TYPES
 from exelmap.data.outputs import check_output_file
-from exelmap.data.schema import polyline_type, read_parquet, read_shard_metadata, write_parquet_atomic
+from exelmap.data.schema import predictions_schema, read_parquet, read_shard_metadata, write_parquet_atomic
 from exelmap.errors import DataError
 
 FLAG_THRESHOLD = 0.5
@@ -29,31 +29,6 @@ MAX_ELEMENTS_PER_FRAME = 1000  # predictions with more elements in a frame are r
 MAX_EGO_DISTANCE_M = 1000.0  # ego-frame coordinates beyond this are refused (a city-frame mix-up, or corruption)
 _ELEMENT_ARRAYS = ("kind", "points", "left_type", "right_type", "score", "p_insert", "p_delete")
 PREDICTION_FIELDS = ("kind", "centerline", "left", "right", "left_type", "right_type", "score", "p_insert", "p_delete")
-
-
-def predictions_schema(num_points: int = 10) -> pa.Schema:
-    """Schema of `predictions.parquet`."""
-    points = polyline_type(num_points)
-    element = pa.struct(
-        [
-            pa.field("kind", pa.int8(), nullable=False),
-            pa.field("centerline", points, nullable=False),
-            pa.field("left", points, nullable=False),
-            pa.field("right", points, nullable=False),
-            pa.field("left_type", pa.int8(), nullable=False),
-            pa.field("right_type", pa.int8(), nullable=False),
-            pa.field("score", pa.float32(), nullable=False),
-            pa.field("p_insert", pa.float32(), nullable=False),
-            pa.field("p_delete", pa.float32(), nullable=False),
-        ]
-    )
-    return pa.schema(
-        [
-            pa.field("log_id", pa.string(), nullable=False),
-            pa.field("timestamp_ns", pa.int64(), nullable=False),
-            pa.field("elements", pa.list_(element), nullable=False),
-        ]
-    )
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,5 @@
-"""The on-disk contract: Arrow schemas of the shards, their metadata, and atomic parquet writes.
+"""The on-disk contract: the Arrow schema of every table exelmap writes (prepare's maps and frames, the pairs'
+frames and changes, predictions), their metadata, and atomic, checksummed parquet writes and checked reads.
 
 Every shard is a parquet file whose key-value metadata holds `exelmap.schema_version`, `exelmap.config_hash`,
 `exelmap.version` and `exelmap.counts` (JSON). `docs/format.md` documents the schemas; this module is their
@@ -88,6 +89,60 @@ def maps_schema(num_points: int) -> pa.Schema:
             # Full-resolution rung-aligned boundaries (float64, n_rungs * 3): the geometry every crop is cut from.
             pa.field("left_full", pa.list_(pa.float64()), nullable=False),
             pa.field("right_full", pa.list_(pa.float64()), nullable=False),
+        ]
+    )
+
+
+def pairs_frames_schema(num_points: int) -> pa.Schema:
+    """Schema of `PAIRS/frames/<log_id>.parquet`."""
+    element = pa.struct(element_fields(num_points))
+    target = pa.struct([*element_fields(num_points), pa.field("change", pa.int8(), nullable=False)])
+    return pa.schema(
+        [
+            *frame_base_fields(),
+            pa.field("prior", pa.list_(element)),
+            pa.field("target", pa.list_(target)),
+            pa.field("has_insertion", pa.bool_(), nullable=False),
+            pa.field("has_deletion", pa.bool_(), nullable=False),
+        ]
+    )
+
+
+CHANGES_SCHEMA = pa.schema(
+    [
+        pa.field("log_id", pa.string(), nullable=False),
+        pa.field("element_id", pa.int64(), nullable=False),
+        pa.field("type", pa.string(), nullable=False),  # "insertion" or "deletion": the change to detect
+        pa.field("kind", pa.int8(), nullable=False),
+        # Element outline, city frame: left boundary then reversed right boundary, closed; flattened x, y, z.
+        pa.field("polygon", pa.list_(pa.float64()), nullable=False),
+        pa.field("source", pa.string(), nullable=False),  # "random", "manual" or "tbv"
+        pa.field("frames_visible", pa.int32(), nullable=False),
+    ]
+)
+
+
+def predictions_schema(num_points: int = 10) -> pa.Schema:
+    """Schema of `predictions.parquet`."""
+    points = polyline_type(num_points)
+    element = pa.struct(
+        [
+            pa.field("kind", pa.int8(), nullable=False),
+            pa.field("centerline", points, nullable=False),
+            pa.field("left", points, nullable=False),
+            pa.field("right", points, nullable=False),
+            pa.field("left_type", pa.int8(), nullable=False),
+            pa.field("right_type", pa.int8(), nullable=False),
+            pa.field("score", pa.float32(), nullable=False),
+            pa.field("p_insert", pa.float32(), nullable=False),
+            pa.field("p_delete", pa.float32(), nullable=False),
+        ]
+    )
+    return pa.schema(
+        [
+            pa.field("log_id", pa.string(), nullable=False),
+            pa.field("timestamp_ns", pa.int64(), nullable=False),
+            pa.field("elements", pa.list_(element), nullable=False),
         ]
     )
 

@@ -80,34 +80,6 @@ class SynthConfig:
         return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
-def frames_schema(num_points: int) -> pa.Schema:
-    """Schema of `PAIRS/frames/<log_id>.parquet`."""
-    element = pa.struct(schema.element_fields(num_points))
-    target = pa.struct([*schema.element_fields(num_points), pa.field("change", pa.int8(), nullable=False)])
-    return pa.schema(
-        [
-            *schema.frame_base_fields(),
-            pa.field("prior", pa.list_(element)),
-            pa.field("target", pa.list_(target)),
-            pa.field("has_insertion", pa.bool_(), nullable=False),
-            pa.field("has_deletion", pa.bool_(), nullable=False),
-        ]
-    )
-
-
-CHANGES_SCHEMA = pa.schema(
-    [
-        pa.field("log_id", pa.string(), nullable=False),
-        pa.field("element_id", pa.int64(), nullable=False),
-        pa.field("type", pa.string(), nullable=False),  # "insertion" or "deletion": the change to detect
-        pa.field("kind", pa.int8(), nullable=False),
-        # Element outline, city frame: left boundary then reversed right boundary, closed; flattened x, y, z.
-        pa.field("polygon", pa.list_(pa.float64()), nullable=False),
-        pa.field("source", pa.string(), nullable=False),  # "random", "manual" or "tbv"
-        pa.field("frames_visible", pa.int32(), nullable=False),
-    ]
-)
-
 ChangeBuilder = Callable[[PreparedDataset, str, MapElements, np.ndarray], tuple[LogChanges, list[dict[str, Any]]]]
 
 
@@ -174,7 +146,7 @@ def synth_log(data: Path, log_id: str, out: Path, config_hash: str, build: Chang
                 pa.array(has[Change.INSERTED]),
                 pa.array(has[Change.DELETED]),
             ],
-            schema=frames_schema(cfg.num_points),
+            schema=schema.pairs_frames_schema(cfg.num_points),
         )
         changed = np.nonzero(change_map.change != 0)[0]
         frames_visible = {int(e): len(np.unique(frame_of_piece[crops.element_index == e])) for e in changed.tolist()}
@@ -286,7 +258,7 @@ def _run(
         summary = SynthSummary(out=out, results=results, seconds=perf_counter() - start)
         summary.report = summary.collected("report") + (extra_report or [])
         rows = summary.collected("changes")
-        changes = pa.Table.from_pylist(rows, schema=CHANGES_SCHEMA)
+        changes = pa.Table.from_pylist(rows, schema=schema.CHANGES_SCHEMA)
         digest = schema.write_parquet_atomic(
             changes, out / CHANGES, schema.shard_metadata(config_hash, {"changes": len(rows)})
         )

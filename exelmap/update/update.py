@@ -201,6 +201,12 @@ def update(
         )
     with writer_lock(out):
         remove_own_temporaries(out, ("", "logs", *(f"maps/{log_id}" for log_id in data.log_ids)))
+        # An update writes the whole folder: what an earlier run wrote for logs not in these pairs is removed.
+        for record in (out / "logs").glob("*.json") if (out / "logs").is_dir() else []:
+            if record.stem not in data.log_ids:
+                for old_map in (out / "maps" / record.stem).glob("log_map_archive_*.json"):
+                    old_map.unlink()
+                record.unlink()
         results = map_logs(
             update_log,
             jobs,

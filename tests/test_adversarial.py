@@ -418,6 +418,20 @@ def test_rows_dropped_or_labels_zeroed_are_detected(world: dict[str, Path], tmp_
     pq.write_table(table.slice(1), shard)  # metadata kept, one row fewer
     with pytest.raises(DataError, match="differs from the SHA-256"):
         PairsDataset(pairs).frames(log)
+    # Labels zeroed, rows and metadata kept: the same hash check refuses it.
+    target = table["target"].combine_chunks()
+    zeroed = pa.StructArray.from_arrays(
+        [target.values.field(n) if n != "change" else pa.array(np.zeros(len(target.values), np.int8)) for n in
+         target.type.value_type.names],
+        fields=list(target.type.value_type),
+    )  # fmt: skip
+    rewritten = table.set_column(
+        table.schema.get_field_index("target"), "target", pa.ListArray.from_arrays(target.offsets, zeroed)
+    )
+    pq.write_table(rewritten.replace_schema_metadata(table.schema.metadata), shard)
+    assert pq.read_table(shard).num_rows == table.num_rows
+    with pytest.raises(DataError, match="differs from the SHA-256"):
+        PairsDataset(pairs).frames(log)
 
 
 def test_prepare_rerun_on_changed_input_converts_again(av2_val: Path, tmp_path: Path) -> None:

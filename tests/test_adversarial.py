@@ -420,11 +420,10 @@ def test_rows_dropped_or_labels_zeroed_are_detected(world: dict[str, Path], tmp_
         PairsDataset(pairs).frames(log)
     # Labels zeroed, rows and metadata kept: the same hash check refuses it.
     target = table["target"].combine_chunks()
-    zeroed = pa.StructArray.from_arrays(
-        [target.values.field(n) if n != "change" else pa.array(np.zeros(len(target.values), np.int8)) for n in
-         target.type.value_type.names],
-        fields=list(target.type.value_type),
-    )  # fmt: skip
+    values = target.values
+    zeros = pa.array(np.zeros(len(values), np.int8))
+    children = [zeros if n == "change" else values.field(n) for n in values.type.names]
+    zeroed = pa.StructArray.from_arrays(children, fields=list(values.type))
     rewritten = table.set_column(
         table.schema.get_field_index("target"), "target", pa.ListArray.from_arrays(target.offsets, zeroed)
     )

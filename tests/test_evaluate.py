@@ -150,6 +150,15 @@ def test_counts_behind_the_rates_and_vacuous_marks_in_the_report(rows: list[dict
     assert "²" in format_report(Report(only_changed, {**counts, "frames_without_predictions": 0}, {}))
 
 
+def test_report_lookup_finds_exactly_one_row(rows: list[dict]) -> None:
+    from exelmap.eval.evaluate import pick as lookup
+
+    assert lookup(rows, "a", "all", 0.3) == pick(rows, "a", "all", counts=True, epsilon=0.3)
+    assert lookup(rows, "i", obj="lane")["ap"] == pick(rows, "i", None, object="lane")["ap"]
+    with pytest.raises(KeyError, match="0 report rows"):
+        lookup(rows, "a", "all", 0.25)
+
+
 def test_accuracies_undefined_when_a_set_is_empty() -> None:
     assert accuracies(np.array([True]), np.array([True])) == {
         "acc_pos": 1.0,

@@ -44,6 +44,26 @@ def read_update(update_dir: Path, pairs: Path) -> list[FusedChange]:
         raise DataError(f"malformed change record: {e}", path=Path(update_dir) / "update.json") from None
 
 
+def pick(
+    rows: list[dict[str, Any]],
+    strategy: str,
+    change: str | None = None,
+    epsilon: float | None = None,
+    theta: float | None = None,
+    obj: str | None = None,
+) -> dict[str, Any]:
+    """The metrics of the one report row with these keys (`obj`: the row's `object`).
+
+    Raises:
+        KeyError: no row, or more than one, has them.
+    """
+    keys = {"strategy": strategy, "change": change, "epsilon": epsilon, "theta": theta, "object": obj}
+    found = [r for r in rows if all(r[k] == v for k, v in keys.items())]
+    if len(found) != 1:
+        raise KeyError(f"{len(found)} report rows with {keys}")
+    return found[0]["metrics"]
+
+
 @dataclass
 class Report:
     """An evaluation: its rows (`strategy`, `modality`, `change`, `object`, `epsilon`, `theta`, `metrics`)."""
@@ -191,7 +211,7 @@ def format_report(report: Report) -> str:
         "## Change detection accuracy (a)–(d): Acc⁺ / Acc⁻ / mAcc",
         "",
     ]
-    epsilons = sorted({r["epsilon"] for r in rows if r["strategy"] in "abcd"})
+    epsilons = sorted({r["epsilon"] for r in rows if r["strategy"] in ("a", "b", "c", "d")})
     lines.append("| strategy | modality | change | " + " | ".join(f"ε = {e:g}" for e in epsilons) + " |")
     lines.append("|---|---|---|" + "---|" * len(epsilons))
     table: list[str] = []
@@ -204,7 +224,7 @@ def format_report(report: Report) -> str:
             table += cells
             lines.append(f"| ({strategy}) | {sel[0]['modality']} | {change} | " + " | ".join(cells) + " |")
     lines += _footnotes(table)
-    loc = [r for r in rows if r["strategy"] in "ef"]
+    loc = [r for r in rows if r["strategy"] in ("e", "f")]
     thetas = sorted({r["theta"] for r in loc})
     lines += ["", f"## Change localisation (e), (f) at ε = {loc[0]['epsilon']:g}: Acc_loca / Acc_loca^c", ""]
     lines.append("| strategy | change | " + " | ".join(f"θ = {t:g}" for t in thetas) + " |")

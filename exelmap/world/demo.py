@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from exelmap.data.prepare import PrepareConfig, PrepareSummary, prepare
 from exelmap.eval.baselines import write_passthrough
-from exelmap.eval.evaluate import Report, evaluate
+from exelmap.eval.evaluate import Report, evaluate, pick
 from exelmap.model.config import PRESETS
 from exelmap.model.train import TrainConfig, TrainResult, predict, train
 from exelmap.synth.pairs import SynthConfig, SynthSummary, synthesize, synthesize_tbv
@@ -68,22 +68,16 @@ def split_sizes(logs: int) -> dict[str, int]:
 def format_comparison(reports: dict[str, Report]) -> str:
     """Model against pass-through, per evaluation set: the headline rows of the report (values in %)."""
 
-    def pick(report: Report, strategy: str, change: str | None, eps: float | None = None, obj: str | None = None):
-        for r in report.rows:
-            if r["strategy"] == strategy and r["change"] == change and r["epsilon"] == eps and r["object"] == obj:
-                return r["metrics"]
-        return None
-
     def pct(v: float | None) -> str:
         return "–" if v is None else f"{100 * v:.1f}"
 
     columns = {
-        "(a) SF mAcc ε=0.3": lambda r: pick(r, "a", "all", 0.3)["macc"],
-        "(c) insertion mAcc": lambda r: pick(r, "c", "insertion", 0.3)["macc"],
-        "(c) deletion mAcc": lambda r: pick(r, "c", "deletion", 0.3)["macc"],
-        "(b) MF mAcc": lambda r: pick(r, "b", "all", 0.3)["macc"],
-        "(i) AP lane": lambda r: pick(r, "i", None, obj="lane")["ap"],
-        "(i) AP crossing": lambda r: pick(r, "i", None, obj="ped_crossing")["ap"],
+        "(a) SF mAcc ε=0.3": lambda r: pick(r.rows, "a", "all", 0.3)["macc"],
+        "(c) insertion mAcc": lambda r: pick(r.rows, "c", "insertion", 0.3)["macc"],
+        "(c) deletion mAcc": lambda r: pick(r.rows, "c", "deletion", 0.3)["macc"],
+        "(b) MF mAcc": lambda r: pick(r.rows, "b", "all", 0.3)["macc"],
+        "(i) AP lane": lambda r: pick(r.rows, "i", obj="lane")["ap"],
+        "(i) AP crossing": lambda r: pick(r.rows, "i", obj="ped_crossing")["ap"],
     }
     values = {name: {c: f(report) for c, f in columns.items()} for name, report in reports.items()}
     # A column undefined for every set (MF mAcc when every log has a change: no negative sequence) is left out.

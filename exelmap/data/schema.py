@@ -32,17 +32,24 @@ def polyline_type(num_points: int) -> pa.DataType:
     return pa.list_(pa.float32(), 3 * num_points)
 
 
-def element_fields(num_points: int) -> list[pa.Field]:
-    """Fields of a frame element (ego frame)."""
+def shape_fields(num_points: int) -> list[pa.Field]:
+    """The fields every element has, map or prediction: kind, the three polylines, the boundary types."""
     points = polyline_type(num_points)
     return [
-        pa.field("element_id", pa.int64(), nullable=False),
         pa.field("kind", pa.int8(), nullable=False),
         pa.field("centerline", points, nullable=False),
         pa.field("left", points, nullable=False),
         pa.field("right", points, nullable=False),
         pa.field("left_type", pa.int8(), nullable=False),
         pa.field("right_type", pa.int8(), nullable=False),
+    ]
+
+
+def element_fields(num_points: int) -> list[pa.Field]:
+    """Fields of a map element (ego frame in frames shards, city frame in maps shards)."""
+    return [
+        pa.field("element_id", pa.int64(), nullable=False),
+        *shape_fields(num_points),
         pa.field("is_intersection", pa.bool_(), nullable=False),
     ]
 
@@ -124,15 +131,9 @@ CHANGES_SCHEMA = pa.schema(
 
 def predictions_schema(num_points: int = 10) -> pa.Schema:
     """Schema of `predictions.parquet`."""
-    points = polyline_type(num_points)
     element = pa.struct(
         [
-            pa.field("kind", pa.int8(), nullable=False),
-            pa.field("centerline", points, nullable=False),
-            pa.field("left", points, nullable=False),
-            pa.field("right", points, nullable=False),
-            pa.field("left_type", pa.int8(), nullable=False),
-            pa.field("right_type", pa.int8(), nullable=False),
+            *shape_fields(num_points),
             pa.field("score", pa.float32(), nullable=False),
             pa.field("p_insert", pa.float32(), nullable=False),
             pa.field("p_delete", pa.float32(), nullable=False),

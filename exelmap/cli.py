@@ -262,11 +262,23 @@ def train(
             "--set", help="Override a model config field, KEY=VALUE (repeatable), e.g. --set prior_mode=none."
         ),
     ] = None,
-    epochs: Annotated[int | None, typer.Option(help="Passes over the data.")] = None,
+    train_preset: Annotated[
+        str,
+        typer.Option(
+            help="Training schedule: default, or paper (20 epochs, batch 8, AdamW 2e-4); the options below override it."
+        ),
+    ] = "default",
+    epochs: Annotated[int | None, typer.Option(help="Passes over the data [default: the schedule's].")] = None,
     steps: Annotated[int | None, typer.Option(help="Optimizer steps (instead of --epochs).")] = None,
-    batch_size: Annotated[int, typer.Option(help="Samples per step and process.")] = 1,
-    lr: Annotated[float, typer.Option(help="Learning rate (the backbone gets x0.1).")] = 2e-4,
-    warmup_steps: Annotated[int, typer.Option(help="Warm-up steps (at most a tenth of the run).")] = 500,
+    batch_size: Annotated[
+        int | None, typer.Option(help="Samples per step and process [default: the schedule's, 1 or 8].")
+    ] = None,
+    lr: Annotated[
+        float | None, typer.Option(help="Learning rate, the backbone gets x0.1 [default: the schedule's, 2e-4].")
+    ] = None,
+    warmup_steps: Annotated[
+        int | None, typer.Option(help="Warm-up steps, at most a tenth of the run [default: the schedule's, 500].")
+    ] = None,
     seed: Annotated[int, typer.Option(help="Seed of initialisation, data order and dropout.")] = 0,
     val: Annotated[Path | None, typer.Option(help="PAIRS folder to validate on with the evaluate metrics.")] = None,
     val_every: Annotated[int, typer.Option(help="Validate every N steps (0: at the end).")] = 0,
@@ -295,15 +307,19 @@ def train(
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Train the ExelMap network on stale/current pairs (multi-GPU: torchrun --nproc_per_node N -m exelmap train)."""
-    from exelmap.model.train import TrainConfig
+    from exelmap.model.train import TRAIN_PRESETS
     from exelmap.model.train import train as run
 
-    config = TrainConfig(
-        epochs=epochs,
+    if train_preset not in TRAIN_PRESETS:
+        raise UsageError(f"unknown training schedule {train_preset!r}; choose from {', '.join(TRAIN_PRESETS)}")
+    given = {"batch_size": batch_size, "lr": lr, "warmup_steps": warmup_steps}
+    schedule = replace(TRAIN_PRESETS[train_preset], **{k: v for k, v in given.items() if v is not None})
+    if steps is not None and epochs is None:  # --steps replaces the schedule's epochs
+        schedule = replace(schedule, epochs=None)
+    config = replace(
+        schedule,
+        epochs=epochs if epochs is not None else schedule.epochs,
         steps=steps,
-        batch_size=batch_size,
-        lr=lr,
-        warmup_steps=warmup_steps,
         seed=seed,
         val_every=val_every,
         checkpoint_every=checkpoint_every,

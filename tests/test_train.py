@@ -338,3 +338,18 @@ def test_logs_without_images_are_refused_up_front_or_skipped_with_a_count(pairs:
     assert any("logs without camera images" in note for note in ds.notes())
     result = run_cli("train", "--data", str(tmp_path / "pairs"), "--out", str(tmp_path / "run"), "--steps", "1")
     assert result.returncode == 1 and result.stderr.count("\n") == 1 and "without camera images" in result.stderr
+
+
+def test_paper_schedule_and_a_warning_for_a_random_frozen_backbone(pairs: Path, tmp_path: Path) -> None:
+    out = tmp_path / "paper"
+    result = run_cli("train", "--data", str(pairs), "--out", str(out), "--train-preset", "paper", "--steps", "1")
+    assert result.returncode == 0, result.stderr
+    train_config = json.loads((out / "config.json").read_text())["train"]
+    assert (train_config["batch_size"], train_config["epochs"], train_config["steps"]) == (8, None, 1)
+    assert "random weights" not in result.stderr  # the tiny backbone has no pretrained weights to miss
+    args = ["--set", "backbone=resnet18", "--set", "fpn_levels=3", "--steps", "1", "--warmup-steps", "1"]
+    result = run_cli("train", "--data", str(pairs), "--out", str(tmp_path / "r18"), *args)
+    assert result.returncode == 0, result.stderr
+    assert "warning: the resnet18 backbone starts from random weights" in result.stderr
+    bad = run_cli("train", "--data", str(pairs), "--out", str(tmp_path / "x"), "--train-preset", "nope", "--steps", "1")
+    assert bad.returncode == 2 and "unknown training schedule" in bad.stderr

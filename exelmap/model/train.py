@@ -121,6 +121,13 @@ class TrainConfig:
             )
 
 
+TRAIN_PRESETS: dict[str, TrainConfig] = {
+    "default": TrainConfig(),
+    # The paper's schedule: 20 epochs, batch 8 (one GPU), AdamW 2e-4 with the backbone at x0.1, weight decay 0.01,
+    # clipping at 35, 500 warm-up steps then cosine, bf16 on GPU.
+    "paper": TrainConfig(epochs=20, batch_size=8),
+}
+
 RUN_NAMES = ("config.json", "metrics.jsonl", "checkpoints", "model.pt", "tensorboard", "validation")
 
 
@@ -339,6 +346,13 @@ def _train(
     if rank == 0:
         for note in dataset.notes():
             tqdm.write(f"warning: {note}", file=sys.stderr)
+    if rank == 0 and checkpoint is None and backbone_weights is None and model_config.backbone != "tiny":
+        tqdm.write(
+            f"warning: the {model_config.backbone} backbone starts from random weights, with its first stage and its "
+            "BatchNorm frozen (as in LaneSegNet and the paper, which start from ImageNet weights): give a torchvision "
+            f"{model_config.backbone} state dict with --backbone-weights",
+            file=sys.stderr,
+        )
     model = build_model(model_config, backbone_weights if checkpoint is None else None).to(device)
     backbone = [p for p in model.backbone.parameters() if p.requires_grad]
     others = [p for n, p in model.named_parameters() if p.requires_grad and not n.startswith("backbone.")]

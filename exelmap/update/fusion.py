@@ -271,11 +271,13 @@ def _deletions(
     pairs_prior, pairs_pred = np.concatenate(pairs_prior), np.concatenate(pairs_pred)
     amount = overlap(prior_polygons[pairs_prior], pred_polygons[pairs_pred]) if len(pairs_prior) else np.zeros(0)
     # Each prior piece's best match (overlap >= assoc_overlap) gives its vote: that prediction's p_delete.
-    best_overlap = np.zeros(len(prior))
     piece_vote = np.zeros(len(prior))
-    for a, b, v in zip(pairs_prior.tolist(), pairs_pred.tolist(), amount.tolist(), strict=True):
-        if v >= config.assoc_overlap and v > best_overlap[a]:
-            best_overlap[a], piece_vote[a] = v, pred.p_delete[b]
+    keep = amount >= config.assoc_overlap
+    a, b, v = pairs_prior[keep], pairs_pred[keep], amount[keep]
+    order = np.lexsort((-v, a))  # per prior piece, its largest overlap first
+    a, b = a[order], b[order]
+    first = np.concatenate([np.ones(min(len(a), 1), bool), a[1:] != a[:-1]])
+    piece_vote[a[first]] = pred.p_delete[b[first]]
     fused = []
     row_of = {int(e): k for k, e in enumerate(stale.element_id.tolist())}
     for element_id in np.unique(prior_ids[piece_vote >= FLAG_THRESHOLD]).tolist():

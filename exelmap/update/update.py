@@ -50,15 +50,21 @@ def _element_ids(elements: pa.ChunkedArray) -> np.ndarray:
     return elements.combine_chunks().flatten().field("element_id").to_numpy().astype(np.int64)
 
 
-def stale_map_text(pairs: PairsDataset, log_id: str) -> tuple[str, str, dict[str, Any]]:
+def stale_map_text(
+    pairs: PairsDataset, log_id: str, changes: list[dict[str, Any]] | None = None
+) -> tuple[str, str, dict[str, Any]]:
     """`(file name, text, parsed)` of the log's stale AV2 map.
 
     The raw map of the log is the one it was prepared from. For synthetic changes it is the current map: the
     stale map lacks the crossings the pairs label inserted and holds those labelled deleted (`changes.parquet`,
     sources `random` and `manual`). For TbV (source `tbv`) it is the stale map itself.
+
+    Args:
+        changes: the rows of `changes.parquet` (read from `pairs` when not given).
     """
     path, text, doc = read_map_text(pairs.data().log_dir(log_id))
-    changes = [r for r in pairs.changes().to_pylist() if r["log_id"] == log_id and r["source"] != "tbv"]
+    rows = pairs.changes().to_pylist() if changes is None else changes
+    changes = [r for r in rows if r["log_id"] == log_id and r["source"] != "tbv"]
     remove = [r["element_id"] for r in changes if r["type"] == Change.INSERTED.noun]
     added = [r["element_id"] for r in changes if r["type"] == Change.DELETED.noun]
     if not remove and not added:
@@ -80,6 +86,7 @@ def update_log(
     pred: FrameElements,
     config: FusionConfig,
     fingerprint: str,
+    changes: list[dict[str, Any]],
 ) -> LogResult:
     """Fuse one log's predictions and write its updated map and its `logs/<log_id>.json`; never raises for data."""
     start = perf_counter()
@@ -112,7 +119,7 @@ def update_log(
             (float(cfg["fov_x"]), float(cfg["fov_y"])),
             config,
         )
-        name, text, doc = stale_map_text(pairs, log_id)
+        name, text, doc = stale_map_text(pairs, log_id, changes)
         next_id = max_id(doc) + 1
         accepted = [c for c in fused if c.accepted]
         for c in accepted:
@@ -183,6 +190,7 @@ def update(
     if len(read.missing) == len(data.frames):
         raise DataError("no prediction for any frame of the pairs (an empty predictions file?)", path=predictions)
     missing_logs = {log_id for log_id, _ in read.missing}
+    changes = dataset.changes().to_pylist()  # read once, each log takes its rows
     jobs = []
     results_missing = []
     for i, log_id in enumerate(data.log_ids):
@@ -197,7 +205,11 @@ def update(
         pred = read.elements.take(np.arange(a, a + counts.sum()), counts)
         fingerprint = _fingerprint(dataset, log_id, pred, config)
         jobs.append(
-            (check_log_id(log_id), dataset.split(log_id), (dataset.path, log_id, out, pred, config, fingerprint))
+            (
+                check_log_id(log_id),
+                dataset.split(log_id),
+                (dataset.path, log_id, out, pred, config, fingerprint, [r for r in changes if r["log_id"] == log_id]),
+            )
         )
     with writer_lock(out):
         remove_own_temporaries(out, ("", "logs", *(f"maps/{log_id}" for log_id in data.log_ids)))

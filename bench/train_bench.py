@@ -63,7 +63,7 @@ def main() -> None:
         )
         # The demo's training samples: online prior changes and BEV cell targets (two-stage query selection).
         demo = replace(tiny, **DEMO_MODEL_OVERRIDES)
-        online = (DEMO_TRAINING.augment_drop, DEMO_TRAINING.augment_move, DEMO_TRAINING.augment_undo)
+        online = (DEMO_TRAINING.augment_drop, DEMO_TRAINING.augment_fake, DEMO_TRAINING.augment_undo)
         augmented = FrameDataset(root / "pairs", demo, load_images=False, augment=online)
         start = time.perf_counter()
         for i in range(len(augmented)):

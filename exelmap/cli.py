@@ -294,8 +294,8 @@ def train(
     augment_drop: Annotated[
         float, typer.Option(help="Chance that each unchanged prior crossing is dropped (online insertion).")
     ] = 0.0,
-    augment_move: Annotated[
-        float, typer.Option(help="Chance that each unchanged prior crossing is moved along its road (online change).")
+    augment_fake: Annotated[
+        float, typer.Option(help="Chance that each fake crossing candidate is added to the prior (online deletion).")
     ] = 0.0,
     augment_undo: Annotated[
         float, typer.Option(help="Chance that each of the pairs' own changes is undone in a training sample.")
@@ -326,7 +326,7 @@ def train(
         num_workers=workers,
         skip_missing=skip_missing,
         augment_drop=augment_drop,
-        augment_move=augment_move,
+        augment_fake=augment_fake,
         augment_undo=augment_undo,
     )
     result = run(

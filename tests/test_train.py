@@ -81,7 +81,7 @@ def test_dataset_samples_and_loader(pairs: Path) -> None:
 def test_online_prior_changes_keep_prior_and_target_consistent(pairs: Path) -> None:
     base = FrameDataset(pairs, TINY, load_images=False)
     aug = FrameDataset(pairs, TINY, load_images=False, augment=(0.4, 0.4, 0.0), seed=3)
-    dropped = moved = 0
+    dropped = fakes = 0
     for f in range(len(base)):
         b, a = base.maps(f), aug.maps(f)
         t0 = len(b.target_ids)
@@ -90,7 +90,7 @@ def test_online_prior_changes_keep_prior_and_target_consistent(pairs: Path) -> N
         touched = a.target_change[:t0] != b.target_change
         assert np.all(b.target_change[touched] == 0) and np.all(b.target_kind[touched] == 1)
         assert np.all(a.target_change[:t0][touched] == 1)
-        # Made elements are deleted crossings (id -1) inside the field of view, clear of every other crossing.
+        # Made elements are fake crossings (id -1, deleted) inside the field of view, clear of every other crossing.
         made = a.target_points[t0:]
         assert np.all(a.target_ids[t0:] == -1) and np.all(a.target_change[t0:] == 2) and np.all(a.target_kind[t0:] == 1)
         assert np.all(np.abs(made[..., :2]) <= 25.0)
@@ -99,13 +99,13 @@ def test_online_prior_changes_keep_prior_and_target_consistent(pairs: Path) -> N
         for k in range(t0, len(a.target_ids)):
             others = crossing[crossing != k]
             assert shapely.distance(polys[k], polys[others]).min() >= 1.0 - 1e-9
-        # The prior is the target without its insertions: deleted (moved) crossings sit where the target has them.
+        # The prior is the target without its insertions: fake crossings sit where the target has them.
         assert len(a.prior_ids) == int(np.sum(a.target_change != 1))
         prior_xy = {tuple(np.round(p[0, 0, :2], 6)) for p in a.prior_points}
         assert all(tuple(np.round(p[0, 0, :2], 6)) in prior_xy for p in made)
-        dropped += int(touched.sum()) - len(made)
-        moved += len(made)
-    assert dropped > 10 and moved > 5
+        dropped += int(touched.sum())
+        fakes += len(made)
+    assert dropped > 10 and fakes > 5
     # The draws come from (seed, epoch, frame).
     again = FrameDataset(pairs, TINY, load_images=False, augment=(0.4, 0.4, 0.0), seed=3)
     assert all(np.array_equal(again.maps(f).target_change, aug.maps(f).target_change) for f in range(len(base)))

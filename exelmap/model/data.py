@@ -16,12 +16,16 @@ import numpy as np
 import pyarrow as pa
 import torch
 import torch.nn.functional as F
+from numpy.typing import NDArray
 from torch import Tensor
 from torch.utils.data import Dataset
 from torchvision.io import decode_jpeg, read_file
 
+from exelmap.data import schema
 from exelmap.data.change import Change
 from exelmap.data.dataset import PairsDataset
+from exelmap.data.elements import PED_CROSSING, MapElements
+from exelmap.data.fov import crop_to_fov
 from exelmap.data.predictions import FrameElements, frame_elements_from_lists
 from exelmap.errors import DataError, UsageError
 from exelmap.model.augment import FrameMaps, augment_frame
@@ -29,12 +33,15 @@ from exelmap.model.config import ModelConfig
 from exelmap.model.geometry import bev_cell_targets
 from exelmap.model.losses import Target
 from exelmap.model.network import ModelInputs
+from exelmap.synth.changes import log_rng, polygon_crossing
+from exelmap.synth.propose import place_crossings
 
 # torchvision 0.29 flags its JPEG decoder as deprecated in favour of torchcodec; it is what this loader uses.
 warnings.filterwarnings(
     "ignore", message="The image decoding and encoding capabilities of TorchVision", category=DeprecationWarning
 )
 
+FAKES_PER_LOG = 12
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -68,9 +75,9 @@ class FrameDataset(Dataset):
         load_images: decode camera images (False: map-only samples, e.g. for benchmarks).
         skip_missing: drop frames whose images are missing, and those of logs without images (both counted in
             `skipped`), instead of raising.
-        augment: `(drop, move, undo)` chances of online prior changes (`exelmap.model.augment`), for training
+        augment: `(drop, fake, undo)` chances of online prior changes (`exelmap.model.augment`), for training
             only; the draws come from `(seed, epoch, frame)`, with `epoch` set by the training loop.
-        seed: seed of the online prior changes.
+        seed: seed of the online prior changes and of the fake candidates (`FAKES_PER_LOG` per log).
     """
 
     def __init__(
@@ -122,10 +129,37 @@ class FrameDataset(Dataset):
         for t, _, successors in topologies:
             self.successors += [successors] * t.num_frames
         self.change = (self.target.p_insert > 0) * 1 + (self.target.p_delete > 0) * 2
+        self.fakes = self._fake_candidates(logs or self.pairs.log_ids()) if augment[1] > 0 else None
         self.skipped = 0
         self.skipped_logs: list[str] = []
         if load_images:
             self._check_images(skip_missing)
+
+    def _fake_candidates(self, log_ids: list[str]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """Per frame, the fake crossings the online changes may add: `(F + 1,)` offsets into `(K, 3, P, 3)`
+        ego-frame points. Placed per log by the proposals' rule, clear of the crossings of the stale map and of
+        the map the pairs were made from, and cropped to every frame's field of view as `prepare` crops."""
+        cfg = self.config
+        prepared = self.pairs.data()
+        counts, points = [], []
+        for log_id in log_ids:
+            stale = schema.map_elements_from_table(self.pairs.map_table(log_id))
+            current = prepared.map_elements(log_id)
+            extra = (current.kind == PED_CROSSING) & ~np.isin(current.element_id, stale.element_id)
+            known = MapElements.concatenate([stale, current.take(np.nonzero(extra)[0])])
+            column = self.pairs.frames(log_id, ["city_SE3_ego"])["city_SE3_ego"].combine_chunks()
+            poses = column.flatten().to_numpy().reshape(-1, 4, 4)
+            rng = log_rng(self.seed, log_id)
+            placed = place_crossings(known, poses, prepared.config, FAKES_PER_LOG, rng, log_id)
+            if not placed:
+                counts.append(np.zeros(len(poses), np.int64))
+                continue
+            fakes = MapElements.concatenate([polygon_crossing(p.corners, k) for k, p in enumerate(placed)])
+            crops = crop_to_fov(fakes, poses, cfg.fov_x, cfg.fov_y, cfg.num_points, prepared.config.min_piece_length)
+            counts.append(np.diff(crops.frame_offsets))
+            points.append(np.stack([crops.centerline, crops.left, crops.right], axis=1))
+        offsets = np.concatenate([[0], np.cumsum(np.concatenate(counts))]).astype(np.int64)
+        return offsets, np.concatenate(points) if points else np.zeros((0, 3, cfg.num_points, 3))
 
     def notes(self) -> list[str]:
         """What the loader leaves out, one warning line each: frames skipped, prior elements beyond the cap."""
@@ -204,7 +238,12 @@ class FrameDataset(Dataset):
         if not any(c > 0 for c in self.augment):
             return maps
         rng = np.random.default_rng([self.seed, self.epoch, f])
-        return augment_frame(maps, *self.augment, (self.config.fov_x, self.config.fov_y), rng)
+        fakes = (
+            self.fakes[1][self.fakes[0][f] : self.fakes[0][f + 1]]
+            if self.fakes
+            else np.zeros((0, 3, self.config.num_points, 3))
+        )
+        return augment_frame(maps, *self.augment, fakes, rng)
 
     def __getitem__(self, i: int) -> Sample:
         f = self.frame(i)

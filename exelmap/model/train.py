@@ -72,8 +72,8 @@ class TrainConfig:
         skip_missing: drop frames with missing images instead of failing.
         augment_drop: chance that each unchanged prior crossing of a training sample is dropped from its prior
             (an online insertion; `exelmap.model.augment`).
-        augment_move: chance that each unchanged prior crossing is moved along its road in the prior (an online
-            insertion and deletion).
+        augment_fake: chance that each fake candidate of a training sample (a crossing placed by the proposals'
+            rule where there is no paint) is added to its prior (an online deletion).
         augment_undo: chance that each of the pairs' own changes is undone in a training sample.
     """
 
@@ -93,7 +93,7 @@ class TrainConfig:
     bf16: bool = True
     skip_missing: bool = False
     augment_drop: float = 0.0
-    augment_move: float = 0.0
+    augment_fake: float = 0.0
     augment_undo: float = 0.0
 
     def validate(self) -> None:
@@ -113,12 +113,9 @@ class TrainConfig:
             raise UsageError(f"num_workers must be >= 0, got {self.num_workers}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise UsageError(f"lr must be a positive number, got {self.lr}")
-        drop, move, undo = self.augment_drop, self.augment_move, self.augment_undo
-        if min(drop, move) < 0 or drop + move > 1 or not 0 <= undo <= 1:
-            raise UsageError(
-                f"augment_drop ({drop}) and augment_move ({move}) must be chances that sum to at most 1, "
-                f"augment_undo ({undo}) a chance"
-            )
+        for name in ("augment_drop", "augment_fake", "augment_undo"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise UsageError(f"{name} must be a chance within [0, 1], got {getattr(self, name)}")
 
 
 TRAIN_PRESETS: dict[str, TrainConfig] = {
@@ -313,7 +310,7 @@ def _train(
     backbone_weights: Path | None,
     progress: bool,
 ) -> TrainResult:
-    drop, move, undo = config.augment_drop, config.augment_move, config.augment_undo
+    drop, fake, undo = config.augment_drop, config.augment_fake, config.augment_undo
     rank, world = _world()
     device = _device()
     out = Path(out)
@@ -338,7 +335,7 @@ def _train(
         model_config,
         image_root,
         skip_missing=config.skip_missing,
-        augment=(drop, move, undo),
+        augment=(drop, fake, undo),
         seed=config.seed,
     )
     if len(dataset) == 0:

@@ -119,7 +119,9 @@ def _corners(feature: dict[str, Any], where: str, city_frame: bool, city: str | 
             path=where,
             field="geometry.coordinates[0]",
         )
-    xy = ring if city_frame else wgs84_to_city(ring, city)
+    # Snapped to the millimetre: 9 decimals of a degree (the precision GeoJSON files are written with) are 0.1 mm,
+    # and a crossing that went through WGS84 must not differ from one read from a map by that noise.
+    xy = np.round(ring if city_frame else wgs84_to_city(ring, city), 3)
     polygon = shapely.Polygon(xy)
     if not polygon.is_valid or polygon.area <= 0:
         raise DataError("not a valid polygon (self-intersecting or degenerate)", path=where)

@@ -30,6 +30,7 @@ from exelmap.data.dataset import LogView, PreparedDataset
 from exelmap.data.elements import LANE, PED_CROSSING, MapElements
 from exelmap.data.geometry import arc_params, interp_ragged
 from exelmap.data.outputs import check_output_file
+from exelmap.data.prepare import PrepareConfig
 from exelmap.errors import UsageError
 from exelmap.synth.changes import log_rng, polygon_crossing
 from exelmap.synth.edits import visible_in_frames, write_crossing_geojson
@@ -72,17 +73,35 @@ def _waypoints(lanes: MapElements, successors_in_intersection: NDArray[np.bool_]
 
 def propose_log(dataset: PreparedDataset, log_id: str, per_log: int, seed: int, attempts: int = 200) -> list[Proposal]:
     """Up to `per_log` non-overlapping, visible crossing proposals for one log."""
-    rng = log_rng(seed, log_id)
     log = LogView(dataset, log_id)
-    elements, poses = log.elements, log.city_SE3_ego
+    return place_crossings(
+        log.elements, log.city_SE3_ego, dataset.config, per_log, log_rng(seed, log_id), log_id, attempts
+    )
+
+
+def place_crossings(
+    elements: MapElements,
+    city_SE3_ego: NDArray[np.float64],
+    config: PrepareConfig,
+    count: int,
+    rng: np.random.Generator,
+    log_id: str = "",
+    attempts: int = 200,
+) -> list[Proposal]:
+    """Up to `count` crossings placed by the rule of the module docstring, clear of the map's crossings and of
+    each other and seen in `config`'s field of view from some pose of `city_SE3_ego` `(N, 4, 4)`.
+
+    The one rule for every crossing that is not read from a real map: proposals, and the demo world's own
+    crossings (`exelmap.world.town`), so that a fake crossing cannot be told from a real one by its geometry.
+    """
     is_lane = (elements.kind == LANE) & ~elements.is_intersection
     lanes = elements.take(np.nonzero(is_lane)[0])
-    if len(lanes) == 0 or len(poses) == 0:
+    if len(lanes) == 0 or len(city_SE3_ego) == 0 or count < 1:
         return []
     intersection_ids = set(elements.element_id[elements.is_intersection].tolist())
     leads_in = np.asarray([any(s in intersection_ids for s in succ) for succ in lanes.successors], dtype=bool)
     points, tangent, owner, approach = _waypoints(lanes, leads_in)
-    ego = poses[:, :2, 3]
+    ego = city_SE3_ego[:, :2, 3]
     near = shapely.STRtree(shapely.points(ego))
     close = np.zeros(len(points), dtype=bool)
     hits = near.query(shapely.points(points[:, :2]), predicate="dwithin", distance=NEAR_EGO_M)
@@ -93,9 +112,9 @@ def propose_log(dataset: PreparedDataset, log_id: str, per_log: int, seed: int, 
     lane_polygons = lanes.polygons()
     lane_tree = shapely.STRtree(lane_polygons)
     taken = elements.take(np.nonzero(elements.kind == PED_CROSSING)[0]).polygons()
-    proposals: list[Proposal] = []
+    placed: list[Proposal] = []
     for _ in range(attempts):
-        if len(proposals) == per_log:
+        if len(placed) == count:
             break
         i = int(rng.choice(len(points), p=weight / weight.sum()))
         width = float(np.clip(rng.normal(3.5, 1.0), 2.0, 4.0))
@@ -115,11 +134,11 @@ def propose_log(dataset: PreparedDataset, log_id: str, per_log: int, seed: int, 
         if any(polygon.distance(p) < CLEARANCE_M for p in taken):
             continue
         corners = np.concatenate([xy, np.full((4, 1), points[i, 2])], axis=1)
-        if visible_in_frames(polygon_crossing(corners, 0), poses, dataset.config) == 0:
+        if visible_in_frames(polygon_crossing(corners, 0), city_SE3_ego, config) == 0:
             continue
         taken.append(polygon)
-        proposals.append(Proposal(log_id, corners, int(lanes.element_id[owner[i]]), float(weight[i]), width))
-    return proposals
+        placed.append(Proposal(log_id, corners, int(lanes.element_id[owner[i]]), float(weight[i]), width))
+    return placed
 
 
 def _is_proposals(path: Path) -> bool:

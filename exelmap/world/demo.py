@@ -54,7 +54,7 @@ class DemoSummary:
 
 
 DEMO_MODEL_OVERRIDES: dict[str, object] = {"prior_mode": "queries", "num_queries": 40, "selected_queries": 10}
-DEMO_TRAINING = TrainConfig(lr=1e-3, warmup_steps=100, augment_drop=0.2, augment_move=0.1, augment_undo=0.5)
+DEMO_TRAINING = TrainConfig(lr=1e-3, warmup_steps=100, augment_drop=0.2, augment_fake=0.1, augment_undo=0.5)
 
 
 def split_sizes(logs: int) -> dict[str, int]:

@@ -5,7 +5,8 @@ Each log folder gets what a real AV2 log has:
 
 - `map/log_map_archive_<log_id>____<CITY>_city_<n>.json`: lane segments with mark types, successors, predecessors
   and neighbours (the innermost lane's left neighbour drives the other way), intersection connectors
-  (straight, left and right turns), crossings at intersection approaches and mid-block, drivable areas;
+  (straight, left and right turns), crossings near the drive (placed by the rule crossing proposals follow),
+  drivable areas;
 - `map/<log_id>_ground_height_surface____<CITY>.npy` + `map/<log_id>___img_Sim2_city.json`: a ground-height raster;
 - `city_SE3_egovehicle.feather`: an ego trajectory along the lane graph at `pose_rate_hz`;
 - `calibration/intrinsics.feather`, `calibration/egovehicle_SE3_sensor.feather`: a 7-ring-camera rig with
@@ -29,7 +30,11 @@ from av2.geometry.geometry import mat_to_quat
 from av2.geometry.utm import CityName
 from pyarrow import feather
 
+from exelmap.data.av2_map import parse_map_dict
 from exelmap.data.cameras import RING_CAMERAS
+from exelmap.data.prepare import PrepareConfig
+from exelmap.data.resegment import lane_elements
+from exelmap.synth.propose import place_crossings
 from exelmap.world.render import Paint, write_camera_images
 
 # Ring camera yaw (degrees, ego frame, counter-clockwise from forward) and image size (width, height), as in AV2.
@@ -55,9 +60,9 @@ class WorldConfig:
         block_m: distance between neighbouring intersection centres, metres.
         lane_width: metres.
         max_lanes_per_direction: each road gets 1 … this many lanes per direction.
-        crossing_probability: chance that an intersection approach has a pedestrian crossing.
-        midblock_crossing_probability: chance that a road has a crossing between its intersections (so that a
-            crossing's place alone does not tell whether it is real).
+        crossings: pedestrian crossings placed near the drive, by the rule crossing proposals follow
+            (`exelmap.synth.propose.place_crossings`): a fake crossing made by proposing one is drawn from the
+            same distribution as the world's own, so only the paint in the images tells them apart.
         duration_s: length of the ego trajectory, seconds.
         pose_rate_hz: ego pose rate (AV2 poses run at about 170 Hz; 20 Hz is plenty for 2–10 Hz frames).
         speed_mps: mean ego speed.
@@ -76,8 +81,7 @@ class WorldConfig:
     block_m: float = 80.0
     lane_width: float = 3.5
     max_lanes_per_direction: int = 2
-    crossing_probability: float = 0.6
-    midblock_crossing_probability: float = 0.5
+    crossings: int = 5
     duration_s: float = 16.0
     pose_rate_hz: float = 20.0
     speed_mps: float = 8.0
@@ -166,8 +170,6 @@ class _Town:
         end = pb - axis * self.mouth(*b)
         self.areas.append(self._rect(start, end, n * lw))
         length = float(np.linalg.norm(end - start))
-        if self.rng.random() < self.config.midblock_crossing_probability:
-            self._crossing(start + axis * float(self.rng.uniform(0.3, 0.7)) * length, axis, n)
         cut = float(self.rng.uniform(0.25, 0.45)) * length
         for direction, (s, e, na, nb) in enumerate(((start, end, a, b), (end, start, b, a))):
             fwd = (e - s) / np.linalg.norm(e - s)
@@ -244,20 +246,15 @@ class _Town:
                     pairs = [(0, 0)] if turn > 0 else [(n_in - 1, n_out - 1)]
                 for k_in, k_out in pairs:
                     self._connector(self.ends[(node, "in", d_in, k_in)], self.ends[(node, "out", d_out, k_out)])
-            # A crossing over the whole approach road, just outside the intersection box.
-            if self.rng.random() < self.config.crossing_probability:
-                along = np.asarray(d_in, dtype=float)
-                self._crossing(center + along * (m + 2.5), along, n_in)
 
-    def _crossing(self, mid: np.ndarray, along: np.ndarray, n: int) -> None:
-        """A crossing centred at `mid` over a road along `along` with `n` lanes per direction (both directions)."""
-        across = np.array([-along[1], along[0]]) * (n * self.config.lane_width + self.rng.uniform(0.0, 0.5))
-        width = float(np.clip(self.rng.normal(3.5, 0.6), 2.0, 4.5))
-        e1, e2 = mid + along * width / 2, mid - along * width / 2
-        self.crossings[self.new_id()] = (
-            self.lift(np.array([e1 - across, e1 + across])),
-            self.lift(np.array([e2 - across, e2 + across])),
-        )
+    def place_crossings(self, city_SE3_ego: np.ndarray) -> None:
+        """`config.crossings` crossings near the drive `(N, 4, 4)`, placed as proposals are (on the lane elements
+        `prepare` makes of this town's map, so both see the same lanes)."""
+        lanes = lane_elements(parse_map_dict(self.map_json(), Path("town.json")).static_map)
+        placed = place_crossings(lanes, city_SE3_ego, PrepareConfig(), self.config.crossings, self.rng)
+        for p in placed:
+            c = p.corners
+            self.crossings[self.new_id()] = (self.lift(c[[0, 1], :2]), self.lift(c[[3, 2], :2]))
 
     def _directions(self, node: tuple[int, int], io: str) -> list[tuple[int, int]]:
         return sorted({d for (nd, kind, d, _) in self.ends if nd == node and kind == io})
@@ -436,6 +433,7 @@ def generate_log(out: Path, seed: int, config: WorldConfig | None = None) -> Pat
     )
 
     times, poses = town.trajectory()
+    town.place_crossings(poses)
     painted_only, mapped_only = _real_changes(town, poses, config.real_changes, rng)
     (map_dir / f"log_map_archive_{log_id}____{config.city}_city_{seed % 100000:05d}.json").write_text(
         json.dumps(town.map_json(unmapped=painted_only))

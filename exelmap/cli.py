@@ -364,6 +364,13 @@ def predict(
         bool, typer.Option("--skip-missing", help="Skip frames whose images are missing (counted).")
     ] = False,
     threads: ThreadsOption = 0,
+    images_from: Annotated[
+        str,
+        typer.Option(
+            help="frame, or other-log: a control that gives each frame the cameras of the frame at its place in "
+            "the next log."
+        ),
+    ] = "frame",
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Write predictions in the interchange format: a trained model's, or a baseline's."""
@@ -388,6 +395,7 @@ def predict(
         skip_missing=skip_missing,
         progress=not quiet,
         threads=threads,
+        images_from=images_from.replace("-", "_"),
     )
     typer.echo(f"{frames} frames of predictions written to {out}")
 

@@ -72,7 +72,7 @@ def _safe(fn: Callable[..., LogResult], log_id: str, split: str | None, args: tu
         return LogResult(log_id, split, "failed", reason=f"log {log_id}: internal error: {type(e).__name__}: {e}")
 
 
-def _die_with_parent(parent: int) -> None:
+def die_with_parent(parent: int) -> None:
     """Pool worker start-up: on Linux, ask the kernel to kill this worker when its parent dies (even by SIGKILL),
     so a killed run leaves no orphans; elsewhere, nothing."""
     try:
@@ -123,7 +123,7 @@ def map_logs(
     else:
         with ProcessPoolExecutor(
             max_workers=min(workers, len(jobs), os.cpu_count() or 1),
-            initializer=_die_with_parent,
+            initializer=die_with_parent,
             initargs=(os.getpid(),),
         ) as pool:
             futures = [pool.submit(_safe, fn, log_id, split, args) for log_id, split, args in jobs]

@@ -62,9 +62,9 @@ class BEVEncoderLayer(nn.Module):
         pos: Tensor,
         bev_ref: Tensor,
         shape: tuple[int, int],
-        feats: list[Tensor],
-        cam_ref: Tensor,
-        cam_valid: Tensor,
+        feats: list[Tensor] | None,
+        cam_ref: Tensor | None,
+        cam_valid: Tensor | None,
         prior: tuple[Tensor, Tensor] | None,
     ) -> Tensor:
         b, _, d = bev.shape
@@ -72,7 +72,8 @@ class BEVEncoderLayer(nn.Module):
         bev_map = bev.transpose(1, 2).reshape(b, d, h, w)
         cell = bev.new_tensor([[1.0 / w, 1.0 / h]])
         bev = self.norm1(bev + self.self_attn(bev + pos, [bev_map], bev_ref.expand(b, -1, -1, -1), cell))
-        bev = self.norm2(bev + self._spatial(bev + pos, feats, cam_ref, cam_valid))
+        if feats is not None:
+            bev = self.norm2(bev + self._spatial(bev + pos, feats, cam_ref, cam_valid))
         if self.prior is not None and prior is not None:
             bev = self.prior(bev, pos, *prior)
         return self.norm3(bev + self.ffn(bev))
@@ -131,17 +132,22 @@ class BEVEncoder(nn.Module):
         return ref, valid & cam_mask[:, :, None, None]
 
     def forward(
-        self, feats: list[Tensor], K: Tensor, ego_SE3_cam: Tensor, cam_mask: Tensor, prior: tuple[Tensor, Tensor] | None
+        self,
+        feats: list[Tensor] | None,
+        K: Tensor,
+        ego_SE3_cam: Tensor,
+        cam_mask: Tensor,
+        prior: tuple[Tensor, Tensor] | None,
     ) -> Tensor:
         """Encode.
 
         Args:
-            feats: per FPN level `(B·N, D, H_l, W_l)` camera features.
+            feats: per FPN level `(B·N, D, H_l, W_l)` camera features; None for the no-image control.
             K: `(B, N, 3, 3)`; ego_SE3_cam: `(B, N, 4, 4)`; cam_mask: `(B, N)` cameras present.
             prior: `(tokens (B, M+1, D), valid (B, M+1))` or None.
         """
         b = K.shape[0]
-        cam_ref, cam_valid = self.camera_references(K, ego_SE3_cam, cam_mask)
+        cam_ref, cam_valid = self.camera_references(K, ego_SE3_cam, cam_mask) if feats is not None else (None, None)
         bev = self.queries[None].expand(b, -1, -1)
         pos = self.pos[None].expand(b, -1, -1)
         bev_ref = bev_location(self.cells, self.config)[None, :, None, :]

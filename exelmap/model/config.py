@@ -50,6 +50,9 @@ class ModelConfig:
         num_points: points per polyline.
         num_classes: element classes (lane, ped_crossing).
         num_boundary_types: boundary types (none, solid, dashed).
+        images: False builds the no-image control: the same network without its camera branch (no backbone, no
+            spatial cross-attention; the BEV queries see only themselves and the prior), trained and run on the
+            same data, so its results are what the stale map alone gives.
         prior_mode: "cross_attention" (ExelMap), "queries" (prior elements initialise decoder queries, as
             Mind-the-Map / M3TR), or "none" (a prior-less LaneSegNet-like model).
         double_cross_attention: prior cross-attention in the decoder too (ExelMap); else only in the BEV
@@ -90,6 +93,7 @@ class ModelConfig:
     num_points: int = 10
     num_classes: int = 2
     num_boundary_types: int = len(BOUNDARY_TYPES)
+    images: bool = True
     prior_mode: PriorMode = "cross_attention"
     double_cross_attention: bool = True
     prior_layers: int = 6

@@ -72,12 +72,16 @@ class FrameDataset(Dataset):
         config: the model config (image size, number of points, prior cap, field of view).
         image_root: folder the cameras' `image_path`s are relative to; default: each log's `prepare --root`.
         logs: only these logs (default all).
-        load_images: decode camera images (False: map-only samples, e.g. for benchmarks).
+        load_images: decode camera images (False: map-only samples, e.g. for benchmarks; never for a model
+            config without images, the no-image control).
         skip_missing: drop frames whose images are missing, and those of logs without images (both counted in
             `skipped`), instead of raising.
         augment: `(drop, fake, undo)` chances of online prior changes (`exelmap.model.augment`), for training
             only; the draws come from `(seed, epoch, frame)`, with `epoch` set by the training loop.
         seed: seed of the online prior changes and of the fake candidates (`FAKES_PER_LOG` per log).
+        images_from: "frame", or "other_log": each frame gets the cameras (images, K, poses) of the frame at the
+            same place in the next log (a control: a model that uses the images it is given loses what it
+            learnt from them).
     """
 
     def __init__(
@@ -90,7 +94,11 @@ class FrameDataset(Dataset):
         skip_missing: bool = False,
         augment: tuple[float, float, float] = (0.0, 0.0, 0.0),
         seed: int = 0,
+        images_from: str = "frame",
     ) -> None:
+        if images_from not in ("frame", "other_log"):
+            raise UsageError(f"images_from must be frame or other_log, got {images_from!r}")
+        load_images = load_images and config.images
         self.config = config
         self.augment, self.seed, self.epoch = augment, seed, 0
         self.pairs = PairsDataset(pairs)
@@ -132,8 +140,11 @@ class FrameDataset(Dataset):
         self.fakes = self._fake_candidates(logs or self.pairs.log_ids()) if augment[1] > 0 else None
         self.skipped = 0
         self.skipped_logs: list[str] = []
+        self.image_frame = np.arange(len(keys))  # frame whose cameras frame f is given
         if load_images:
             self._check_images(skip_missing)
+            if images_from == "other_log":
+                self.image_frame = self._other_log_frames()
 
     def _fake_candidates(self, log_ids: list[str]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
         """Per frame, the fake crossings the online changes may add: `(F + 1,)` offsets into `(K, 3, P, 3)`
@@ -214,6 +225,22 @@ class FrameDataset(Dataset):
         self.skipped_logs = sorted(imageless)
         self.index = np.asarray(keep, dtype=np.int64)
 
+    def _other_log_frames(self) -> NDArray[np.int64]:
+        """Per frame, the frame with images at the same place (clipped) in the next log of the loaded frames."""
+        image_frame = np.arange(len(self.keys))
+        logs = [k[0] for k in self.keys]
+        by_log: dict[str, list[int]] = {}
+        for f in self.index.tolist():
+            by_log.setdefault(logs[f], []).append(f)
+        names = list(by_log)
+        if len(names) < 2:
+            raise UsageError("images from another log need at least two logs with images")
+        for i, name in enumerate(names):
+            other = by_log[names[(i + 1) % len(names)]]
+            for j, f in enumerate(by_log[name]):
+                image_frame[f] = other[min(j, len(other) - 1)]
+        return image_frame
+
     def __len__(self) -> int:
         return len(self.index) if self.load_images else len(self.keys)
 
@@ -273,7 +300,8 @@ class FrameDataset(Dataset):
             if cfg.selected_queries == 0
             else torch.from_numpy(bev_cell_targets(maps.target_points[painted], maps.target_kind[painted], cfg)),
         )
-        cams = self.cameras[f]
+        source = int(self.image_frame[f])
+        cams = self.cameras[source]
         K = np.asarray([c["K"] for c in cams], np.float32).reshape(-1, 3, 3)
         pose = np.asarray([c["ego_SE3_cam"] for c in cams], np.float32).reshape(-1, 4, 4)
         images = None
@@ -281,7 +309,7 @@ class FrameDataset(Dataset):
             h, w = cfg.image_size
             imgs = []
             for k, c in enumerate(cams):
-                img = _read_image(self.image_roots[f] / c["image_path"], self.keys[f][0])
+                img = _read_image(self.image_roots[source] / c["image_path"], self.keys[source][0])
                 # K is for the calibrated image size; the image is resized to the model's size.
                 scale = np.array([[w / c["width"], 0, 0], [0, h / c["height"], 0], [0, 0, 1]], np.float32)
                 K[k] = scale @ K[k]

@@ -65,13 +65,13 @@ class ExelMap(nn.Module):
         super().__init__()
         config.validate()
         self.config = config
-        self.backbone = Backbone(config)
+        self.backbone = Backbone(config) if config.images else None
         self.bev_encoder = BEVEncoder(config)
         self.prior_encoder = PriorEncoder(config) if config.prior_mode != "none" else None
         self.decoder = MapDecoder(config)
 
     def forward(self, inputs: ModelInputs) -> list[dict[str, Tensor]]:
-        feats = self.backbone(inputs.images.flatten(0, 1))
+        feats = self.backbone(inputs.images.flatten(0, 1)) if self.backbone is not None else None
         prior = None
         if self.prior_encoder is not None:
             prior = self.prior_encoder(inputs.prior_points, inputs.prior_types, inputs.prior_mask)
@@ -84,6 +84,8 @@ def build_model(config: ModelConfig, backbone_weights: Path | None = None) -> Ex
     """The network for `config`, with a torchvision ResNet state dict loaded into the backbone if given."""
     model = ExelMap(config)
     if backbone_weights is not None:
+        if model.backbone is None:
+            raise UsageError("--backbone-weights: the no-image control (images = false) has no backbone")
         model.backbone.load_resnet_weights(backbone_weights)
     return model
 

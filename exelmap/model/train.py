@@ -343,7 +343,13 @@ def _train(
     if rank == 0:
         for note in dataset.notes():
             tqdm.write(f"warning: {note}", file=sys.stderr)
-    if rank == 0 and checkpoint is None and backbone_weights is None and model_config.backbone != "tiny":
+    if (
+        rank == 0
+        and checkpoint is None
+        and backbone_weights is None
+        and model_config.backbone != "tiny"
+        and model_config.images
+    ):
         tqdm.write(
             f"warning: the {model_config.backbone} backbone starts from random weights, with its first stage and its "
             "BatchNorm frozen (as in LaneSegNet and the paper, which start from ImageNet weights): give a torchvision "
@@ -351,7 +357,7 @@ def _train(
             file=sys.stderr,
         )
     model = build_model(model_config, backbone_weights if checkpoint is None else None).to(device)
-    backbone = [p for p in model.backbone.parameters() if p.requires_grad]
+    backbone = [p for p in model.backbone.parameters() if p.requires_grad] if model.backbone is not None else []
     others = [p for n, p in model.named_parameters() if p.requires_grad and not n.startswith("backbone.")]
     optimizer = torch.optim.AdamW(
         [{"params": backbone, "lr": config.lr * config.backbone_lr_mult}, {"params": others, "lr": config.lr}],
@@ -506,16 +512,19 @@ def predict(
     skip_missing: bool = False,
     progress: bool = True,
     threads: int = 0,
+    images_from: str = "frame",
 ) -> int:
     """`exelmap predict`: write the model's predictions for every frame of `pairs`; returns frames predicted.
 
-    Frames dropped for missing images (with `skip_missing`) get no row: evaluate reports them.
+    Frames dropped for missing images (with `skip_missing`) get no row: evaluate reports them. `images_from`
+    "other_log" is a control: each frame gets the cameras of the frame at its place in the next log
+    (`FrameDataset`).
     """
     check_predictions_out(out, [pairs])
     configure_threads(threads)
     model, _ = load_model(checkpoint)
     model.to(_device())
-    dataset = FrameDataset(pairs, model.config, image_root, skip_missing=skip_missing)
+    dataset = FrameDataset(pairs, model.config, image_root, skip_missing=skip_missing, images_from=images_from)
     for note in dataset.notes():
         tqdm.write(f"warning: {note}", file=sys.stderr)
     keys, parts = [], []

@@ -7,10 +7,10 @@
 3. `synth propose` (crossing proposals, accepted as if reviewed) and `synth` (random crossing deletions plus the
    proposals as manual insertions) for train and val; `synth tbv` for the test logs' real changes;
 4. `train` the `tiny` network on train with online prior changes (`DEMO_TRAINING`), by default with the prior
-   elements as decoder queries and two-stage query selection (`DEMO_MODEL_OVERRIDES`): within a few CPU minutes
-   this variant learns deletion detection on held-out towns, while ExelMap's cross-attention variant
-   (`model_overrides={}`) does not yet (docs/benchmarks.md);
-5. `predict` on val and test, and the pass-through baseline;
+   elements as decoder queries and two-stage query selection (`DEMO_MODEL_OVERRIDES`), and beside it, in a
+   second process, the same network without its camera branch (`images=False`): the no-image control;
+5. `predict` on val and test with both, with the model given the cameras of another log (the image-swap
+   control), and the pass-through baseline;
 6. `evaluate` both against val's and test's labels;
 7. `show` a few frames with changes (cameras, prior, change map and updated map, ground truth and prediction).
 
@@ -20,6 +20,9 @@
 from __future__ import annotations
 
 import json
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -29,8 +32,9 @@ from tqdm import tqdm
 from exelmap.data.prepare import PrepareConfig, PrepareSummary, prepare
 from exelmap.eval.baselines import write_passthrough
 from exelmap.eval.evaluate import Report, evaluate, pick
-from exelmap.model.config import PRESETS
+from exelmap.model.config import PRESETS, ModelConfig
 from exelmap.model.train import TrainConfig, TrainResult, predict, train
+from exelmap.parallel import die_with_parent
 from exelmap.synth.pairs import SynthConfig, SynthSummary, synthesize, synthesize_tbv
 from exelmap.synth.propose import propose
 from exelmap.world.town import WorldConfig, generate_log
@@ -44,6 +48,7 @@ class DemoSummary:
     prepare: dict[str, PrepareSummary] = field(default_factory=dict)
     synth: dict[str, SynthSummary] = field(default_factory=dict)
     training: TrainResult | None = None
+    control: TrainResult | None = None
     reports: dict[str, Report] = field(default_factory=dict)
     pictures: list[Path] = field(default_factory=list)
 
@@ -157,29 +162,60 @@ def run_demo(
     if no_train or not images:
         return summary
     overrides = DEMO_MODEL_OVERRIDES if model_overrides is None else model_overrides
-    summary.training = train(
-        out / "pairs" / "train",
-        out / "run",
-        replace(PRESETS["tiny"], **overrides),
-        replace(DEMO_TRAINING, steps=train_steps, seed=seed, checkpoint_every=max(100, train_steps // 5)),
-        progress=progress,
-    )
+    model = replace(PRESETS["tiny"], **overrides)
+    training = replace(DEMO_TRAINING, steps=train_steps, seed=seed, checkpoint_every=max(100, train_steps // 5))
+    runs = {RUNS["model"]: model, RUNS["no-image model"]: replace(model, images=False)}
+    summary.training, summary.control = train_side_by_side(out / "pairs" / "train", out, runs, training, progress)
     for split in ("val", "test"):
         if not sizes[split]:
             continue
         pairs = out / "pairs" / split
-        model_preds = out / "predictions" / f"{split}_model.parquet"
-        baseline_preds = out / "predictions" / f"{split}_passthrough.parquet"
-        predict(out / "run" / "model.pt", pairs, model_preds, batch_size=4, progress=progress)
-        write_passthrough(pairs, baseline_preds)
-        summary.reports[f"{split}/model"] = evaluate(
-            pairs, model_preds, out / "reports" / split / "model", progress=progress
+        preds = {who: out / "predictions" / f"{split}_{who.replace(' ', '_')}.parquet" for who in PREDICTIONS}
+        predict(out / RUNS["model"] / "model.pt", pairs, preds["model"], batch_size=4, progress=progress)
+        predict(
+            out / RUNS["no-image model"] / "model.pt", pairs, preds["no-image model"], batch_size=4, progress=progress
         )
-        summary.reports[f"{split}/passthrough"] = evaluate(
-            pairs, baseline_preds, out / "reports" / split / "passthrough", progress=progress
-        )
-        summary.pictures += _pictures(pairs, model_preds, out / "pictures" / split)
+        if sizes[split] > 1:  # the image-swap control needs another log
+            swapped = preds["model, other log's images"]
+            predict(
+                out / RUNS["model"] / "model.pt",
+                pairs,
+                swapped,
+                batch_size=4,
+                progress=progress,
+                images_from="other_log",
+            )
+        else:
+            del preds["model, other log's images"]
+        write_passthrough(pairs, preds["passthrough"])
+        for who, path in preds.items():
+            folder = out / "reports" / split / who.replace(" ", "_").replace(",", "").replace("'", "")
+            summary.reports[f"{split}/{who}"] = evaluate(pairs, path, folder, progress=progress)
+        summary.pictures += _pictures(pairs, preds["model"], out / "pictures" / split)
     return summary
+
+
+RUNS = {"model": "run", "no-image model": "run_no_images"}
+"""Run folder of the demo's model and of its no-image control."""
+PREDICTIONS = ("model", "no-image model", "model, other log's images", "passthrough")
+"""The predictions each evaluation set is scored on: the model, its two controls (one trained without images, one
+run on the cameras of another log), and the stale map passed through."""
+
+
+def train_side_by_side(
+    pairs: Path, out: Path, runs: dict[str, ModelConfig], training: TrainConfig, progress: bool
+) -> list[TrainResult]:
+    """Train each model config into `out / run` in its own process with one thread (two runs on two cores take as
+    long as one); the first shows its progress. Returns the results in the order of `runs`."""
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(
+        len(runs), mp_context=context, initializer=die_with_parent, initargs=(os.getpid(),)
+    ) as pool:
+        futures = [
+            pool.submit(train, pairs, out / run, config, training, progress=progress and i == 0, threads=1)
+            for i, (run, config) in enumerate(runs.items())
+        ]
+        return [f.result() for f in futures]
 
 
 def _pictures(pairs: Path, predictions: Path, out: Path, count: int = 3) -> list[Path]:

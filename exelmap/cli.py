@@ -307,6 +307,7 @@ def train(
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Train the ExelMap network on stale/current pairs (multi-GPU: torchrun --nproc_per_node N -m exelmap train)."""
+    from exelmap.eval.evaluate import validation_scores
     from exelmap.model.train import TRAIN_PRESETS
     from exelmap.model.train import train as run
 
@@ -336,6 +337,7 @@ def train(
         config,
         image_root=image_root,
         val_pairs=val,
+        scorer=validation_scores if val is not None else None,
         resume=resume,
         backbone_weights=backbone_weights,
         progress=not quiet,

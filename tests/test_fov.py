@@ -91,3 +91,29 @@ def test_nothing_in_view_gives_empty_frames() -> None:
     _, c = crop([straight_lane(1, 500, 600)], [pose(0, 0), pose(10, 0)])
     assert len(c) == 0 and c.frame_offsets.tolist() == [0, 0, 0]
     assert c.centerline.shape == (0, 10, 3)
+
+
+def test_crossings_are_oriented_canonically_in_every_frame() -> None:
+    """LaneSegNet's orientation: a crossing piece's centerline direction lies in (-45°, 135°] in the ego frame,
+    `left` stays on its left, and the points are those of the map's crossing; lanes keep their driving direction."""
+    from exelmap.synth.changes import polygon_crossing
+
+    crossing = polygon_crossing(np.array([[10.0, -6, 0], [10, 6, 0], [13, 6, 0], [13, -6, 0]]), 5)
+    poses = [pose(0, 0, yaw) for yaw in np.deg2rad(np.arange(0, 360, 15))]
+    c = crop_to_fov(crossing, np.stack(poses), 25.0, 25.0, 10, 1.0)
+    assert len(c) == len(poses)
+    d = c.centerline[:, -1, :2] - c.centerline[:, 0, :2]
+    angle = np.degrees(np.arctan2(d[:, 1], d[:, 0]))
+    assert np.all((angle > -45 - 1e-9) & (angle <= 135 + 1e-9)), angle
+    across = c.left.mean(1)[:, :2] - c.right.mean(1)[:, :2]  # left edge minus right edge
+    assert np.all(d[:, 0] * across[:, 1] - d[:, 1] * across[:, 0] > 0)  # left is on the left
+    assert np.allclose(c.left + c.right, 2 * c.centerline)
+    for k, p in enumerate(poses):  # the same four corners in every frame
+        city = np.concatenate([c.left[k], c.right[k]])[:, :2] @ p[:2, :2].T + p[:2, 3]
+        assert np.allclose(np.sort(city[[0, 9, 10, 19]], axis=0), np.sort(crossing_corners(), axis=0), atol=1e-6)
+    _, lane = crop([straight_lane(1, -10, 10)], [pose(0, 0, np.pi)])
+    assert lane.centerline[0, 0, 0] > lane.centerline[0, -1, 0]  # a lane is never reversed
+
+
+def crossing_corners() -> np.ndarray:
+    return np.array([[10.0, -6], [10, 6], [13, 6], [13, -6]])

@@ -78,12 +78,13 @@ def check_outputs(outputs: list[dict], cfg: ModelConfig, b: int) -> None:
         "topology": (b, q, q),
         "insert": (b, q),
         "delete": (b, q),
+        "valid": (b, q),
     }
     if cfg.selected_queries:
         assert tuple(outputs[0]["cells"].shape) == (b, cfg.bev_h * cfg.bev_w, cfg.num_classes)
     for out in outputs:
         assert {k: tuple(v.shape) for k, v in out.items() if k != "cells"} == shapes
-        assert all(torch.isfinite(v).all() for v in out.values())
+        assert all(torch.isfinite(v.float()).all() for v in out.values())
     c, left, right = outputs[-1]["points"].unbind(2)
     assert torch.allclose(left + right, 2 * c, atol=1e-4)  # left = c + o, right = c − o
 
@@ -158,6 +159,43 @@ def test_empty_prior_and_ablations_run() -> None:
     single = build_model(replace(TINY, double_cross_attention=False))
     assert all(layer.prior is None for layer in single.decoder.layers)
     assert all(layer.prior is not None for layer in single.bev_encoder.layers)
+
+
+def test_the_no_image_control_has_no_camera_branch() -> None:
+    torch.manual_seed(0)
+    cfg = replace(TINY, images=False, prior_mode="queries", num_queries=40, selected_queries=10)
+    model = build_model(cfg).eval()
+    assert model.backbone is None
+    x = inputs(cfg, b=1, m=4)
+    with torch.no_grad():
+        first = model(x)
+        x.images = torch.randn_like(x.images) * 5  # other images: the same output
+        second = model(x)
+    check_outputs(first, cfg, 1)
+    assert all(torch.equal(a[k], b[k]) for a, b in zip(first, second, strict=True) for k in a)
+    with pytest.raises(UsageError, match="no backbone"):
+        build_model(cfg, Path("weights.pth"))
+
+
+def test_padding_queries_are_never_matched() -> None:
+    """A target matched to a padding slot (logit -10⁴) gave class-loss spikes of hundreds; such slots are left
+    out of the matching, and targets beyond the valid queries stay unmatched."""
+    torch.manual_seed(0)
+    cfg = replace(TINY, prior_mode="queries", num_queries=40, selected_queries=10)
+    t = targets(b=1, t=4)[0]
+    logits = torch.randn(6, 2)
+    points = t.points[[0, 1, 2, 3, 0, 1]].clone()  # slots 0-3 sit exactly on the targets
+    valid = torch.tensor([False, True, False, True, True, True])
+    rows, cols = match(logits, points, t, cfg, valid)
+    assert valid[rows].all() and len(rows) == 4
+    few = torch.tensor([False, True, False, False, False, False])
+    rows, cols = match(logits, points, t, cfg, few)
+    assert rows.tolist() == [1] and cols.tolist() == [1]
+    model = build_model(cfg)
+    outputs = model(inputs(cfg, b=1, m=3))
+    assert outputs[-1]["valid"].sum() == 3 + cfg.num_queries - cfg.max_prior_elements
+    _, terms = total_loss(outputs, [targets(b=1, t=4)[0]], cfg)
+    assert terms["cls"] < 50
 
 
 def test_bev_cell_targets_cover_the_elements() -> None:

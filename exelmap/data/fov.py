@@ -9,6 +9,11 @@ segments that cross the box with both ends outside are kept too. An element that
 gives separate pieces; pieces whose 2D centerline is shorter than `min_length` are dropped. Each piece is then
 resampled to `num_points` points per polyline at equal 2D arc length.
 
+Crossing pieces are then oriented canonically in the ego frame, as LaneSegNet orients them (`ped2lane_segment`):
+the direction from the centerline's first point to its last lies in (−45°, 135°]; a piece pointing the other way is
+reversed (and its edges swapped, so that `left` stays the edge on the left). A crossing has no driving direction,
+so without this the same paint comes with either of two point orders, and a regression target flips between them.
+
 All frames of a log are processed in one batch of array operations: candidate (frame, element) pairs from a
 bounding-box test, then transform, clip and resample over all pairs at once.
 """
@@ -18,8 +23,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
-from exelmap.data.elements import MapElements
+from exelmap.data.elements import PED_CROSSING, MapElements
 from exelmap.data.geometry import (
     FloatArray,
     IntArray,
@@ -145,6 +151,7 @@ def crop_to_fov(
 
     piece_pair = rung_pair[step[starts_piece]][long_enough]
     frame_counts = np.bincount(pair_frame[piece_pair], minlength=num_frames)
+    orient_crossings(resampled, elements.kind[pair_element[piece_pair]] == PED_CROSSING)
     return FrameCrops(
         frame_offsets=np.concatenate([[0], np.cumsum(frame_counts)]).astype(np.int64),
         element_index=pair_element[piece_pair].astype(np.int64),
@@ -152,3 +159,14 @@ def crop_to_fov(
         left=resampled[1],
         right=resampled[2],
     )
+
+
+def orient_crossings(polylines: FloatArray, is_crossing: NDArray[np.bool_]) -> None:
+    """Orient the crossings among `(3, M, P, 3)` ego-frame (centerline, left, right) pieces canonically, in place:
+    centerline direction within (−45°, 135°] (module docstring)."""
+    d = polylines[0, :, -1, :2] - polylines[0, :, 0, :2]
+    angle = np.arctan2(d[:, 1], d[:, 0])
+    flip = is_crossing & ~((angle > -np.pi / 4) & (angle <= 3 * np.pi / 4))
+    if flip.any():
+        center, left, right = (polylines[k, flip, ::-1].copy() for k in range(3))
+        polylines[0, flip], polylines[1, flip], polylines[2, flip] = center, right, left

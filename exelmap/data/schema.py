@@ -23,7 +23,8 @@ from exelmap.data.fov import FrameCrops
 from exelmap.data.outputs import file_sha256, temporary_path
 from exelmap.errors import DataError
 
-SCHEMA_VERSION = "1.1"  # 1.1: page checksums, `exelmap.num_rows`, shard hashes and input fingerprints
+SCHEMA_VERSION = "1.2"  # 1.1: page checksums, `exelmap.num_rows`, shard hashes and input fingerprints;
+# 1.2: crossings oriented canonically in each frame (`exelmap.data.fov`)
 META_PREFIX = "exelmap."
 
 

@@ -281,3 +281,19 @@ def format_report(report: Report) -> str:
                 )
             lines.append(f"| {change} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def headline(rows: list[dict[str, Any]]) -> dict[str, float | None]:
+    """The report rows most worth a glance: SF accuracies at ε = 0.3 and the updated-map APs."""
+    out: dict[str, float | None] = {}
+    for r in rows:
+        if r["strategy"] in ("a", "c") and r["epsilon"] == 0.3:
+            out[f"{r['strategy']}_{r['change']}_macc"] = r["metrics"]["macc"]
+        if r["strategy"] == "i":
+            out[f"i_ap_{r['object']}"] = r["metrics"]["ap"]
+    return out
+
+
+def validation_scores(pairs: Path, predictions: Path, out: Path) -> dict[str, float | None]:
+    """The training loop's scorer (`exelmap.model.train.Scorer`): evaluate into `out`, return the `headline`."""
+    return headline(evaluate(pairs, predictions, out, progress=False).rows)

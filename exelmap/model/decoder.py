@@ -145,7 +145,8 @@ class MapDecoder(nn.Module):
 
         Returns:
             One dict per layer: `logits (B, Q, C)`, `points (B, Q, 3, P, 3)` (centerline, left, right; metres),
-            `types (B, Q, 2, T)`, `topology (B, Q, Q)`, `insert (B, Q)`, `delete (B, Q)`; with
+            `types (B, Q, 2, T)`, `topology (B, Q, Q)`, `insert (B, Q)`, `delete (B, Q)`, `valid (B, Q)` (false for
+            the padding slots, which are never matched to a target); with
             `selected_queries` the first also holds the BEV cell logits `cells (B, bev_h · bev_w, C)`.
         """
         cfg = self.config
@@ -174,6 +175,7 @@ class MapDecoder(nn.Module):
             padding = torch.zeros(b, cfg.num_queries, dtype=torch.bool, device=bev.device)
             padding[:, : cfg.max_prior_elements] = True
             padding[:, : prior_mask.shape[1]] = ~prior_mask
+        valid = torch.ones(b, cfg.num_queries, dtype=torch.bool, device=bev.device) if padding is None else ~padding
         outputs = []
         for layer, heads in zip(self.layers, self.heads, strict=True):
             ref = self._boundary_refs(center, offset)
@@ -190,6 +192,7 @@ class MapDecoder(nn.Module):
                     "topology": heads.topo_src(x) @ heads.topo_dst(x).transpose(1, 2) / cfg.dim**0.5,
                     "insert": heads.insert(x)[..., 0],
                     "delete": heads.delete(x)[..., 0],
+                    "valid": valid,
                 }
             )
             offset = offset.detach()

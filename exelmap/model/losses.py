@@ -63,9 +63,16 @@ def sigmoid_focal(logits: Tensor, targets: Tensor, alpha: float, gamma: float) -
     return loss * (alpha * targets + (1 - alpha) * (1 - targets))
 
 
-def match(logits: Tensor, points: Tensor, target: Target, config: ModelConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Hungarian matching of one sample's queries to its targets: `(query indices, target indices)`."""
-    if len(target.kind) == 0:
+def match(
+    logits: Tensor, points: Tensor, target: Target, config: ModelConfig, valid: Tensor | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Hungarian matching of one sample's queries to its targets: `(query indices, target indices)`.
+
+    Queries not `valid` `(Q,)` (padding slots, whose class logits are -10⁴) are never matched: a target matched to
+    one would put a focal loss of thousands on a logit that cannot move. Targets beyond the valid queries stay
+    unmatched.
+    """
+    if len(target.kind) == 0 or (valid is not None and not bool(valid.any())):
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     with torch.no_grad():
         p = logits.float().sigmoid()[:, target.kind]  # (Q, T)
@@ -75,7 +82,12 @@ def match(logits: Tensor, points: Tensor, target: Target, config: ModelConfig) -
         reg = torch.cdist(points.float().flatten(1), target.points.float().flatten(1), p=1)
         cost = config.match_cls * (pos - neg) + config.match_reg * reg
         cost = torch.nan_to_num(cost, nan=1e6, posinf=1e6, neginf=-1e6).clamp(-1e6, 1e6)
+        if valid is not None:
+            index = torch.nonzero(valid)[:, 0]
+            cost = cost[index]
     rows, cols = linear_sum_assignment(cost.cpu().numpy())
+    if valid is not None:
+        rows = index.cpu().numpy()[rows]
     return rows.astype(np.int64), cols.astype(np.int64)
 
 
@@ -90,7 +102,7 @@ def layer_losses(out: dict[str, Tensor], targets: list[Target], config: ModelCon
     reg, types, topo = [], [], []
     num_matched = 0
     for i, t in enumerate(targets):
-        rows, cols = match(out["logits"][i], out["points"][i], t, cfg)
+        rows, cols = match(out["logits"][i], out["points"][i], t, cfg, out["valid"][i] if "valid" in out else None)
         if len(rows) == 0:
             continue
         r, k = torch.as_tensor(rows, device=device), torch.as_tensor(cols, device=device)

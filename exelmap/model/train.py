@@ -21,7 +21,7 @@ import os
 import random
 import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -48,6 +48,10 @@ from exelmap.model.network import (
     read_checkpoint,
     save_model,
 )
+
+Scorer = Callable[[Path, Path, Path], dict[str, float | None]]
+"""`(pairs, predictions.parquet, report folder) -> headline metrics`: how validation is scored
+(`exelmap.eval.evaluate.validation_scores`)."""
 
 
 @dataclass(frozen=True)
@@ -257,6 +261,7 @@ def train(
     config: TrainConfig | None = None,
     image_root: Path | None = None,
     val_pairs: Path | None = None,
+    scorer: Scorer | None = None,
     resume: bool = False,
     backbone_weights: Path | None = None,
     progress: bool = True,
@@ -273,7 +278,9 @@ def train(
         model_config: the network (a preset, possibly with overrides).
         config: optimisation settings.
         image_root: where image paths are relative to (default: the prepared dataset's root).
-        val_pairs: pairs to validate on with the evaluate metrics.
+        val_pairs: pairs to validate on, every `config.val_every` steps and at the end.
+        scorer: scores the validation predictions (`exelmap.eval.evaluate.validation_scores`); needed with
+            `val_pairs`. Passed in, so that the model package does not depend on the evaluation.
         resume: continue from `out/checkpoints/last.pt`.
         backbone_weights: a torchvision ResNet state dict for the backbone (fresh runs only).
         progress: show a progress bar.
@@ -286,17 +293,23 @@ def train(
     """
     config = config or TrainConfig()
     config.validate()
+    if val_pairs is not None and scorer is None:
+        raise UsageError("validation pairs need a scorer (exelmap.eval.evaluate.validation_scores)")
     configure_threads(threads)
     if backbone_weights is not None and model_config.backbone == "tiny":
         raise UsageError("--backbone-weights: the tiny backbone has no torchvision weights (use a resnet preset)")
     rank, _ = _world()
     out = Path(out)
     if rank != 0:
-        return _train(pairs, out, model_config, config, image_root, val_pairs, resume, backbone_weights, progress)
+        return _train(
+            pairs, out, model_config, config, image_root, (val_pairs, scorer), resume, backbone_weights, progress
+        )
     check_output_folder(out, None, RUN_NAMES, inputs=[pairs, val_pairs, image_root, backbone_weights])
     with writer_lock(out):
         remove_own_temporaries(out, ("", "checkpoints"))  # a checkpoint a killed run did not finish
-        return _train(pairs, out, model_config, config, image_root, val_pairs, resume, backbone_weights, progress)
+        return _train(
+            pairs, out, model_config, config, image_root, (val_pairs, scorer), resume, backbone_weights, progress
+        )
 
 
 def _train(
@@ -305,12 +318,13 @@ def _train(
     model_config: ModelConfig,
     config: TrainConfig,
     image_root: Path | None,
-    val_pairs: Path | None,
+    validation_data: tuple[Path | None, Scorer | None],
     resume: bool,
     backbone_weights: Path | None,
     progress: bool,
 ) -> TrainResult:
     drop, fake, undo = config.augment_drop, config.augment_fake, config.augment_undo
+    val_pairs, scorer = validation_data
     rank, world = _world()
     device = _device()
     out = Path(out)
@@ -464,7 +478,8 @@ def _train(
                 and rank == 0
                 and ((config.val_every and step % config.val_every == 0) or step == total)
             ):
-                validation = validate(model, val_pairs, out, step, image_root, config.skip_missing)
+                folder = out / "validation" / f"step_{step}"
+                validation = validate(model, val_pairs, folder, image_root, config.skip_missing, scorer)
                 log.write({"step": step, **{f"val/{k}": v for k, v in validation.items()}})
                 net.train()
             if step >= total:
@@ -539,11 +554,9 @@ def predict(
 
 
 def validate(
-    model: ExelMap, pairs: Path, run: Path, step: int, image_root: Path | None, skip_missing: bool
+    model: ExelMap, pairs: Path, out: Path, image_root: Path | None, skip_missing: bool, scorer: Scorer
 ) -> dict[str, float | None]:
-    """Predict on `pairs` and score with the evaluate strategies; returns the headline metrics."""
-    from exelmap.eval.evaluate import evaluate
-
+    """Predict on `pairs` and score with `scorer`, its report in `out`."""
     dataset = FrameDataset(pairs, model.config, image_root, skip_missing=skip_missing)
     keys, parts = [], []
     for k, e in predict_elements(model, dataset):
@@ -552,16 +565,4 @@ def validate(
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "predictions.parquet"
         write_predictions(path, keys, FrameElements.concatenate_frames(parts))
-        report = evaluate(pairs, path, run / "validation" / f"step_{step}", progress=False)
-    return headline(report.rows)
-
-
-def headline(rows: list[dict[str, Any]]) -> dict[str, float | None]:
-    """The report rows most worth a glance: SF accuracies at ε = 0.3 and the updated-map APs."""
-    out: dict[str, float | None] = {}
-    for r in rows:
-        if r["strategy"] in ("a", "c") and r["epsilon"] == 0.3:
-            out[f"{r['strategy']}_{r['change']}_macc"] = r["metrics"]["macc"]
-        if r["strategy"] == "i":
-            out[f"i_ap_{r['object']}"] = r["metrics"]["ap"]
-    return out
+        return scorer(pairs, path, out)

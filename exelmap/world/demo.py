@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from exelmap.data.prepare import PrepareConfig, PrepareSummary, prepare
 from exelmap.eval.baselines import write_passthrough
-from exelmap.eval.evaluate import Report, evaluate, pick
+from exelmap.eval.evaluate import Report, evaluate, pick, validation_scores
 from exelmap.model.config import PRESETS, ModelConfig
 from exelmap.model.train import TrainConfig, TrainResult, predict, train
 from exelmap.parallel import die_with_parent
@@ -203,7 +203,12 @@ run on the cameras of another log), and the stale map passed through."""
 
 
 def train_side_by_side(
-    pairs: Path, out: Path, runs: dict[str, ModelConfig], training: TrainConfig, progress: bool
+    pairs: Path,
+    out: Path,
+    runs: dict[str, ModelConfig],
+    training: TrainConfig,
+    progress: bool,
+    val_pairs: Path | None = None,
 ) -> list[TrainResult]:
     """Train each model config into `out / run` in its own process with one thread (two runs on two cores take as
     long as one); the first shows its progress. Returns the results in the order of `runs`."""
@@ -212,7 +217,17 @@ def train_side_by_side(
         len(runs), mp_context=context, initializer=die_with_parent, initargs=(os.getpid(),)
     ) as pool:
         futures = [
-            pool.submit(train, pairs, out / run, config, training, progress=progress and i == 0, threads=1)
+            pool.submit(
+                train,
+                pairs,
+                out / run,
+                config,
+                training,
+                val_pairs=val_pairs,
+                scorer=validation_scores if val_pairs is not None else None,
+                progress=progress and i == 0,
+                threads=1,
+            )
             for i, (run, config) in enumerate(runs.items())
         ]
         return [f.result() for f in futures]

@@ -47,6 +47,9 @@ _RIG: dict[str, tuple[float, tuple[int, int]]] = {
     "ring_rear_left": (153.0, (2048, 1550)),
     "ring_rear_right": (-153.0, (2048, 1550)),
 }
+# Height of the ego frame's origin (the rear axle) above the ground: 0.27–0.38 m in the real fixture logs (pose z
+# against the ground-height raster), so the road surface lies near z = -0.33 m in the ego frame, as in AV2.
+EGO_ABOVE_GROUND_M = 0.33
 # Camera axes (x right, y down, z forward) expressed in the ego frame (x forward, y left, z up), yaw 0.
 _EGO_R_CAM0 = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
@@ -365,7 +368,7 @@ class _Town:
         poses[:, 0, 0], poses[:, 0, 1] = np.cos(yaw), -np.sin(yaw)
         poses[:, 1, 0], poses[:, 1, 1] = np.sin(yaw), np.cos(yaw)
         poses[:, :2, 3] = xy
-        poses[:, 2, 3] = self.ground(xy)
+        poses[:, 2, 3] = self.ground(xy) + EGO_ABOVE_GROUND_M
         return times, poses
 
 
@@ -382,7 +385,7 @@ def rig_tables(rng: np.random.Generator) -> tuple[pa.Table, pa.Table]:
         rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
         ry = np.array([[np.cos(pitch), 0, np.sin(pitch)], [0, 1, 0], [-np.sin(pitch), 0, np.cos(pitch)]])
         rotation = rz @ ry @ _EGO_R_CAM0
-        position = np.array([1.3 * np.cos(yaw) + 0.3, 1.0 * np.sin(yaw), 1.9])
+        position = np.array([1.3 * np.cos(yaw) + 0.3, 1.0 * np.sin(yaw), 1.9 - EGO_ABOVE_GROUND_M])
         extr.append((*mat_to_quat(rotation).tolist(), *position.tolist()))
     intr_cols = ("fx_px", "fy_px", "cx_px", "cy_px", "k1", "k2", "k3", "height_px", "width_px")
     intrinsics = pa.table(

@@ -1,0 +1,97 @@
+"""Learning benchmark: validation metrics against training step, for each model variant beside its no-image control.
+
+On a demo world (`exelmap demo --no-train`, made here unless `--world` names one), each variant of the tiny network
+is trained with the demo's training settings, and beside it, in a second process, the same variant without its
+camera branch (`images=False`). Both are validated on the world's held-out val logs every `--val-every` steps
+(the evaluate strategies, `exelmap.model.train.validate`). Prints a markdown table and writes a PNG of
+SF mAcc (a), insertion and deletion mAcc (c) and updated-map crossing AP (i) against step.
+
+    python bench/learning_bench.py [--variants queries cross_attention] [--steps 3000] [--seeds 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from dataclasses import replace
+from datetime import date
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+from common import cpu_name
+
+from exelmap.model.config import PRESETS
+from exelmap.world.demo import DEMO_MODEL_OVERRIDES, DEMO_TRAINING, run_demo, train_side_by_side
+
+VARIANTS: dict[str, dict[str, object]] = {
+    "queries": dict(DEMO_MODEL_OVERRIDES),
+    "cross_attention": {"prior_mode": "cross_attention", "num_queries": 40, "selected_queries": 10},
+}
+METRICS = {
+    "val/a_all_macc": "(a) SF mAcc",
+    "val/c_insertion_macc": "(c) insertion mAcc",
+    "val/c_deletion_macc": "(c) deletion mAcc",
+    "val/i_ap_ped_crossing": "(i) AP crossing",
+}
+
+
+def validation_curve(run: Path) -> list[dict[str, float]]:
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    return [r for r in rows if any(k.startswith("val/") for k in r)]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--world", type=Path, help="a demo folder made with --no-train (default: made here)")
+    parser.add_argument("--out", type=Path, default=Path("learning_bench"))
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--set", nargs="*", default=[], help="KEY=JSON overrides for every variant")
+    parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--val-every", type=int, default=500)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    args = parser.parse_args()
+    extra = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+    with tempfile.TemporaryDirectory() as tmp:
+        world = args.world
+        if world is None:
+            world = Path(tmp) / "world"
+            run_demo(world, no_train=True, progress=False)
+        curves: dict[str, list[dict[str, float]]] = {}
+        for variant in args.variants:
+            for seed in args.seeds:
+                model = replace(PRESETS["tiny"], **{**VARIANTS[variant], **extra})
+                training = replace(
+                    DEMO_TRAINING, steps=args.steps, seed=seed, val_every=args.val_every, checkpoint_every=args.steps
+                )
+                runs = {f"{variant}_seed{seed}": model, f"{variant}_no_images_seed{seed}": replace(model, images=False)}
+                train_side_by_side(world / "pairs" / "train", args.out, runs, training, True, world / "pairs" / "val")
+                for name in runs:
+                    curves[name] = validation_curve(args.out / name)
+    print(f"\n{date.today()}, {cpu_name()}, {args.steps} steps, seeds {args.seeds}, overrides {extra or 'none'}\n")
+    print("| run | step | " + " | ".join(METRICS.values()) + " |")
+    print("|---|---|" + "---|" * len(METRICS))
+    for name, rows in curves.items():
+        for r in rows:
+            values = " | ".join("–" if r.get(k) is None else f"{100 * r[k]:.1f}" for k in METRICS)
+            print(f"| {name} | {r['step']} | {values} |")
+    fig, axes = plt.subplots(1, len(METRICS), figsize=(4 * len(METRICS), 3.4), constrained_layout=True)
+    for ax, (key, title) in zip(axes, METRICS.items(), strict=True):
+        for name, rows in curves.items():
+            style = "--" if "no_images" in name else "-"
+            ax.plot([r["step"] for r in rows], [100 * (r.get(key) or 0.0) for r in rows], style, label=name)
+        ax.set_title(title)
+        ax.set_xlabel("step")
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    args.out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out / "learning.png", dpi=110)
+    print(f"\n{args.out / 'learning.png'}")
+
+
+if __name__ == "__main__":
+    main()

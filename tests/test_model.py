@@ -194,8 +194,16 @@ def test_padding_queries_are_never_matched() -> None:
     model = build_model(cfg)
     outputs = model(inputs(cfg, b=1, m=3))
     assert outputs[-1]["valid"].sum() == 3 + cfg.num_queries - cfg.max_prior_elements
-    _, terms = total_loss(outputs, [targets(b=1, t=4)[0]], cfg)
-    assert terms["cls"] < 50
+    g = torch.Generator().manual_seed(1)
+    many = Target(
+        torch.randn(14, 3, 10, 3, generator=g) * 10,
+        torch.ones(14, dtype=torch.long),
+        torch.zeros(14, 2, dtype=torch.long),
+        torch.zeros(14, dtype=torch.long),
+    )  # 14 targets, 13 queries
+    assert float(layer_losses(outputs[-1], [many], cfg)["cls"]) < 10
+    unmasked = {k: v for k, v in outputs[-1].items() if k != "valid"}  # the matching before: a spike
+    assert float(layer_losses(unmasked, [many], cfg)["cls"]) > 500
 
 
 def test_bev_cell_targets_cover_the_elements() -> None:

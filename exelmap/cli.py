@@ -549,8 +549,9 @@ def demo(
         Path, typer.Option(help="Demo folder: logs/, dataset/, pairs/, run/, predictions/, reports/.")
     ] = Path("exelmap-demo"),
     logs: Annotated[
-        int, typer.Option(help="Generated AV2-layout logs (a quarter held out, an eighth with real changes).")
-    ] = 16,
+        int,
+        typer.Option(help="Generated AV2-layout logs: a third to train on, 2/15 held out, the rest with real changes."),
+    ] = 30,
     seed: Annotated[int, typer.Option(help="Seed of the whole demo (same seed, same output).")] = 0,
     steps: Annotated[int, typer.Option(help="Training steps of the tiny network.")] = 3000,
     no_train: Annotated[

@@ -113,27 +113,34 @@ def test_demo_command_runs_the_whole_pipeline(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_demo_model_beats_the_pass_through_prior(tmp_path: Path) -> None:
-    """Learning is shown, not assumed: the Quickstart's `exelmap demo` on its defaults, then its trained model
-    against the prior on the held-out logs (the demo runs once, here, in the slow tier).
+def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
+    """Learning is shown, not assumed: the Quickstart's `exelmap demo` on its defaults, then its trained model on
+    the held-out val logs against the pass-through prior and against both controls: the same network trained
+    without its camera branch, and the model given another log's cameras (the demo runs once, here, in the slow
+    tier).
 
-    Measured with the defaults (16 logs, 3000 steps, seed 0) in docs/benchmarks.md. The margins asserted leave room
-    for other machines' arithmetic.
+    Measured with the defaults (16 logs, 3000 steps, seed 0) in docs/benchmarks.md; the margins asserted leave
+    room for other machines' arithmetic.
     """
     out = tmp_path / "demo"
     done = subprocess.run(
         [sys.executable, "-m", "exelmap", "demo", "--out", str(out)], cwd=REPO, capture_output=True, text=True
     )
     assert done.returncode == 0, done.stderr[-2000:]
-    assert "| val | model |" in done.stdout and "| val | passthrough |" in done.stdout
-    model, prior = (
-        json.loads((out / "reports" / "val" / who / "report.json").read_text()) for who in ("model", "passthrough")
-    )
+    for who in ("model", "no-image model", "model, other log's images", "passthrough"):
+        assert f"| val | {who} |" in done.stdout
+    reports = {
+        who: json.loads((out / "reports" / "val" / who / "report.json").read_text())
+        for who in ("model", "no_image_model", "model_other_log_images", "passthrough")
+    }
 
-    def macc(report: dict, change: str) -> float:
-        (row,) = [r for r in report["rows"] if r["strategy"] in "ac" and r["change"] == change and r["epsilon"] == 0.3]
+    def macc(who: str, change: str) -> float:
+        rows = reports[who]["rows"]
+        (row,) = [r for r in rows if r["strategy"] in "ac" and r["change"] == change and r["epsilon"] == 0.3]
         return row["metrics"]["macc"]
 
-    assert macc(prior, "all") == 0.5
-    assert macc(model, "all") > 0.55
-    assert macc(model, "deletion") > 0.65
+    assert macc("passthrough", "all") == 0.5
+    assert macc("model", "all") >= macc("passthrough", "all") + 0.15
+    assert macc("model", "all") >= macc("no_image_model", "all") + 0.12
+    assert macc("model", "deletion") >= macc("no_image_model", "deletion") + 0.20
+    assert macc("model", "all") >= macc("model_other_log_images", "all") + 0.10

@@ -63,19 +63,53 @@ def frame_has(e: FrameElements, mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
     return np.bincount(e.frame_index()[mask], minlength=e.num_frames) > 0
 
 
-def accuracies(predicted: NDArray[np.bool_], truth: NDArray[np.bool_]) -> dict[str, float | int | None]:
+BOOTSTRAP_DRAWS = 2000
+
+
+def accuracies(
+    predicted: NDArray[np.bool_], truth: NDArray[np.bool_], unit_log: NDArray[np.int64] | None = None
+) -> dict[str, Any]:
     """Acc⁺ over truly changed units, Acc⁻ over truly unchanged units, mAcc their mean (None when undefined), and
-    the numbers of changed (`positives`) and unchanged (`negatives`) units they are taken over."""
+    the numbers of changed (`positives`) and unchanged (`negatives`) units they are taken over.
+
+    With `unit_log` (each unit's log), also `macc_ci95`: the 95 % percentile interval of mAcc over
+    `BOOTSTRAP_DRAWS` resamples of the logs (with replacement, seed 0), the logs being the independent units of a
+    drive; None with fewer than two logs or where mAcc is undefined.
+    """
     pos = float(np.mean(predicted[truth])) if truth.any() else None
     neg = float(np.mean(~predicted[~truth])) if (~truth).any() else None
     macc = None if pos is None or neg is None else (pos + neg) / 2
-    return {
+    out: dict[str, Any] = {
         "acc_pos": pos,
         "acc_neg": neg,
         "macc": macc,
         "positives": int(truth.sum()),
         "negatives": int((~truth).sum()),
     }
+    if unit_log is not None:
+        out["macc_ci95"] = None if macc is None else bootstrap_macc(predicted, truth, unit_log)
+    return out
+
+
+def bootstrap_macc(
+    predicted: NDArray[np.bool_], truth: NDArray[np.bool_], unit_log: NDArray[np.int64]
+) -> list[float] | None:
+    """95 % interval of mAcc with the logs resampled (see `accuracies`); resamples without a changed or an
+    unchanged unit are left out."""
+    logs, index = np.unique(unit_log, return_inverse=True)
+    if len(logs) < 2:
+        return None
+    n = len(logs)
+    per_log = np.stack(
+        [np.bincount(index, weights=w, minlength=n) for w in (truth & predicted, truth, ~truth & ~predicted, ~truth)]
+    )  # (4, logs): hits among changed, changed, hits among unchanged, unchanged
+    draws = np.random.default_rng(0).multinomial(n, np.full(n, 1.0 / n), size=BOOTSTRAP_DRAWS)  # (D, logs)
+    tp, p, tn, q = (draws @ per_log.T).T
+    ok = (p > 0) & (q > 0)
+    if not ok.any():
+        return None
+    macc = (tp[ok] / p[ok] + tn[ok] / q[ok]) / 2
+    return [float(v) for v in np.percentile(macc, [2.5, 97.5])]
 
 
 def localisation(
@@ -214,8 +248,9 @@ def all_strategies(
         truth = frame_has(target, _flags(target, change) if counted is None else _flags(target, change) & counted)
         for eps in config.epsilons:
             predicted = frame_has(pred, (pred.score >= eps) & _flags(pred, change))
-            rows.append(row(sf, "SF", change, None, eps, None, accuracies(predicted, truth)))
-            rows.append(row(mf, "MF", change, None, eps, None, accuracies(per_log(predicted), per_log(truth))))
+            rows.append(row(sf, "SF", change, None, eps, None, accuracies(predicted, truth, log_of_frame)))
+            logs = np.arange(num_logs)
+            rows.append(row(mf, "MF", change, None, eps, None, accuracies(per_log(predicted), per_log(truth), logs)))
     for change in CHANGE_TYPES:
         strategy = "e" if change == ALL else "f"
         for theta, metrics in localisation(target, pred, change, config.loc_epsilon, config.thetas, counted).items():

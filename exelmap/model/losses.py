@@ -126,9 +126,14 @@ def layer_losses(out: dict[str, Tensor], targets: list[Target], config: ModelCon
         "reg": cfg.w_reg * (torch.stack(reg).sum() if reg else zero) / norm,
         "types": cfg.w_type * (torch.stack(types).sum() if types else zero) / norm,
         "topology": cfg.w_topo * (torch.stack(topo).mean() if topo else zero + out["topology"].sum() * 0),
-        "insert": cfg.w_change * F.binary_cross_entropy_with_logits(out["insert"], ins_target, reduction="sum") / norm,
-        "delete": cfg.w_change * F.binary_cross_entropy_with_logits(out["delete"], del_target, reduction="sum") / norm,
+        "insert": cfg.w_change * _change_bce(out["insert"], ins_target, cfg.change_pos_weight) / norm,
+        "delete": cfg.w_change * _change_bce(out["delete"], del_target, cfg.change_pos_weight) / norm,
     }
+
+
+def _change_bce(logits: Tensor, target: Tensor, pos_weight: float) -> Tensor:
+    weight = logits.new_tensor(pos_weight)
+    return F.binary_cross_entropy_with_logits(logits, target, pos_weight=weight, reduction="sum")
 
 
 def total_loss(

@@ -58,39 +58,51 @@ class DemoSummary:
         return self.out / "pairs" / "val"
 
 
-DEMO_MODEL_OVERRIDES: dict[str, object] = {"prior_mode": "queries", "num_queries": 40, "selected_queries": 10}
+DEMO_MODEL_OVERRIDES: dict[str, object] = {
+    "prior_mode": "queries",
+    "num_queries": 40,
+    "selected_queries": 10,
+    "change_pos_weight": 2.0,
+}
 DEMO_TRAINING = TrainConfig(lr=1e-3, warmup_steps=100, augment_drop=0.2, augment_fake=0.1, augment_undo=0.5)
 
 
 def split_sizes(logs: int) -> dict[str, int]:
-    """Logs per split: a quarter held out for validation, an eighth with real changes for testing."""
+    """Logs per split: a third for training, 2/15 held out for validation, the rest (with real changes, one of each
+    kind per log: 32 changes on the default 30 logs) for testing."""
     if logs < 3:
         return {"train": 1, "val": logs - 1, "test": 0}
-    val, test = max(1, logs // 4), max(1, logs // 8)
-    return {"train": logs - val - test, "val": val, "test": test}
+    train, val = max(1, round(logs / 3)), max(1, round(logs * 2 / 15))
+    return {"train": train, "val": val, "test": logs - train - val}
 
 
 def format_comparison(reports: dict[str, Report]) -> str:
-    """Model against pass-through, per evaluation set: the headline rows of the report (values in %)."""
+    """Model against its controls and pass-through, per evaluation set: the headline rows of the report (values in
+    %, accuracies with their 95 % interval over logs)."""
 
     def pct(v: float | None) -> str:
         return "–" if v is None else f"{100 * v:.1f}"
 
+    def acc(metrics: dict) -> str:
+        ci = metrics.get("macc_ci95")
+        return pct(metrics["macc"]) + ("" if not ci else f" [{pct(ci[0])}, {pct(ci[1])}]")
+
     columns = {
-        "(a) SF mAcc ε=0.3": lambda r: pick(r.rows, "a", "all", 0.3)["macc"],
-        "(c) insertion mAcc": lambda r: pick(r.rows, "c", "insertion", 0.3)["macc"],
-        "(c) deletion mAcc": lambda r: pick(r.rows, "c", "deletion", 0.3)["macc"],
-        "(b) MF mAcc": lambda r: pick(r.rows, "b", "all", 0.3)["macc"],
-        "(i) AP lane": lambda r: pick(r.rows, "i", obj="lane")["ap"],
-        "(i) AP crossing": lambda r: pick(r.rows, "i", obj="ped_crossing")["ap"],
+        "(a) SF mAcc ε=0.3": lambda r: pick(r.rows, "a", "all", 0.3),
+        "(c) insertion mAcc": lambda r: pick(r.rows, "c", "insertion", 0.3),
+        "(c) deletion mAcc": lambda r: pick(r.rows, "c", "deletion", 0.3),
+        "(b) MF mAcc": lambda r: pick(r.rows, "b", "all", 0.3),
+        "(i) AP lane": lambda r: pick(r.rows, "i", obj="lane"),
+        "(i) AP crossing": lambda r: pick(r.rows, "i", obj="ped_crossing"),
     }
     values = {name: {c: f(report) for c, f in columns.items()} for name, report in reports.items()}
     # A column undefined for every set (MF mAcc when every log has a change: no negative sequence) is left out.
-    shown = [c for c in columns if any(v[c] is not None for v in values.values())]
+    shown = [c for c in columns if any(v[c].get("macc", v[c].get("ap")) is not None for v in values.values())]
     lines = ["| set | predictions | " + " | ".join(shown) + " |", "|---|---|" + "---|" * len(shown)]
     for name, v in values.items():
         split, who = name.split("/")
-        lines.append(f"| {split} | {who} | " + " | ".join(pct(v[c]) for c in shown) + " |")
+        cells = [acc(v[c]) if "macc" in v[c] else pct(v[c]["ap"]) for c in shown]
+        lines.append(f"| {split} | {who} | " + " | ".join(cells) + " |")
     if len(shown) < len(columns):
         left_out = ", ".join(c for c in columns if c not in shown)
         lines.append(f"\n{left_out}: undefined on every set (no log without a change: no negative sequence).")
@@ -99,7 +111,7 @@ def format_comparison(reports: dict[str, Report]) -> str:
 
 def run_demo(
     out: Path,
-    logs: int = 16,
+    logs: int = 30,
     seed: int = 0,
     train_steps: int = 3000,
     changes_per_log: int = 1,
@@ -170,7 +182,7 @@ def run_demo(
         if not sizes[split]:
             continue
         pairs = out / "pairs" / split
-        preds = {who: out / "predictions" / f"{split}_{who.replace(' ', '_')}.parquet" for who in PREDICTIONS}
+        preds = {who: out / "predictions" / f"{split}_{slug}.parquet" for who, slug in PREDICTIONS.items()}
         predict(out / RUNS["model"] / "model.pt", pairs, preds["model"], batch_size=4, progress=progress)
         predict(
             out / RUNS["no-image model"] / "model.pt", pairs, preds["no-image model"], batch_size=4, progress=progress
@@ -189,7 +201,7 @@ def run_demo(
             del preds["model, other log's images"]
         write_passthrough(pairs, preds["passthrough"])
         for who, path in preds.items():
-            folder = out / "reports" / split / who.replace(" ", "_").replace(",", "").replace("'", "")
+            folder = out / "reports" / split / PREDICTIONS[who]
             summary.reports[f"{split}/{who}"] = evaluate(pairs, path, folder, progress=progress)
         summary.pictures += _pictures(pairs, preds["model"], out / "pictures" / split)
     return summary
@@ -197,9 +209,14 @@ def run_demo(
 
 RUNS = {"model": "run", "no-image model": "run_no_images"}
 """Run folder of the demo's model and of its no-image control."""
-PREDICTIONS = ("model", "no-image model", "model, other log's images", "passthrough")
-"""The predictions each evaluation set is scored on: the model, its two controls (one trained without images, one
-run on the cameras of another log), and the stale map passed through."""
+PREDICTIONS = {
+    "model": "model",
+    "no-image model": "no_image_model",
+    "model, other log's images": "model_other_log_images",
+    "passthrough": "passthrough",
+}
+"""The predictions each evaluation set is scored on (and their file and report names): the model, its two
+controls (one trained without images, one run on the cameras of another log), and the stale map passed through."""
 
 
 def train_side_by_side(

@@ -29,7 +29,7 @@ from exelmap.world.demo import DEMO_MODEL_OVERRIDES, DEMO_TRAINING, run_demo, tr
 
 VARIANTS: dict[str, dict[str, object]] = {
     "queries": dict(DEMO_MODEL_OVERRIDES),
-    "cross_attention": {"prior_mode": "cross_attention", "num_queries": 40, "selected_queries": 10},
+    "cross_attention": {**DEMO_MODEL_OVERRIDES, "prior_mode": "cross_attention"},  # ExelMap's own design
 }
 METRICS = {
     "val/a_all_macc": "(a) SF mAcc",

@@ -139,8 +139,11 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
         (row,) = [r for r in rows if r["strategy"] in "ac" and r["change"] == change and r["epsilon"] == 0.3]
         return row["metrics"]["macc"]
 
+    # Measured (seed 0): SF 72.0, insertion 73.5, deletion 82.8; no-image 47.0 / 50.0 / 58.4; another log's
+    # images 51.2 / 63.5 / 58.9; pass-through 50.0.
     assert macc("passthrough", "all") == 0.5
     assert macc("model", "all") >= macc("passthrough", "all") + 0.15
-    assert macc("model", "all") >= macc("no_image_model", "all") + 0.12
-    assert macc("model", "deletion") >= macc("no_image_model", "deletion") + 0.20
-    assert macc("model", "all") >= macc("model_other_log_images", "all") + 0.10
+    for change in ("all", "insertion", "deletion"):
+        assert macc("model", change) >= 0.65, change
+        assert macc("model", change) >= macc("no_image_model", change) + 0.15, change
+    assert macc("model", "all") >= macc("model_other_log_images", "all") + 0.12

@@ -13,9 +13,12 @@ Losses, for every decoder layer (auxiliary outputs) and summed:
 - BEV cells (models with `selected_queries`, once, not per layer): sigmoid focal loss of the cell class logits
   against `Target.cells`, summed and divided by max(1, covered cells);
 - insertion / deletion: binary cross-entropy over all queries (matched ones take the target's `change` label,
-  unmatched ones "no change"), summed and divided by max(1, matched). The evaluation flags a change where its
-  probability reaches 0.5, so the heads are trained calibrated: p = how likely the query is a changed element. (A
-  focal loss, as for the classes, holds every probability near its α-weighted equilibrium, about 0.3, below 0.5.)
+  unmatched ones "no change"), summed and divided by max(1, matched); a changed query's term weighs
+  `change_pos_weight`. The evaluation flags a change where its probability reaches 0.5: with weight 1 the heads are
+  calibrated (p = how likely the query is a changed element), and a weight w > 1 moves the flag to a calibrated
+  probability of 1 / (1 + w), for the balanced accuracies the paper reports. (A focal loss, as for the classes,
+  holds every probability near its α-weighted equilibrium, about 0.3, below 0.5.)
+- queries that are padding (`valid` false in the outputs) are never matched (`match`).
 """
 
 from __future__ import annotations

@@ -14,6 +14,7 @@ import shapely
 from av2.geometry.camera.pinhole_camera import PinholeCamera
 
 from exelmap.data.av2_map import read_log_map
+from exelmap.data.elements import PED_CROSSING
 from exelmap.data.poses import read_poses
 from exelmap.data.schema import SCHEMA_VERSION, map_elements_from_table, read_shard_metadata
 from exelmap.errors import UsageError
@@ -92,11 +93,14 @@ def test_frame_elements_lie_on_their_map_element(shards: dict, log: str) -> None
         for el in per_frame[f]:
             i = index[el["element_id"]]
             rungs = slice(elements.offsets[i], elements.offsets[i + 1])
-            for name, full in (
-                ("left", elements.left[rungs]),
-                ("right", elements.right[rungs]),
-                ("centerline", elements.centerline[rungs]),
-            ):
+            left, right = elements.left[rungs], elements.right[rungs]
+            ego_left = np.asarray(el["left"]).reshape(10, 3) @ poses[f][:3, :3].T + poses[f][:3, 3]
+            if elements.kind[i] == PED_CROSSING:
+                if _distance(ego_left, left) > _distance(ego_left, right):
+                    left, right = right, left  # a crossing oriented canonically in the frame: its edges swap
+                d = np.diff(np.asarray(el["centerline"]).reshape(10, 3)[[0, -1], :2], axis=0)[0]
+                assert -45 < math.degrees(math.atan2(d[1], d[0])) <= 135 + 1e-6, (log, f, el["element_id"])
+            for name, full in (("left", left), ("right", right), ("centerline", elements.centerline[rungs])):
                 ego = np.asarray(el[name]).reshape(10, 3)
                 city = ego @ poses[f][:3, :3].T + poses[f][:3, 3]
                 line = shapely.linestrings(full)
@@ -236,3 +240,8 @@ def test_maps_shard_round_trips_the_full_geometry(av2_val: Path, shards: dict, l
     assert np.array_equal(stored.offsets, fresh.offsets)
     assert np.array_equal(stored.left, fresh.left) and np.array_equal(stored.right, fresh.right)
     assert stored.source_ids == fresh.source_ids and stored.successors == fresh.successors
+
+
+def _distance(points: np.ndarray, line: np.ndarray) -> float:
+    """Largest 2D distance from `(N, 3)` points to the polyline `line`."""
+    return float(shapely.distance(shapely.points(points[:, :2]), shapely.linestrings(line[:, :2])).max())

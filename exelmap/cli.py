@@ -566,7 +566,8 @@ def demo(
         typer.Option(
             "--set",
             help="Override a tiny model config field, KEY=VALUE "
-            "(default prior_mode=queries num_queries=40 selected_queries=10 change_pos_weight=2.0; "
+            "(default prior_mode=queries num_queries=40 selected_queries=10 insert_pos_weight=2.0 "
+            "delete_pos_weight=2.0; "
             "--set prior_mode=cross_attention for ExelMap's own).",
         ),
     ] = None,

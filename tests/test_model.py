@@ -201,9 +201,9 @@ def test_padding_queries_are_never_matched() -> None:
         torch.zeros(14, 2, dtype=torch.long),
         torch.zeros(14, dtype=torch.long),
     )  # 14 targets, 13 queries
-    assert float(layer_losses(outputs[-1], [many], cfg)["cls"]) < 10
+    assert float(layer_losses(outputs[-1], [many], cfg)["cls"].detach()) < 10
     unmasked = {k: v for k, v in outputs[-1].items() if k != "valid"}  # the matching before: a spike
-    assert float(layer_losses(unmasked, [many], cfg)["cls"]) > 500
+    assert float(layer_losses(unmasked, [many], cfg)["cls"].detach()) > 500
 
 
 def test_bev_cell_targets_cover_the_elements() -> None:

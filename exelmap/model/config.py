@@ -65,8 +65,8 @@ class ModelConfig:
         dropout: dropout in attention blocks and change heads.
         loss weights: `w_cls` (focal class), `w_reg` (L1 on 90 values), `w_type` (each boundary type),
             `w_topo` (topology), `w_change` (each change head), `w_bev` (BEV cells, with `selected_queries`);
-            `focal_alpha`, `focal_gamma`; `change_pos_weight`: weight of a changed query's term in the change
-            heads' cross-entropy (1: calibrated probabilities).
+            `focal_alpha`, `focal_gamma`; `insert_pos_weight`, `delete_pos_weight`: weight of a changed query's
+            term in each change head's cross-entropy (1: calibrated probabilities).
         match_cls, match_reg: Hungarian matching cost weights (focal class cost, L1 geometry cost).
     """
 
@@ -109,7 +109,8 @@ class ModelConfig:
     w_topo: float = 5.0
     w_change: float = 1.5
     w_bev: float = 1.0
-    change_pos_weight: float = 1.0
+    insert_pos_weight: float = 1.0
+    delete_pos_weight: float = 1.0
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
     match_cls: float = 1.5

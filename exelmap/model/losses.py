@@ -14,10 +14,10 @@ Losses, for every decoder layer (auxiliary outputs) and summed:
   against `Target.cells`, summed and divided by max(1, covered cells);
 - insertion / deletion: binary cross-entropy over all queries (matched ones take the target's `change` label,
   unmatched ones "no change"), summed and divided by max(1, matched); a changed query's term weighs
-  `change_pos_weight`. The evaluation flags a change where its probability reaches 0.5: with weight 1 the heads are
-  calibrated (p = how likely the query is a changed element), and a weight w > 1 moves the flag to a calibrated
-  probability of 1 / (1 + w), for the balanced accuracies the paper reports. (A focal loss, as for the classes,
-  holds every probability near its α-weighted equilibrium, about 0.3, below 0.5.)
+  `insert_pos_weight` / `delete_pos_weight`. The evaluation flags a change where its probability reaches 0.5: with
+  weight 1 the heads are calibrated (p = how likely the query is a changed element), and a weight w > 1 moves the
+  flag to a calibrated probability of 1 / (1 + w), for the balanced accuracies the paper reports. (A focal loss,
+  as for the classes, holds every probability near its α-weighted equilibrium, about 0.3, below 0.5.)
 - queries that are padding (`valid` false in the outputs) are never matched (`match`).
 """
 
@@ -129,8 +129,8 @@ def layer_losses(out: dict[str, Tensor], targets: list[Target], config: ModelCon
         "reg": cfg.w_reg * (torch.stack(reg).sum() if reg else zero) / norm,
         "types": cfg.w_type * (torch.stack(types).sum() if types else zero) / norm,
         "topology": cfg.w_topo * (torch.stack(topo).mean() if topo else zero + out["topology"].sum() * 0),
-        "insert": cfg.w_change * _change_bce(out["insert"], ins_target, cfg.change_pos_weight) / norm,
-        "delete": cfg.w_change * _change_bce(out["delete"], del_target, cfg.change_pos_weight) / norm,
+        "insert": cfg.w_change * _change_bce(out["insert"], ins_target, cfg.insert_pos_weight) / norm,
+        "delete": cfg.w_change * _change_bce(out["delete"], del_target, cfg.delete_pos_weight) / norm,
     }
 
 

@@ -62,7 +62,8 @@ DEMO_MODEL_OVERRIDES: dict[str, object] = {
     "prior_mode": "queries",
     "num_queries": 40,
     "selected_queries": 10,
-    "change_pos_weight": 2.0,
+    "insert_pos_weight": 2.0,
+    "delete_pos_weight": 2.0,
 }
 DEMO_TRAINING = TrainConfig(lr=1e-3, warmup_steps=100, augment_drop=0.2, augment_fake=0.1, augment_undo=0.5)
 

@@ -7,6 +7,9 @@ camera branch (`images=False`). Both are validated on the world's held-out val l
 SF mAcc (a), insertion and deletion mAcc (c) and updated-map crossing AP (i) against step.
 
     python bench/learning_bench.py [--variants queries cross_attention] [--steps 3000] [--seeds 0]
+
+The table and the picture hold every run in `--out`, so runs of separate invocations into one folder are shown
+together; `--plot-only` redraws them without training.
 """
 
 from __future__ import annotations
@@ -53,15 +56,15 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--val-every", type=int, default=500)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--plot-only", action="store_true", help="draw the runs already in --out")
     args = parser.parse_args()
     extra = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
     with tempfile.TemporaryDirectory() as tmp:
         world = args.world
-        if world is None:
+        if world is None and not args.plot_only:
             world = Path(tmp) / "world"
             run_demo(world, no_train=True, progress=False)
-        curves: dict[str, list[dict[str, float]]] = {}
-        for variant in args.variants:
+        for variant in [] if args.plot_only else args.variants:
             for seed in args.seeds:
                 model = replace(PRESETS["tiny"], **{**VARIANTS[variant], **extra})
                 training = replace(
@@ -69,9 +72,8 @@ def main() -> None:
                 )
                 runs = {f"{variant}_seed{seed}": model, f"{variant}_no_images_seed{seed}": replace(model, images=False)}
                 train_side_by_side(world / "pairs" / "train", args.out, runs, training, True, world / "pairs" / "val")
-                for name in runs:
-                    curves[name] = validation_curve(args.out / name)
-    print(f"\n{date.today()}, {cpu_name()}, {args.steps} steps, seeds {args.seeds}, overrides {extra or 'none'}\n")
+    curves = {run.name: validation_curve(run) for run in sorted(p.parent for p in args.out.glob("*/metrics.jsonl"))}
+    print(f"\n{date.today()}, {cpu_name()}, the runs in {args.out}, overrides {extra or 'none'}\n")
     print("| run | step | " + " | ".join(METRICS.values()) + " |")
     print("|---|---|" + "---|" * len(METRICS))
     for name, rows in curves.items():

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -353,3 +354,25 @@ def test_paper_schedule_and_a_warning_for_a_random_frozen_backbone(pairs: Path, 
     assert "warning: the resnet18 backbone starts from random weights" in result.stderr
     bad = run_cli("train", "--data", str(pairs), "--out", str(tmp_path / "x"), "--train-preset", "nope", "--steps", "1")
     assert bad.returncode == 2 and "unknown training schedule" in bad.stderr
+
+
+def test_validating_does_not_change_what_is_learnt(pairs: Path, tmp_path: Path) -> None:
+    """Validation draws from the random generators (its DataLoader's seed); a run with `--val` must train exactly as
+    one without."""
+    from exelmap.eval.evaluate import validation_scores
+    from exelmap.model.train import TrainConfig, train
+
+    config = TrainConfig(steps=4, warmup_steps=1, lr=1e-3, checkpoint_every=4)
+    train(pairs, tmp_path / "plain", TINY, config, progress=False)
+    train(
+        pairs,
+        tmp_path / "val",
+        TINY,
+        replace(config, val_every=2),
+        val_pairs=pairs,
+        scorer=validation_scores,
+        progress=False,
+    )
+    plain, validated = (torch.load(tmp_path / run / "model.pt", weights_only=True)["model"] for run in ("plain", "val"))
+    assert all(torch.equal(plain[k], validated[k]) for k in plain)
+    assert (tmp_path / "val" / "validation" / "step_2" / "report.json").is_file()

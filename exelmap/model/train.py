@@ -479,7 +479,9 @@ def _train(
                 and ((config.val_every and step % config.val_every == 0) or step == total)
             ):
                 folder = out / "validation" / f"step_{step}"
+                saved = _rng_state()  # validating draws from the generators (its DataLoader's seed): train on as if not
                 validation = validate(model, val_pairs, folder, image_root, config.skip_missing, scorer)
+                _set_rng_state(saved)
                 log.write({"step": step, **{f"val/{k}": v for k, v in validation.items()}})
                 net.train()
             if step >= total:

@@ -124,6 +124,9 @@ def run_demo(
 ) -> DemoSummary:
     """Run the demo (see module docstring) into `out`.
 
+    The two trainings run in spawned processes: from a script, call this under `if __name__ == "__main__":`
+    (notebooks and `exelmap demo` need nothing).
+
     Args:
         out: demo folder: `logs/`, `dataset/`, `pairs/`, `run/`, `predictions/`, `reports/`.
         logs: generated logs in all.

@@ -25,7 +25,7 @@ from torch.utils.data import DataLoader
 from exelmap.model.config import PRESETS, ModelConfig
 from exelmap.model.data import FrameDataset, collate
 from exelmap.model.losses import total_loss
-from exelmap.model.network import build_model
+from exelmap.model.network import build_model, full_precision
 from exelmap.world.demo import run_demo
 
 
@@ -81,7 +81,7 @@ def main() -> None:
             t0 = time.perf_counter()
             with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=autocast):
                 outputs = model(inputs)
-            outputs = [{k: v.float() for k, v in o.items()} for o in outputs]
+            outputs = [full_precision(o) for o in outputs]
             loss, _ = total_loss(outputs, targets, config)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

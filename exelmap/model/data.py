@@ -97,7 +97,7 @@ class FrameDataset(Dataset):
         images_from: str = "frame",
     ) -> None:
         if images_from not in ("frame", "other_log"):
-            raise UsageError(f"images_from must be frame or other_log, got {images_from!r}")
+            raise UsageError(f"--images-from must be frame or other-log, got {images_from.replace('_', '-')!r}")
         load_images = load_images and config.images
         self.config = config
         self.augment, self.seed, self.epoch = augment, seed, 0
@@ -109,9 +109,12 @@ class FrameDataset(Dataset):
         self.load_images = load_images
         data = self.pairs.data() if image_root is None and load_images else None
         keys, cameras, priors, prior_ids, targets, topologies = [], [], [], [], [], []
+        poses: dict[str, NDArray[np.float64]] = {}  # per log: `(F, 4, 4)` city_SE3_ego of its frames
         self.image_roots: list[Path] = []  # per frame: the folder its image paths are relative to
         for log_id in logs or self.pairs.log_ids():
-            table = self.pairs.frames(log_id, ["log_id", "timestamp_ns", "cameras", "prior", "target"])
+            columns = ["log_id", "timestamp_ns", "city_SE3_ego", "cameras", "prior", "target"]
+            table = self.pairs.frames(log_id, columns)
+            poses[log_id] = table["city_SE3_ego"].combine_chunks().flatten().to_numpy().reshape(-1, 4, 4)
             where = str(self.pairs.path / "frames" / f"{log_id}.parquet")
             keys += list(zip(table["log_id"].to_pylist(), table["timestamp_ns"].to_pylist(), strict=True))
             cameras += table["cameras"].to_pylist()
@@ -137,7 +140,7 @@ class FrameDataset(Dataset):
         for t, _, successors in topologies:
             self.successors += [successors] * t.num_frames
         self.change = (self.target.p_insert > 0) * 1 + (self.target.p_delete > 0) * 2
-        self.fakes = self._fake_candidates(logs or self.pairs.log_ids()) if augment[1] > 0 else None
+        self.fakes = self._fake_candidates(poses) if augment[1] > 0 else None
         self.skipped = 0
         self.skipped_logs: list[str] = []
         self.image_frame = np.arange(len(keys))  # frame whose cameras frame f is given
@@ -146,27 +149,26 @@ class FrameDataset(Dataset):
             if images_from == "other_log":
                 self.image_frame = self._other_log_frames()
 
-    def _fake_candidates(self, log_ids: list[str]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    def _fake_candidates(self, poses: dict[str, NDArray[np.float64]]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
         """Per frame, the fake crossings the online changes may add: `(F + 1,)` offsets into `(K, 3, P, 3)`
         ego-frame points. Placed per log by the proposals' rule, clear of the crossings of the stale map and of
         the map the pairs were made from, and cropped to every frame's field of view as `prepare` crops."""
         cfg = self.config
         prepared = self.pairs.data()
         counts, points = [], []
-        for log_id in log_ids:
+        for log_id, city_SE3_ego in poses.items():
             stale = schema.map_elements_from_table(self.pairs.map_table(log_id))
             current = prepared.map_elements(log_id)
             extra = (current.kind == PED_CROSSING) & ~np.isin(current.element_id, stale.element_id)
             known = MapElements.concatenate([stale, current.take(np.nonzero(extra)[0])])
-            column = self.pairs.frames(log_id, ["city_SE3_ego"])["city_SE3_ego"].combine_chunks()
-            poses = column.flatten().to_numpy().reshape(-1, 4, 4)
             rng = log_rng(self.seed, log_id)
-            placed = place_crossings(known, poses, prepared.config, FAKES_PER_LOG, rng, log_id)
+            placed = place_crossings(known, city_SE3_ego, prepared.config, FAKES_PER_LOG, rng, log_id)
             if not placed:
-                counts.append(np.zeros(len(poses), np.int64))
+                counts.append(np.zeros(len(city_SE3_ego), np.int64))
                 continue
             fakes = MapElements.concatenate([polygon_crossing(p.corners, k) for k, p in enumerate(placed)])
-            crops = crop_to_fov(fakes, poses, cfg.fov_x, cfg.fov_y, cfg.num_points, prepared.config.min_piece_length)
+            fov = (cfg.fov_x, cfg.fov_y, cfg.num_points, prepared.config.min_piece_length)
+            crops = crop_to_fov(fakes, city_SE3_ego, *fov)
             counts.append(np.diff(crops.frame_offsets))
             points.append(np.stack([crops.centerline, crops.left, crops.right], axis=1))
         offsets = np.concatenate([[0], np.cumsum(np.concatenate(counts))]).astype(np.int64)

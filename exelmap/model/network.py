@@ -90,6 +90,11 @@ def build_model(config: ModelConfig, backbone_weights: Path | None = None) -> Ex
     return model
 
 
+def full_precision(output: dict[str, Tensor]) -> dict[str, Tensor]:
+    """One layer's outputs with every floating tensor in float32 (after bf16 autocast); masks stay bool."""
+    return {k: v.float() if v.is_floating_point() else v for k, v in output.items()}
+
+
 def outputs_to_elements(output: dict[str, Tensor]) -> FrameElements:
     """The last layer's outputs → predicted elements of the B frames (the evaluate interchange format).
 

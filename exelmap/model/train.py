@@ -43,6 +43,7 @@ from exelmap.model.losses import total_loss
 from exelmap.model.network import (
     ExelMap,
     build_model,
+    full_precision,
     load_model,
     outputs_to_elements,
     read_checkpoint,
@@ -449,7 +450,7 @@ def _train(
             targets = [_target_to(t, device) for t in targets]
             with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=autocast):
                 outputs = net(inputs)
-            outputs = [{k: v.float() for k, v in o.items()} for o in outputs]
+            outputs = [full_precision(o) for o in outputs]
             loss, terms = total_loss(outputs, targets, model_config)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -517,7 +518,7 @@ def predict_elements(
         for inputs, _, keys in tqdm(loader, desc="predict", unit="batch", disable=not progress):
             with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=autocast):
                 outputs = model(inputs.to(device))
-            yield keys, outputs_to_elements({k: v.float() for k, v in outputs[-1].items()})
+            yield keys, outputs_to_elements(full_precision(outputs[-1]))
 
 
 def predict(

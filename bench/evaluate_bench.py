@@ -22,7 +22,7 @@ from common import cpu_name  # bench/common.py (the script's folder is on sys.pa
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from exelmap.data.elements import LANE, PED_CROSSING
-from exelmap.data.predictions import FrameElements, read_predictions, write_predictions
+from exelmap.data.predictions import FrameElements, one_hot, probabilities, read_predictions, write_predictions
 from exelmap.eval.strategies import DetectionAP, EvalConfig, all_strategies
 
 
@@ -53,8 +53,8 @@ def make_frames(num_frames: int, seed: int = 0) -> tuple[FrameElements, FrameEle
         left_type=np.zeros(len(gt_kind), np.int8),
         right_type=np.zeros(len(gt_kind), np.int8),
         score=np.ones(len(gt_kind), np.float32),
-        p_insert=(change == 1).astype(np.float32),
-        p_delete=(change == 2).astype(np.float32),
+        p_change=one_hot(change),
+        changed_sides=np.zeros(len(gt_kind), np.int8),
     )
     # Predictions: a noisy copy of 80 of each frame's 34 gt elements (some twice), plus 20 random lanes.
     copies = rng.integers(0, n_gt + n_cross, (num_frames, 80)) + (np.arange(num_frames) * (n_gt + n_cross))[:, None]
@@ -78,8 +78,8 @@ def make_frames(num_frames: int, seed: int = 0) -> tuple[FrameElements, FrameEle
         left_type=np.zeros(len(kind), np.int8),
         right_type=np.zeros(len(kind), np.int8),
         score=rng.random(len(kind)).astype(np.float32),
-        p_insert=p_ins,
-        p_delete=p_del,
+        p_change=probabilities(len(kind), p_insert=p_ins, p_delete=p_del),
+        changed_sides=np.zeros(len(kind), np.int8),
     )
     return target, pred
 
@@ -93,8 +93,8 @@ def take_frames(e: FrameElements, n: int) -> FrameElements:
         e.left_type[:end],
         e.right_type[:end],
         e.score[:end],
-        e.p_insert[:end],
-        e.p_delete[:end],
+        e.p_change[:end],
+        e.changed_sides[:end],
     )
 
 

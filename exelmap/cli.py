@@ -146,8 +146,15 @@ def synth(
         int | None,
         typer.Option(help="Delete this many visible crossings per log (default 1 unless --delete-rate is given)."),
     ] = None,
+    flips_per_log: Annotated[
+        int,
+        typer.Option(
+            help="Flip this many visible painted lane boundaries per log, solid <-> dashed (marking changes)."
+        ),
+    ] = 0,
     edits: Annotated[
-        list[Path] | None, typer.Option(help="GeoJSON file of manual crossing insertions (repeatable).")
+        list[Path] | None,
+        typer.Option(help="GeoJSON file of manual crossing insertions and boundary retypes (repeatable)."),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the random changes (same seed, same bytes).")] = 0,
     workers: Annotated[int, typer.Option(help="Processes working on logs in parallel.")] = 1,
@@ -155,8 +162,9 @@ def synth(
     ray_address: Annotated[str | None, typer.Option(help="Ray cluster to join (default: a local instance).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
-    """Make stale/current pairs: random crossing deletions (insertions to detect) and GeoJSON crossing
-    insertions (deletions to detect). Subcommands: `propose` (candidate edits), `tbv` (the real TbV changes)."""
+    """Make stale/current pairs: random crossing deletions (insertions to detect), boundary flips and GeoJSON
+    edits: crossing insertions (deletions to detect), boundary retypes (marking changes). Subcommands: `propose`
+    (candidate edits), `tbv` (the real TbV changes)."""
     if ctx.invoked_subcommand is not None:
         return
     from exelmap.synth.pairs import SynthConfig, format_summary, synthesize
@@ -165,11 +173,11 @@ def synth(
         raise UsageError("synth needs --data and --out (or a subcommand: propose, tbv)")
     if delete_rate is not None and deletions_per_log is not None:
         raise UsageError("give --delete-rate or --deletions-per-log, not both")
+    if delete_rate is None and deletions_per_log is None:
+        deletions_per_log = SynthConfig().deletions_per_log
     config = SynthConfig(
-        seed=seed, delete_rate=delete_rate, deletions_per_log=deletions_per_log if delete_rate is None else None
+        seed=seed, delete_rate=delete_rate, deletions_per_log=deletions_per_log, flips_per_log=flips_per_log
     )
-    if config.delete_rate is None and config.deletions_per_log is None:
-        config = SynthConfig(seed=seed)
     summary = synthesize(
         data,
         out,
@@ -300,6 +308,12 @@ def train(
     augment_undo: Annotated[
         float, typer.Option(help="Chance that each of the pairs' own changes is undone in a training sample.")
     ] = 0.0,
+    augment_flip: Annotated[
+        float,
+        typer.Option(
+            help="Chance that each painted line of the prior is flipped solid <-> dashed (online marking change)."
+        ),
+    ] = 0.0,
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")
     ] = False,
@@ -329,6 +343,7 @@ def train(
         augment_drop=augment_drop,
         augment_fake=augment_fake,
         augment_undo=augment_undo,
+        augment_flip=augment_flip,
     )
     result = run(
         data,
@@ -554,6 +569,9 @@ def demo(
     ] = 30,
     seed: Annotated[int, typer.Option(help="Seed of the whole demo (same seed, same output).")] = 0,
     steps: Annotated[int, typer.Option(help="Training steps of the tiny network.")] = 3000,
+    flips_per_log: Annotated[
+        int, typer.Option(help="Boundary-type changes (solid <-> dashed) per train / val log; 0: none.")
+    ] = 0,
     no_train: Annotated[
         bool, typer.Option("--no-train", help="Stop after making the pairs (a scale generator).")
     ] = False,
@@ -592,6 +610,7 @@ def demo(
         logs=logs,
         seed=seed,
         train_steps=steps,
+        flips_per_log=flips_per_log,
         no_train=no_train,
         images=not no_images,
         workers=workers,

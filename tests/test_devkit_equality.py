@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from exelmap.data.elements import LANE, PED_CROSSING
-from exelmap.data.predictions import FrameElements
+from exelmap.data.predictions import FrameElements, probabilities
 from exelmap.eval.ap import THRESHOLDS, average_precision
 from exelmap.eval.distance import chamfer, frechet, lane_distance, pair_distances
 from exelmap.eval.export import devkit_dicts
@@ -32,8 +32,8 @@ def elements(frames: list[list[tuple[int, np.ndarray, float]]]) -> FrameElements
         left_type=np.zeros(n, np.int8),
         right_type=np.zeros(n, np.int8),
         score=np.asarray([e[2] for e in flat], np.float32),
-        p_insert=np.zeros(n, np.float32),
-        p_delete=np.zeros(n, np.float32),
+        p_change=probabilities(n),
+        changed_sides=np.zeros(n, np.int8),
     )
 
 

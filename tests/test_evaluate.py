@@ -12,8 +12,9 @@ import pytest
 from typer.testing import CliRunner
 
 from exelmap.cli import app
+from exelmap.data.change import CHANGE_TYPES, Change
 from exelmap.data.elements import LANE, PED_CROSSING
-from exelmap.data.predictions import FrameElements, read_predictions, write_predictions
+from exelmap.data.predictions import FrameElements, probabilities, read_predictions, write_predictions
 from exelmap.errors import DataError
 from exelmap.eval.baselines import diff_against_prior, passthrough
 from exelmap.eval.evaluate import evaluate
@@ -45,8 +46,8 @@ def frames(items: list[list[tuple]]) -> FrameElements:
         left_type=np.zeros(n, np.int8),
         right_type=np.zeros(n, np.int8),
         score=np.asarray([e[2] for e in flat], np.float32),
-        p_insert=np.asarray([e[3] for e in flat], np.float32),
-        p_delete=np.asarray([e[4] for e in flat], np.float32),
+        p_change=probabilities(n, p_insert=[e[3] for e in flat], p_delete=[e[4] for e in flat]),
+        changed_sides=np.zeros(n, np.int8),
     )
 
 
@@ -117,11 +118,11 @@ def test_localisation(rows: list[dict]) -> None:
 
 def test_row_layout(rows: list[dict]) -> None:
     assert {r["strategy"] for r in rows} == set("abcdefghi")
-    assert len([r for r in rows if r["strategy"] in "abcd"]) == 3 * 2 * 3
+    assert len([r for r in rows if r["strategy"] in "abcd"]) == 3 * 2 * len(CHANGE_TYPES)  # ε × SF, MF × changes
     ap_rows = [r for r in rows if r["strategy"] in "ghi"]
     assert {(r["strategy"], r["change"], r["object"]) for r in ap_rows} == {
         (s, c, o)
-        for s, c in (("g", "all"), ("h", "insertion"), ("h", "deletion"), ("i", None))
+        for s, c in (("g", "all"), ("h", "insertion"), ("h", "deletion"), ("h", "marking"), ("i", None))
         for o in ("lane", "ped_crossing")
     }
     assert all(set(r) == {"strategy", "modality", "change", "object", "epsilon", "theta", "metrics"} for r in rows)
@@ -171,12 +172,13 @@ def test_accuracies_undefined_when_a_set_is_empty() -> None:
 
 def test_passthrough_and_diff_prior() -> None:
     prior = frames([[(LANE, L, 1, 0, 0), (PED_CROSSING, Y, 1, 0, 0)]])
-    assert passthrough(prior).p_insert.sum() == 0 and np.all(passthrough(prior).score == 1)
+    assert passthrough(prior).p_change.sum() == 0 and np.all(passthrough(prior).score == 1)
     plain = frames([[(LANE, L + [0, 0.2, 0], 0.9, 0, 0), (PED_CROSSING, X, 0.8, 0, 0), (LANE, lane(8), 0.1, 0, 0)]])
     diffed = diff_against_prior(plain, prior)
     assert diffed.frame_offsets.tolist() == [0, 4]
-    assert diffed.p_insert.tolist() == [0, 1, 0, 0]  # the new crossing; the weak lane is not confident enough
-    assert diffed.p_delete.tolist() == [0, 0, 0, 1]  # the prior crossing nobody predicted
+    assert diffed.flagged(Change.INSERTED).tolist() == [0, 1, 0, 0]  # the new crossing; the weak lane is too weak
+    assert diffed.flagged(Change.DELETED).tolist() == [0, 0, 0, 1]  # the prior crossing nobody predicted
+    assert not diffed.flagged(Change.MARKING).any()  # the matched lane keeps the prior's boundary types
     assert np.array_equal(diffed.points[3], Y)
 
 
@@ -307,7 +309,7 @@ def test_visible_only_counts_only_seen_changes() -> None:
     visible = np.ones(len(TARGET), bool)
     everything = all_strategies(TARGET, PRED, LOG_OF_FRAME, EvalConfig(visible_only=True), visible)
     assert everything == rows_default()
-    unseen = TARGET.flagged_insert | TARGET.flagged_delete
+    unseen = TARGET.changed
     nothing = all_strategies(TARGET, PRED, LOG_OF_FRAME, EvalConfig(visible_only=True), ~unseen)
     a = pick(nothing, "a", "all", counts=True, epsilon=0.3)
     assert a["positives"] == 0 and a["acc_pos"] is None  # no change seen: no changed frame

@@ -12,6 +12,7 @@ import torch
 from av2.geometry.camera.pinhole_camera import PinholeCamera
 
 from exelmap.data.cameras import RING_CAMERAS
+from exelmap.data.change import DETECTED
 from exelmap.errors import UsageError
 from exelmap.model.config import PRESETS, ModelConfig
 from exelmap.model.geometry import bev_cell_centers, bev_cell_targets, project_to_cameras
@@ -76,8 +77,7 @@ def check_outputs(outputs: list[dict], cfg: ModelConfig, b: int) -> None:
         "points": (b, q, 3, p, 3),
         "types": (b, q, 2, 3),
         "topology": (b, q, q),
-        "insert": (b, q),
-        "delete": (b, q),
+        "change": (b, q, len(DETECTED)),
         "valid": (b, q),
     }
     if cfg.selected_queries:
@@ -95,7 +95,9 @@ def test_tiny_forward_backward_and_every_parameter_learns() -> None:
     outputs = model(inputs(TINY))
     check_outputs(outputs, TINY, 2)
     loss, terms = total_loss(outputs, targets(), TINY)
-    assert set(terms) == {"cls", "reg", "types", "topology", "insert", "delete"} and all(v > 0 for v in terms.values())
+    assert set(terms) == {"cls", "reg", "types", "topology", *(c.noun for c in DETECTED)} and all(
+        v > 0 for v in terms.values()
+    )
     loss.backward()
     groups = {}
     for name, p in model.named_parameters():
@@ -358,8 +360,7 @@ def test_losses_are_normalised_by_matched_targets() -> None:
         "points": torch.zeros(1, q, 3, 10, 3),
         "types": torch.zeros(1, q, 2, 3),
         "topology": torch.zeros(1, q, q),
-        "insert": torch.zeros(1, q),
-        "delete": torch.zeros(1, q),
+        "change": torch.zeros(1, q, len(DETECTED)),
     }
     for n in (0, 1, 3):
         t = Target(
@@ -374,8 +375,8 @@ def test_losses_are_normalised_by_matched_targets() -> None:
         expected = cfg.w_cls * sigmoid_focal(out["logits"], cls_target, 0.25, 2.0).sum() / max(1, n)
         assert torch.isclose(losses["cls"], expected), n
         # Change heads: cross-entropy over all queries (logits 0: log 2 each), divided by the matched count.
-        assert torch.isclose(losses["insert"], torch.tensor(cfg.w_change * q * math.log(2) / max(1, n)))
-        assert torch.isclose(losses["delete"], torch.tensor(cfg.w_change * q * math.log(2) / max(1, n)))
+        for c in DETECTED:
+            assert torch.isclose(losses[c.noun], torch.tensor(cfg.w_change * q * math.log(2) / max(1, n)))
 
 
 def test_save_load_round_trip(tmp_path: Path) -> None:

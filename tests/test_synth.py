@@ -94,7 +94,10 @@ def test_labels_consistent_with_geometry(pairs: Path, prepared: Path, log: str) 
         for e in frame["target"]:
             if e["change"] == 0:
                 key = (e["element_id"], tuple(e["centerline"]))
-                assert {k: v for k, v in e.items() if k != "change"} == prior[key]  # identical to its prior element
+                assert {k: v for k, v in e.items() if k not in ("change", "changed_sides")} == prior[
+                    key
+                ]  # as in the prior
+                assert e["changed_sides"] == 0
             elif e["change"] == 1:
                 assert e["element_id"] not in prior_ids and e["element_id"] not in stale_ids
                 # No counterpart in the prior (real AV2 crossings at a corner overlap each other up to IoU 0.07).

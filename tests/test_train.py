@@ -19,6 +19,7 @@ from torch.utils.data import DataLoader
 from typer.testing import CliRunner
 
 from exelmap.cli import app
+from exelmap.data.change import DETECTED, Change
 from exelmap.data.dataset import PreparedDataset
 from exelmap.data.prepare import format_summary, prepare
 from exelmap.errors import DataError
@@ -42,7 +43,11 @@ def pairs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     prepare(root / "logs", root / "ds", progress=False)
     propose(root / "ds", root / "edits.geojson", per_log=1, progress=False)
     synthesize(
-        root / "ds", root / "pairs", SynthConfig(deletions_per_log=1), edits=[root / "edits.geojson"], progress=False
+        root / "ds",
+        root / "pairs",
+        SynthConfig(deletions_per_log=1, flips_per_log=1),
+        edits=[root / "edits.geojson"],
+        progress=False,
     )
     return root / "pairs"
 
@@ -81,7 +86,7 @@ def test_dataset_samples_and_loader(pairs: Path) -> None:
 
 def test_online_prior_changes_keep_prior_and_target_consistent(pairs: Path) -> None:
     base = FrameDataset(pairs, TINY, load_images=False)
-    aug = FrameDataset(pairs, TINY, load_images=False, augment=(0.4, 0.4, 0.0), seed=3)
+    aug = FrameDataset(pairs, TINY, load_images=False, augment=(0.4, 0.4, 0.0, 0.0), seed=3)
     dropped = fakes = 0
     for f in range(len(base)):
         b, a = base.maps(f), aug.maps(f)
@@ -108,12 +113,12 @@ def test_online_prior_changes_keep_prior_and_target_consistent(pairs: Path) -> N
         fakes += len(made)
     assert dropped > 10 and fakes > 5
     # The draws come from (seed, epoch, frame).
-    again = FrameDataset(pairs, TINY, load_images=False, augment=(0.4, 0.4, 0.0), seed=3)
+    again = FrameDataset(pairs, TINY, load_images=False, augment=(0.4, 0.4, 0.0, 0.0), seed=3)
     assert all(np.array_equal(again.maps(f).target_change, aug.maps(f).target_change) for f in range(len(base)))
     again.epoch = 1
     assert any(len(again.maps(f).target_ids) != len(aug.maps(f).target_ids) for f in range(len(base)))
     # With drop = 1 no unchanged crossing is left in any prior.
-    all_dropped = FrameDataset(pairs, TINY, load_images=False, augment=(1.0, 0.0, 0.0))
+    all_dropped = FrameDataset(pairs, TINY, load_images=False, augment=(1.0, 0.0, 0.0, 0.0))
     for f in range(len(base)):
         m = all_dropped.maps(f)
         assert not np.any((m.target_kind == 1) & (m.target_change == 0))
@@ -121,7 +126,7 @@ def test_online_prior_changes_keep_prior_and_target_consistent(pairs: Path) -> N
 
 def test_undoing_every_change_gives_prior_equal_to_target(pairs: Path) -> None:
     base = FrameDataset(pairs, TINY, load_images=False)
-    undone = FrameDataset(pairs, TINY, load_images=False, augment=(0.0, 0.0, 1.0))
+    undone = FrameDataset(pairs, TINY, load_images=False, augment=(0.0, 0.0, 1.0, 0.0))
     changed = 0
     for f in range(len(base)):
         b, u = base.maps(f), undone.maps(f)
@@ -132,7 +137,43 @@ def test_undoing_every_change_gives_prior_equal_to_target(pairs: Path) -> None:
         assert np.array_equal(u.prior_ids[order_p], u.target_ids[order_t])
         assert np.allclose(u.prior_points[order_p], u.target_points[order_t])
         assert np.array_equal(u.prior_kind[order_p], u.target_kind[order_t])
+        assert np.array_equal(u.prior_types[order_p], u.target_types[order_t])  # retyped boundaries restored
     assert changed > 20
+
+
+def test_online_flips_retype_every_copy_and_label_it(pairs: Path) -> None:
+    base = FrameDataset(pairs, TINY, load_images=False)
+    flipped = FrameDataset(pairs, TINY, load_images=False, augment=(0.0, 0.0, 0.0, 0.5), seed=1)
+    total = 0
+    for f in range(len(base)):
+        b, a = base.maps(f), flipped.maps(f)
+        assert np.array_equal(a.target_ids, b.target_ids) and np.array_equal(a.target_types, b.target_types)
+        new = (a.target_change == Change.MARKING) & (b.target_change != Change.MARKING)
+        assert np.all(b.target_change[new] == Change.UNCHANGED) and np.all(a.target_kind[new] == 0)
+        # The prior's types differ from the target's exactly on the marking elements, solid <-> dashed.
+        target_types = dict(zip(a.target_ids.tolist(), map(tuple, a.target_types.tolist()), strict=True))
+        label = dict(zip(a.target_ids.tolist(), a.target_change.tolist(), strict=True))
+        for e, types in zip(a.prior_ids.tolist(), a.prior_types.tolist(), strict=True):
+            differs = tuple(types) != target_types[e]
+            assert differs == (label[e] == Change.MARKING), (f, e)
+            for t, current in zip(types, target_types[e], strict=True):
+                assert t == current or {t, current} == {1, 2}
+        total += int(new.sum())
+    assert total > 20
+    # A copy of a flipped line is flipped with it: boundaries of two prior lanes that coincide point for point
+    # (either direction) agree on their type after flipping exactly when they agreed before.
+    pairs_checked = 0
+    for f in range(len(base)):
+        m, b = flipped.maps(f), base.maps(f)
+        lanes = np.nonzero(m.prior_kind == 0)[0]
+        for i, j in ((i, j) for i in lanes for j in lanes if i < j):
+            for si, sj in ((0, 1), (1, 0), (0, 0), (1, 1)):
+                p, q = m.prior_points[i, si + 1, :, :2], m.prior_points[j, sj + 1, :, :2]
+                if min(np.abs(p - q).max(), np.abs(p - q[::-1]).max()) < 0.01:
+                    pairs_checked += 1
+                    same_now = m.prior_types[i, si] == m.prior_types[j, sj]
+                    assert same_now == (b.prior_types[i, si] == b.prior_types[j, sj]), (f, i, j)
+    assert pairs_checked > 0
 
 
 def test_missing_images_are_named_or_skipped(pairs: Path, tmp_path: Path) -> None:
@@ -174,11 +215,10 @@ def test_tiny_model_overfits_and_change_heads_reach_the_labels(pairs: Path) -> N
         out = model(inputs)[-1]
     for b, t in enumerate(targets):
         rows, cols = match(out["logits"][b], out["points"][b], t, TINY)
-        p_ins = out["insert"][b][rows].sigmoid()
-        p_del = out["delete"][b][rows].sigmoid()
+        p = out["change"][b][rows].sigmoid()
         change = t.change[cols]
-        assert torch.all((p_ins >= 0.5) == (change == 1)), (p_ins, change)
-        assert torch.all((p_del >= 0.5) == (change == 2)), (p_del, change)
+        for c in DETECTED:
+            assert torch.all((p[:, c.column] >= 0.5) == (change == c)), (c, p, change)
 
 
 def test_resume_after_sigkill_matches_an_uninterrupted_run(pairs: Path, tmp_path: Path) -> None:

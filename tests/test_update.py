@@ -18,7 +18,7 @@ from exelmap.cli import app
 from exelmap.data.change import Change
 from exelmap.data.dataset import PairsDataset, PreparedDataset, load_pairs
 from exelmap.data.elements import PED_CROSSING
-from exelmap.data.predictions import FrameElements, write_predictions
+from exelmap.data.predictions import FrameElements, probabilities, write_predictions
 from exelmap.data.prepare import prepare
 from exelmap.errors import DataError, UsageError
 from exelmap.eval.baselines import write_passthrough
@@ -231,8 +231,8 @@ def _frames(points_per_frame: list[list[np.ndarray]], flags: list[list[tuple[flo
         left_type=np.zeros(n, np.int8),
         right_type=np.zeros(n, np.int8),
         score=np.ones(n, np.float32),
-        p_insert=ins,
-        p_delete=dele,
+        p_change=probabilities(n, p_insert=ins, p_delete=dele),
+        changed_sides=np.zeros(n, np.int8),
     )
 
 

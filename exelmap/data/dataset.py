@@ -145,6 +145,10 @@ class _ShardFolder:
         """The log's frames table (optionally only some columns)."""
         return self._read("frames", log_id, columns)
 
+    def map_elements(self, log_id: str) -> MapElements:
+        """The log's map elements (city frame, full resolution; for pairs, the stale map)."""
+        return schema.map_elements_from_table(self.map_table(log_id))
+
 
 class PreparedDataset(_ShardFolder):
     """A `prepare` output folder.
@@ -173,10 +177,6 @@ class PreparedDataset(_ShardFolder):
     def log_dir(self, log_id: str) -> Path:
         """The raw log folder the log was converted from."""
         return self.log_root(log_id) / self.manifest["logs"][log_id].get("path", log_id)
-
-    def map_elements(self, log_id: str) -> MapElements:
-        """The log's map elements (city frame, full resolution)."""
-        return schema.map_elements_from_table(self.map_table(log_id))
 
 
 class LogView:

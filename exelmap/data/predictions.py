@@ -2,14 +2,15 @@
 
 One row per frame: `log_id` (string), `timestamp_ns` (int64) and `elements`, a list of structs
 {`kind` int8 (0 lane, 1 ped_crossing), `centerline`, `left`, `right` (each `3 · num_points` float32, ego frame),
-`left_type`, `right_type` int8, `score` float32 (element confidence), `p_insert`, `p_delete` float32 (change-head
-probabilities)}. An element is flagged inserted (deleted) when `p_insert` (`p_delete`) ≥ 0.5. The updated map is
-the predicted elements not flagged deleted. A frame of the pairs without a row has no predictions (reported).
+`left_type`, `right_type` int8, `score` float32 (element confidence), and one float32 change probability per
+detected change (`exelmap.data.change.PROB_FIELDS`: `p_insert`, `p_delete`, `p_marking`)}. An element is flagged
+with a change when its probability is ≥ 0.5. The updated map is the predicted elements not flagged deleted. A frame
+of the pairs without a row has no predictions (reported).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,7 @@ import pyarrow as pa
 import shapely
 from numpy.typing import NDArray
 
-from exelmap.data.change import CHANGE_VALUES, Change
+from exelmap.data.change import CHANGE_VALUES, DETECTED, LEFT_SIDE, PROB_FIELDS, RIGHT_SIDE, Change
 from exelmap.data.elements import LANE, PED_CROSSING
 from exelmap.data.marks import BOUNDARY_TYPES
 from exelmap.data.outputs import check_output_file
@@ -27,8 +28,8 @@ from exelmap.errors import DataError
 FLAG_THRESHOLD = 0.5
 MAX_ELEMENTS_PER_FRAME = 1000  # predictions with more elements in a frame are refused (memory and time bound)
 MAX_EGO_DISTANCE_M = 1000.0  # ego-frame coordinates beyond this are refused (a city-frame mix-up, or corruption)
-_ELEMENT_ARRAYS = ("kind", "points", "left_type", "right_type", "score", "p_insert", "p_delete")
-PREDICTION_FIELDS = ("kind", "centerline", "left", "right", "left_type", "right_type", "score", "p_insert", "p_delete")
+_ELEMENT_ARRAYS = ("kind", "points", "left_type", "right_type", "score", "p_change", "changed_sides")
+PREDICTION_FIELDS = ("kind", "centerline", "left", "right", "left_type", "right_type", "score", *PROB_FIELDS)
 
 
 @dataclass(frozen=True)
@@ -41,7 +42,11 @@ class FrameElements:
         points: `(N, 3, P, 3)` float64 polylines: centerline, left, right; ego frame.
         left_type, right_type: `(N,)` int8.
         score: `(N,)` float32 confidence (1 for ground truth).
-        p_insert, p_delete: `(N,)` float32 change probabilities (0/1 for ground truth).
+        p_change: `(N, len(DETECTED))` float32 probability of each detected change, columns in `DETECTED` order
+            (`Change.column`). Ground truth holds its labels one-hot (`one_hot`): every label but UNCHANGED has a
+            column, so `change` gives them back exactly.
+        changed_sides: `(N,)` int8 which boundaries a MARKING change concerns (`LEFT_SIDE` | `RIGHT_SIDE` bits);
+            ground truth only, 0 elsewhere.
     """
 
     frame_offsets: NDArray[np.int64]
@@ -50,8 +55,8 @@ class FrameElements:
     left_type: NDArray[np.int8]
     right_type: NDArray[np.int8]
     score: NDArray[np.float32]
-    p_insert: NDArray[np.float32]
-    p_delete: NDArray[np.float32]
+    p_change: NDArray[np.float32]
+    changed_sides: NDArray[np.int8]
 
     def __len__(self) -> int:
         return len(self.kind)
@@ -64,13 +69,28 @@ class FrameElements:
         """`(N,)` frame of each element."""
         return np.repeat(np.arange(self.num_frames), np.diff(self.frame_offsets))
 
-    @property
-    def flagged_insert(self) -> NDArray[np.bool_]:
-        return self.p_insert >= FLAG_THRESHOLD
+    def flagged(self, change: Change) -> NDArray[np.bool_]:
+        """`(N,)` elements flagged with `change` (its probability ≥ `FLAG_THRESHOLD`)."""
+        return self.p_change[:, change.column] >= FLAG_THRESHOLD
 
     @property
-    def flagged_delete(self) -> NDArray[np.bool_]:
-        return self.p_delete >= FLAG_THRESHOLD
+    def changed(self) -> NDArray[np.bool_]:
+        """`(N,)` elements flagged with any detected change."""
+        return (self.p_change >= FLAG_THRESHOLD).any(axis=1)
+
+    @property
+    def change(self) -> NDArray[np.int8]:
+        """`(N,)` `Change` labels: the most probable flagged change, UNCHANGED where none is (ground truth exactly)."""
+        best = self.p_change.argmax(axis=1) if len(self) else np.zeros(0, np.int64)
+        labels = np.asarray([int(c) for c in DETECTED], np.int8)[best]
+        return np.where(self.changed, labels, np.int8(Change.UNCHANGED)).astype(np.int8)
+
+    def with_probabilities(self, **p: NDArray[np.float32]) -> FrameElements:
+        """A copy with the probabilities of the changes named by `prob_field` replaced (`p_delete=...`)."""
+        p_change = self.p_change.copy()
+        for name, values in p.items():
+            p_change[:, PROB_FIELDS.index(name)] = values
+        return replace(self, p_change=p_change)
 
     def take(self, index: NDArray[np.int64], frame_counts: NDArray[np.int64]) -> FrameElements:
         """The elements at `index`, in that order, grouped into frames of `frame_counts` elements."""
@@ -95,6 +115,19 @@ class FrameElements:
             frame_offsets=np.concatenate(offsets),
             **{name: np.concatenate([getattr(p, name) for p in parts]) for name in _ELEMENT_ARRAYS},
         )
+
+
+def one_hot(change: NDArray[np.integer]) -> NDArray[np.float32]:
+    """`(N, len(DETECTED))` float32 0/1 probabilities of `(N,)` `Change` labels (UNCHANGED: a row of zeros)."""
+    return (np.asarray(change)[:, None] == np.asarray([int(c) for c in DETECTED])[None, :]).astype(np.float32)
+
+
+def probabilities(n: int, **p: NDArray | float) -> NDArray[np.float32]:
+    """`(n, len(DETECTED))` float32 change probabilities: the columns named by `prob_field` (`p_insert=...`), 0 else."""
+    out = np.zeros((n, len(DETECTED)), np.float32)
+    for name, values in p.items():
+        out[:, PROB_FIELDS.index(name)] = values
+    return out
 
 
 def outlines(points: NDArray[np.float64]) -> NDArray[np.object_]:
@@ -175,7 +208,7 @@ def frame_elements_from_lists(elements: pa.ListArray, num_points: int, where: st
         elements: one list of element structs per frame (prediction structs, or pairs' prior / target structs).
         num_points: points per polyline.
         where: file name for messages.
-        truth: the structs are ground truth (no score; `change` gives the p_insert / p_delete flags).
+        truth: the structs are ground truth (no score; `change` gives the labels, `changed_sides` the sides).
 
     Raises:
         DataError: a column of another type, a null frame, element or value, more than `MAX_ELEMENTS_PER_FRAME`
@@ -215,22 +248,27 @@ def frame_elements_from_lists(elements: pa.ListArray, num_points: int, where: st
         types[name] = _values(struct, name, where, integer=True)
         _in_range(types[name], BOUNDARY_TYPES, where, name)
     n = len(struct)
+    names = struct.type.names
+    sides = np.zeros(n, np.int8)
     if truth:
-        change = _values(struct, "change", where, integer=True) if "change" in struct.type.names else np.zeros(n, int)
+        change = _values(struct, "change", where, integer=True) if "change" in names else np.zeros(n, int)
         _in_range(change, CHANGE_VALUES, where, "change")
-        score = np.ones(n, np.float32)
-        p_insert, p_delete = (
-            (change == Change.INSERTED).astype(np.float32),
-            (change == Change.DELETED).astype(np.float32),
-        )
+        if "changed_sides" in names:
+            raw = _values(struct, "changed_sides", where, integer=True)
+            _in_range(raw, (0, LEFT_SIDE, RIGHT_SIDE, LEFT_SIDE | RIGHT_SIDE), where, "changed_sides")
+            _refuse(
+                (raw != 0) != (change == Change.MARKING), raw, "disagrees with the change label", where, "changed_sides"
+            )
+            sides = raw.astype(np.int8)
+        score, p_change = np.ones(n, np.float32), one_hot(change)
     else:
-        score, p_insert, p_delete = (
-            _values(struct, k, where, integer=False).astype(np.float64) for k in ("score", "p_insert", "p_delete")
-        )
-        for name, values in (("score", score), ("p_insert", p_insert), ("p_delete", p_delete)):
+        score = _values(struct, "score", where, integer=False).astype(np.float64)
+        columns = [_values(struct, k, where, integer=False).astype(np.float64) for k in PROB_FIELDS]
+        for name, values in zip(("score", *PROB_FIELDS), (score, *columns), strict=True):
             bad = ~np.isfinite(values) | (values < 0) | (values > 1)
             _refuse(bad, values, "is not a probability in [0, 1]", where, name)
-        score, p_insert, p_delete = (v.astype(np.float32) for v in (score, p_insert, p_delete))
+        score = score.astype(np.float32)
+        p_change = np.stack(columns, axis=1).astype(np.float32).reshape(n, len(PROB_FIELDS))
     return FrameElements(
         frame_offsets=offsets,
         kind=kind.astype(np.int8),
@@ -238,8 +276,8 @@ def frame_elements_from_lists(elements: pa.ListArray, num_points: int, where: st
         left_type=types["left_type"].astype(np.int8),
         right_type=types["right_type"].astype(np.int8),
         score=score,
-        p_insert=p_insert,
-        p_delete=p_delete,
+        p_change=p_change,
+        changed_sides=sides,
     )
 
 
@@ -368,8 +406,7 @@ def write_predictions(
             pa.array(elements.left_type, pa.int8()),
             pa.array(elements.right_type, pa.int8()),
             pa.array(elements.score, pa.float32()),
-            pa.array(elements.p_insert, pa.float32()),
-            pa.array(elements.p_delete, pa.float32()),
+            *(pa.array(elements.p_change[:, k], pa.float32()) for k in range(len(PROB_FIELDS))),
         ],
         fields=list(schema.field("elements").type.value_type),
     )

@@ -18,13 +18,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from exelmap import __version__
+from exelmap.data.change import DETECTED, PROB_FIELDS, Change
 from exelmap.data.elements import MapElements
 from exelmap.data.fov import FrameCrops
 from exelmap.data.outputs import file_sha256, temporary_path
 from exelmap.errors import DataError
 
-SCHEMA_VERSION = "1.2"  # 1.1: page checksums, `exelmap.num_rows`, shard hashes and input fingerprints;
-# 1.2: crossings oriented canonically in each frame (`exelmap.data.fov`)
+SCHEMA_VERSION = "1.3"  # 1.1: page checksums, `exelmap.num_rows`, shard hashes and input fingerprints;
+# 1.2: crossings oriented canonically in each frame (`exelmap.data.fov`); 1.3: boundary-type (marking) changes:
+# pairs' `target.changed_sides`, `has_marking`, `changes.changed_sides`, predictions' `p_marking`
 META_PREFIX = "exelmap."
 
 
@@ -104,23 +106,34 @@ def maps_schema(num_points: int) -> pa.Schema:
 def pairs_frames_schema(num_points: int) -> pa.Schema:
     """Schema of `PAIRS/frames/<log_id>.parquet`."""
     element = pa.struct(element_fields(num_points))
-    target = pa.struct([*element_fields(num_points), pa.field("change", pa.int8(), nullable=False)])
+    target = pa.struct(
+        [
+            *element_fields(num_points),
+            pa.field("change", pa.int8(), nullable=False),  # a `Change` label
+            pa.field("changed_sides", pa.int8(), nullable=False),  # MARKING: LEFT_SIDE | RIGHT_SIDE bits, else 0
+        ]
+    )
     return pa.schema(
         [
             *frame_base_fields(),
             pa.field("prior", pa.list_(element)),
             pa.field("target", pa.list_(target)),
-            pa.field("has_insertion", pa.bool_(), nullable=False),
-            pa.field("has_deletion", pa.bool_(), nullable=False),
+            *(pa.field(has_change(c), pa.bool_(), nullable=False) for c in DETECTED),
         ]
     )
+
+
+def has_change(change: Change) -> str:
+    """The pairs' frames column saying whether a frame has an element with `change` (`has_insertion`, ...)."""
+    return f"has_{change.noun}"
 
 
 CHANGES_SCHEMA = pa.schema(
     [
         pa.field("log_id", pa.string(), nullable=False),
         pa.field("element_id", pa.int64(), nullable=False),
-        pa.field("type", pa.string(), nullable=False),  # "insertion" or "deletion": the change to detect
+        pa.field("type", pa.string(), nullable=False),  # `Change.noun` of the change to detect
+        pa.field("changed_sides", pa.int8(), nullable=False),  # "marking": LEFT_SIDE | RIGHT_SIDE bits, else 0
         pa.field("kind", pa.int8(), nullable=False),
         # Element outline, city frame: left boundary then reversed right boundary, closed; flattened x, y, z.
         pa.field("polygon", pa.list_(pa.float64()), nullable=False),
@@ -136,8 +149,7 @@ def predictions_schema(num_points: int = 10) -> pa.Schema:
         [
             *shape_fields(num_points),
             pa.field("score", pa.float32(), nullable=False),
-            pa.field("p_insert", pa.float32(), nullable=False),
-            pa.field("p_delete", pa.float32(), nullable=False),
+            *(pa.field(name, pa.float32(), nullable=False) for name in PROB_FIELDS),
         ]
     )
     return pa.schema(

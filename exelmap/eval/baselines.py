@@ -6,7 +6,8 @@
   prior elements by the Hungarian algorithm on the lane-segment distance (crossings: Chamfer), the prior playing
   the ground truth's part; a pair counts as matched below `match_m` (lanes 2 m, crossings 1 m: the middle devkit
   thresholds). Unmatched confident predictions are flagged inserted; unmatched prior elements are added, with
-  score 1, flagged deleted. This is the alternative the paper argues against.
+  score 1, flagged deleted; a matched lane whose predicted boundary types differ from its prior element's is
+  flagged as a marking change. This is the alternative the paper argues against.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from scipy.optimize import linear_sum_assignment
 
 from exelmap.data.dataset import load_pairs
 from exelmap.data.elements import LANE, PED_CROSSING
-from exelmap.data.predictions import FrameElements, check_predictions_out, write_predictions
+from exelmap.data.predictions import FrameElements, check_predictions_out, probabilities, write_predictions
 from exelmap.eval.distance import FAR, pair_distances
 
 MATCH_M = {LANE: 2.0, PED_CROSSING: 1.0}
@@ -29,14 +30,13 @@ MIN_SCORE = 0.3
 def passthrough(prior: FrameElements) -> FrameElements:
     """The prior as the prediction: score 1, no change flagged."""
     n = len(prior)
-    return replace(
-        prior, score=np.ones(n, np.float32), p_insert=np.zeros(n, np.float32), p_delete=np.zeros(n, np.float32)
-    )
+    return replace(prior, score=np.ones(n, np.float32), p_change=probabilities(n), changed_sides=np.zeros(n, np.int8))
 
 
 def diff_against_prior(pred: FrameElements, prior: FrameElements, min_score: float = MIN_SCORE) -> FrameElements:
     """Change flags for a prior-less prediction by Hungarian matching against the prior (see module docstring)."""
     p_insert = np.zeros(len(pred), np.float32)
+    p_marking = np.zeros(len(pred), np.float32)
     deleted = np.zeros(len(prior), dtype=bool)
     pred_frames, prior_frames = pred.frame_index(), prior.frame_index()
     for kind, match_m in MATCH_M.items():
@@ -65,14 +65,16 @@ def diff_against_prior(pred: FrameElements, prior: FrameElements, min_score: flo
             ok = cost[r, c] < match_m
             matched_ref[rows[r[ok]]] = True
             matched_pred[cols[c[ok]]] = True
+            a, b = cand[cols[c[ok]]], ref[rows[r[ok]]]
+            retyped = (pred.left_type[a] != prior.left_type[b]) | (pred.right_type[a] != prior.right_type[b])
+            p_marking[a[retyped]] = 1.0
         p_insert[cand[~matched_pred]] = 1.0
         deleted[ref[~matched_ref]] = True
-    flagged = replace(pred, p_insert=p_insert, p_delete=np.zeros(len(pred), np.float32))
+    n = len(pred)
+    flagged = replace(pred, p_change=probabilities(n, p_insert=p_insert, p_marking=p_marking))
     extra = prior.select(deleted)
     n = len(extra)
-    extra = replace(
-        extra, score=np.ones(n, np.float32), p_insert=np.zeros(n, np.float32), p_delete=np.ones(n, np.float32)
-    )
+    extra = replace(extra, score=np.ones(n, np.float32), p_change=probabilities(n, p_delete=1.0))
     return merge_frames(flagged, extra)
 
 

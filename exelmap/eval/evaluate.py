@@ -126,16 +126,14 @@ def evaluate(
         "logs": len(data.log_ids),
         "frames": len(data.frames),
         "frames_without_predictions": len(read.missing),
-        "frames_with_insertion": int(np.count_nonzero(frame_has(data.target, data.target.flagged_insert))),
-        "frames_with_deletion": int(np.count_nonzero(frame_has(data.target, data.target.flagged_delete))),
-        "gt_insertions": int(data.target.flagged_insert.sum()),
-        "gt_deletions": int(data.target.flagged_delete.sum()),
+        **{
+            f"frames_with_{c.noun}": int(np.count_nonzero(frame_has(data.target, data.target.flagged(c))))
+            for c in DETECTED
+        },
+        **{f"gt_{c.noun}s": int(data.target.flagged(c).sum()) for c in DETECTED},
         "predicted_elements": len(pred),
         **(
-            {
-                "visible_insertions": int((data.target.flagged_insert & visible).sum()),
-                "visible_deletions": int((data.target.flagged_delete & visible).sum()),
-            }
+            {f"visible_{c.noun}s": int((data.target.flagged(c) & visible).sum()) for c in DETECTED}
             if visible is not None
             else {}
         ),
@@ -195,14 +193,17 @@ def format_report(report: Report) -> str:
     lines = [
         f"# exelmap evaluation (metric version {METRIC_VERSION})",
         "",
-        f"{c['frames']} frames in {c['logs']} logs ({c['frames_with_insertion']} with an insertion, "
-        f"{c['frames_with_deletion']} with a deletion; {c['gt_insertions']} inserted and {c['gt_deletions']} "
-        f"deleted elements); {c['frames_without_predictions']} frames without predictions.",
+        f"{c['frames']} frames in {c['logs']} logs ("
+        + ", ".join(f"{c.get(f'frames_with_{d.noun}', 0)} with a {d.noun}" for d in DETECTED)
+        + "; "
+        + ", ".join(f"{c.get(f'gt_{d.noun}s', 0)} {d.name.lower()} elements" for d in DETECTED)
+        + f"); {c['frames_without_predictions']} frames without predictions.",
         *(
             [
                 "",
                 "(a)–(f) count only the changes a camera of the frame sees (`--visible-only`): "
-                f"{c['visible_insertions']} inserted and {c['visible_deletions']} deleted element pieces.",
+                + ", ".join(f"{c[f'visible_{d.noun}s']} {d.name.lower()}" for d in DETECTED)
+                + " element pieces.",
             ]
             if "visible_insertions" in c
             else []

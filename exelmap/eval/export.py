@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from exelmap.data.change import Change
 from exelmap.data.dataset import PairsDataset, load_pairs
 from exelmap.data.elements import LANE
 from exelmap.data.outputs import check_output_file, temporary_path
@@ -95,7 +96,11 @@ def export_openlanev2(pairs: Path, out: Path, predictions: Path | None = None) -
     tokens = [(dataset.split(log_id) or "val", log_id, str(ts)) for log_id, ts in data.frames]
     pred = read_predictions(predictions, data.frames, data.num_points).elements if predictions else None
     gt, preds = devkit_dicts(
-        tokens, data.target, ~data.target.flagged_delete, pred, None if pred is None else ~pred.flagged_delete
+        tokens,
+        data.target,
+        ~data.target.flagged(Change.DELETED),
+        pred,
+        None if pred is None else ~pred.flagged(Change.DELETED),
     )
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = temporary_path(out)

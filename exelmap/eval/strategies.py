@@ -1,8 +1,9 @@
 """The paper's nine change-detection evaluation strategies (a)–(i); formulas in `docs/metrics.md`.
 
 Inputs are flat per-element arrays over all frames (`FrameElements`): the pairs' targets (ground-truth change
-map; `p_insert` / `p_delete` are the 0/1 labels) and the predictions. An element is flagged inserted (deleted) when
-its `p_insert` (`p_delete`) ≥ 0.5.
+map, labels held one-hot) and the predictions. An element is flagged with a change when its probability is ≥ 0.5.
+Every detected change (`exelmap.data.change.DETECTED`) has its rows in (c), (d), (f) and (h); "all" ((a), (b), (e),
+(g)) is any of them.
 """
 
 from __future__ import annotations
@@ -53,9 +54,7 @@ class EvalConfig:
 
 def _flags(e: FrameElements, change: str) -> NDArray[np.bool_]:
     """Elements flagged with `change`, a `CHANGE_TYPES` name ("all": any detected change)."""
-    if change == ALL:
-        return e.flagged_insert | e.flagged_delete
-    return e.flagged_insert if Change.from_noun(change) == Change.INSERTED else e.flagged_delete
+    return e.changed if change == ALL else e.flagged(Change.from_noun(change))
 
 
 def frame_has(e: FrameElements, mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
@@ -260,7 +259,12 @@ def all_strategies(
             ("g" if change == ALL else "h", change, _flags(target, change), _flags(pred, change))
             for change in CHANGE_TYPES
         ),
-        ("i", None, ~target.flagged_delete, ~pred.flagged_delete),  # updated map against the current map
+        (
+            "i",
+            None,
+            ~target.flagged(Change.DELETED),
+            ~pred.flagged(Change.DELETED),
+        ),  # updated map against the current map
     ]
     detection_ap = DetectionAP(target, pred)
     for strategy, change, gt_select, pred_select in variants:

@@ -1,8 +1,9 @@
-"""Online prior changes: synthetic crossing changes drawn afresh for every training sample.
+"""Online prior changes: synthetic crossing and boundary-type changes drawn afresh for every training sample.
 
 The pairs hold a few changes per log, so most crossings a model sees in training never change, and the change heads
 learn from a handful of examples. For each training sample, each of the pairs' own changes may be undone (chance
-`undo`): an inserted element goes back into the prior (unchanged), a deleted one leaves prior and target. The same
+`undo`): an inserted element goes back into the prior (unchanged), a deleted one leaves prior and target, a retyped
+one gets its current types back in the prior. The same
 images then come with the change and without it, and the share of fake crossings in the priors stays low, as in
 real stale maps, so "no evidence" is not learnt to mean "deleted". Then:
 
@@ -11,9 +12,12 @@ real stale maps, so "no evidence" is not learnt to mean "deleted". Then:
 - each fake candidate of the frame may be added (chance `fake`): a crossing placed by the rule of crossing
   proposals (`exelmap.synth.propose.place_crossings`, the rule the demo world's own crossings follow too), clear
   of every crossing of the log and cropped to the field of view as `prepare` crops. It enters the prior, and the
-  target marks it deleted (mapped, not painted).
+  target marks it deleted (mapped, not painted);
+- each painted line of the frame's prior may be flipped (chance `flip`), solid ↔ dashed, on every copy of it (the
+  groups of `exelmap.synth.marking.shared_copies` of the log's stale map, all of whose elements are unchanged):
+  the prior has the other type, the target marks those elements as a marking change.
 
-Both are what a stale map does in reality (TbV's crossing changes), and neither can be told from the prior alone:
+All are what a stale map does in reality (TbV's crossing changes), and neither can be told from the prior alone:
 a fake is drawn from the distribution real crossings are drawn from, so only the camera images show where paint
 is. The draws come from `(seed, epoch, frame)`, so a resumed run sees the same samples. Evaluation data is never
 augmented.
@@ -21,13 +25,14 @@ augmented.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
 from exelmap.data.change import Change
 from exelmap.data.elements import PED_CROSSING
+from exelmap.synth.marking import FLIPPED
 
 
 @dataclass(frozen=True)
@@ -42,7 +47,7 @@ class FrameMaps:
         target_points: `(T, 3, P, 3)` the change map's elements.
         target_types: `(T, 2)`.
         target_kind: `(T,)`.
-        target_change: `(T,)` 0 unchanged, 1 inserted, 2 deleted.
+        target_change: `(T,)` `Change` labels.
         target_ids: `(T,)` element ids (-1 for elements made here).
     """
 
@@ -57,16 +62,30 @@ class FrameMaps:
     target_ids: NDArray[np.int64]
 
 
+FlipGroup = tuple[NDArray[np.int64], NDArray[np.int64]]  # element ids and sides (0 left, 1 right) of one line
+
+
 def augment_frame(
-    maps: FrameMaps, drop: float, fake: float, undo: float, fakes: NDArray[np.float64], rng: np.random.Generator
+    maps: FrameMaps,
+    drop: float,
+    fake: float,
+    undo: float,
+    flip: float,
+    fakes: NDArray[np.float64],
+    lines: list[FlipGroup],
+    rng: np.random.Generator,
 ) -> FrameMaps:
-    """Undo the pairs' changes, drop unchanged prior crossings and add fake ones to one frame (module docstring).
+    """Undo the pairs' changes, drop unchanged prior crossings, flip painted lines and add fake crossings to one
+    frame (module docstring).
 
     Args:
         fakes: `(K, 3, P, 3)` the frame's fake candidates (ego frame), clear of every crossing of the log.
+        lines: the painted lines of the log that may be flipped, each its copies.
     """
     if undo > 0:
         maps = _undo(maps, undo, rng)
+    if flip > 0 and lines:
+        maps = _flip(maps, flip, lines, rng)
     keep = np.ones(len(maps.prior_ids), dtype=bool)
     change = maps.target_change
     if drop > 0:
@@ -106,12 +125,18 @@ def _undo(maps: FrameMaps, chance: float, rng: np.random.Generator) -> FrameMaps
         return maps
     restore = undone & (maps.target_change == Change.INSERTED)
     remove = undone & (maps.target_change == Change.DELETED)
+    retyped = undone & (maps.target_change == Change.MARKING)
     keep_prior = ~np.isin(maps.prior_ids, maps.target_ids[remove])
-    change = np.where(restore, Change.UNCHANGED, maps.target_change)
+    change = np.where(restore | retyped, Change.UNCHANGED, maps.target_change)
     keep = ~remove
+    prior_types = maps.prior_types.copy()
+    current = dict(zip(maps.target_ids[retyped].tolist(), maps.target_types[retyped], strict=True))
+    for row, e in enumerate(maps.prior_ids.tolist()):
+        if e in current:
+            prior_types[row] = current[e]
     return FrameMaps(
         prior_points=np.concatenate([maps.prior_points[keep_prior], maps.target_points[restore]]),
-        prior_types=np.concatenate([maps.prior_types[keep_prior], maps.target_types[restore]]),
+        prior_types=np.concatenate([prior_types[keep_prior], maps.target_types[restore]]),
         prior_kind=np.concatenate([maps.prior_kind[keep_prior], maps.target_kind[restore]]),
         prior_ids=np.concatenate([maps.prior_ids[keep_prior], maps.target_ids[restore]]),
         target_points=maps.target_points[keep],
@@ -120,3 +145,27 @@ def _undo(maps: FrameMaps, chance: float, rng: np.random.Generator) -> FrameMaps
         target_change=change[keep],
         target_ids=maps.target_ids[keep],
     )
+
+
+def _flip(maps: FrameMaps, chance: float, lines: list[FlipGroup], rng: np.random.Generator) -> FrameMaps:
+    """Each line with an element in the prior and none changed in the target, with `chance`: solid ↔ dashed on
+    every copy in the prior, the target's elements of the line marked MARKING."""
+    draws = rng.random(len(lines))
+    change_of = dict(zip(maps.target_ids.tolist(), maps.target_change.tolist(), strict=True))
+    prior_types, change = maps.prior_types, maps.target_change
+    for (ids, sides), u in zip(lines, draws.tolist(), strict=True):
+        if u >= chance:
+            continue
+        rows = np.isin(maps.prior_ids, ids)
+        if not rows.any() or any(change_of.get(e, Change.UNCHANGED) != Change.UNCHANGED for e in ids.tolist()):
+            continue
+        if prior_types is maps.prior_types:
+            prior_types, change = prior_types.copy(), change.copy()
+        for e, side in zip(ids.tolist(), sides.tolist(), strict=True):
+            at = maps.prior_ids == e
+            prior_types[at, side] = [FLIPPED[int(t)] for t in prior_types[at, side]]
+        change[np.isin(maps.target_ids, ids)] = Change.MARKING
+        change_of.update(dict.fromkeys(ids.tolist(), int(Change.MARKING)))
+    if prior_types is maps.prior_types:
+        return maps
+    return replace(maps, prior_types=prior_types, target_change=change)

@@ -13,6 +13,7 @@ import json
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal
 
+from exelmap.data.change import Change
 from exelmap.data.marks import BOUNDARY_TYPES
 
 PriorMode = Literal["none", "cross_attention", "queries"]
@@ -61,12 +62,12 @@ class ModelConfig:
         prior_heads: heads of the stale-map encoder and of the prior cross-attentions.
         prior_frequencies: sine/cosine frequencies per coordinate (half sines, half cosines).
         max_prior_elements: prior elements kept per frame (the nearest beyond this are dropped).
-        change_hidden: hidden width of the insertion / deletion heads.
+        change_hidden: hidden width of the change heads (one per detected change, `exelmap.data.change.DETECTED`).
         dropout: dropout in attention blocks and change heads.
         loss weights: `w_cls` (focal class), `w_reg` (L1 on 90 values), `w_type` (each boundary type),
             `w_topo` (topology), `w_change` (each change head), `w_bev` (BEV cells, with `selected_queries`);
-            `focal_alpha`, `focal_gamma`; `insert_pos_weight`, `delete_pos_weight`: weight of a changed query's
-            term in each change head's cross-entropy (1: calibrated probabilities).
+            `focal_alpha`, `focal_gamma`; `insert_pos_weight`, `delete_pos_weight`, `marking_pos_weight`: weight of
+            a changed query's term in each change head's cross-entropy (1: calibrated probabilities).
         match_cls, match_reg: Hungarian matching cost weights (focal class cost, L1 geometry cost).
     """
 
@@ -111,10 +112,19 @@ class ModelConfig:
     w_bev: float = 1.0
     insert_pos_weight: float = 1.0
     delete_pos_weight: float = 1.0
+    marking_pos_weight: float = 1.0
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
     match_cls: float = 1.5
     match_reg: float = 0.025
+
+    def pos_weight(self, change: Change) -> float:
+        """The positive weight of `change`'s head (`insert_pos_weight`, ...)."""
+        return {
+            Change.INSERTED: self.insert_pos_weight,
+            Change.DELETED: self.delete_pos_weight,
+            Change.MARKING: self.marking_pos_weight,
+        }[change]
 
     def validate(self) -> None:
         if self.prior_mode not in ("none", "cross_attention", "queries"):

@@ -28,12 +28,13 @@ from exelmap.data.elements import PED_CROSSING, MapElements
 from exelmap.data.fov import crop_to_fov
 from exelmap.data.predictions import FrameElements, frame_elements_from_lists
 from exelmap.errors import DataError, UsageError
-from exelmap.model.augment import FrameMaps, augment_frame
+from exelmap.model.augment import FlipGroup, FrameMaps, augment_frame
 from exelmap.model.config import ModelConfig
 from exelmap.model.geometry import bev_cell_targets
 from exelmap.model.losses import Target
 from exelmap.model.network import ModelInputs
 from exelmap.synth.changes import log_rng, polygon_crossing
+from exelmap.synth.marking import FLIPPED, shared_copies
 from exelmap.synth.propose import place_crossings
 
 # torchvision 0.29 flags its JPEG decoder as deprecated in favour of torchcodec; it is what this loader uses.
@@ -76,7 +77,7 @@ class FrameDataset(Dataset):
             config without images, the no-image control).
         skip_missing: drop frames whose images are missing, and those of logs without images (both counted in
             `skipped`), instead of raising.
-        augment: `(drop, fake, undo)` chances of online prior changes (`exelmap.model.augment`), for training
+        augment: `(drop, fake, undo, flip)` chances of online prior changes (`exelmap.model.augment`), for training
             only; the draws come from `(seed, epoch, frame)`, with `epoch` set by the training loop.
         seed: seed of the online prior changes and of the fake candidates (`FAKES_PER_LOG` per log).
         images_from: "frame", or "other_log": each frame gets the cameras (images, K, poses) of the frame at the
@@ -92,7 +93,7 @@ class FrameDataset(Dataset):
         logs: list[str] | None = None,
         load_images: bool = True,
         skip_missing: bool = False,
-        augment: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        augment: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0),
         seed: int = 0,
         images_from: str = "frame",
     ) -> None:
@@ -139,8 +140,9 @@ class FrameDataset(Dataset):
         self.successors: list[dict[int, list[int]]] = []
         for t, _, successors in topologies:
             self.successors += [successors] * t.num_frames
-        self.change = (self.target.p_insert > 0) * 1 + (self.target.p_delete > 0) * 2
+        self.change = self.target.change
         self.fakes = self._fake_candidates(poses) if augment[1] > 0 else None
+        self.lines = {log_id: self._flip_lines(log_id) for log_id in poses} if augment[3] > 0 else {}
         self.skipped = 0
         self.skipped_logs: list[str] = []
         self.image_frame = np.arange(len(keys))  # frame whose cameras frame f is given
@@ -173,6 +175,20 @@ class FrameDataset(Dataset):
             points.append(np.stack([crops.centerline, crops.left, crops.right], axis=1))
         offsets = np.concatenate([[0], np.cumsum(np.concatenate(counts))]).astype(np.int64)
         return offsets, np.concatenate(points) if points else np.zeros((0, 3, cfg.num_points, 3))
+
+    def _flip_lines(self, log_id: str) -> list[FlipGroup]:
+        """The painted lines of the log's stale map that online changes may flip: groups of copies of one solid or
+        dashed line (`exelmap.synth.marking.shared_copies`), mixed marks left out."""
+        stale = self.pairs.map_elements(log_id)
+        types = np.stack([stale.left_type, stale.right_type], axis=1)
+        lines, seen = [], set()
+        for group in shared_copies(stale).values():
+            if group[0] in seen or len({int(types[b]) for b in group}) > 1 or int(types[group[0]]) not in FLIPPED:
+                continue
+            seen.add(group[0])
+            index, sides = np.asarray(group, np.int64).T
+            lines.append((stale.element_id[index], sides))
+        return lines
 
     def notes(self) -> list[str]:
         """What the loader leaves out, one warning line each: frames skipped, prior elements beyond the cap."""
@@ -272,7 +288,8 @@ class FrameDataset(Dataset):
             if self.fakes
             else np.zeros((0, 3, self.config.num_points, 3))
         )
-        return augment_frame(maps, *self.augment, fakes, rng)
+        drop, fake, undo, flip = self.augment
+        return augment_frame(maps, drop, fake, undo, flip, fakes, self.lines.get(self.keys[f][0], []), rng)
 
     def __getitem__(self, i: int) -> Sample:
         f = self.frame(i)

@@ -9,7 +9,8 @@ the stale map (with `double_cross_attention`); feed-forward. After each layer th
   from the previous layer's) and an offset o (metres, refined additively from zero): left = c + o, right = c − o;
 - left / right boundary type (3-way each);
 - lane-segment topology (successor logits between queries);
-- the change heads: insertion and deletion, each Linear-ReLU-Dropout layers to one logit.
+- the change heads: one per detected change (insertion, deletion, marking), each Linear-ReLU-Dropout layers to one
+  logit, stacked as `change (B, Q, len(DETECTED))`.
 
 With `selected_queries` (two-stage query selection), a per-cell class head scores the BEV; the last queries start
 at the top cells of each class (the learned reference shape moved there) and add the cell's feature to their
@@ -23,6 +24,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from exelmap.data.change import DETECTED
 from exelmap.model.attention import DeformableAttention
 from exelmap.model.bev_encoder import FeedForward, PriorCrossAttention
 from exelmap.model.config import ModelConfig
@@ -71,8 +73,7 @@ class Heads(nn.Module):
         self.types = nn.Linear(d, 2 * config.num_boundary_types)
         self.topo_src = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, d))
         self.topo_dst = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, d))
-        self.insert = ChangeHead(d, config.change_hidden, config.dropout)
-        self.delete = ChangeHead(d, config.change_hidden, config.dropout)
+        self.change = nn.ModuleDict({c.noun: ChangeHead(d, config.change_hidden, config.dropout) for c in DETECTED})
         nn.init.constant_(self.cls.bias, -4.6)  # prior probability 0.01 (focal-loss initialisation)
         nn.init.zeros_(self.reg[-1].weight)
         nn.init.zeros_(self.reg[-1].bias)
@@ -145,7 +146,7 @@ class MapDecoder(nn.Module):
 
         Returns:
             One dict per layer: `logits (B, Q, C)`, `points (B, Q, 3, P, 3)` (centerline, left, right; metres),
-            `types (B, Q, 2, T)`, `topology (B, Q, Q)`, `insert (B, Q)`, `delete (B, Q)`, `valid (B, Q)` (false for
+            `types (B, Q, 2, T)`, `topology (B, Q, Q)`, `change (B, Q, len(DETECTED))`, `valid (B, Q)` (false for
             the padding slots, which are never matched to a target); with
             `selected_queries` the first also holds the BEV cell logits `cells (B, bev_h · bev_w, C)`.
         """
@@ -190,8 +191,7 @@ class MapDecoder(nn.Module):
                     "points": torch.stack([c, c + offset, c - offset], 2),
                     "types": heads.types(x).view(b, -1, 2, cfg.num_boundary_types),
                     "topology": heads.topo_src(x) @ heads.topo_dst(x).transpose(1, 2) / cfg.dim**0.5,
-                    "insert": heads.insert(x)[..., 0],
-                    "delete": heads.delete(x)[..., 0],
+                    "change": torch.stack([heads.change[c.noun](x)[..., 0] for c in DETECTED], -1),
                     "valid": valid,
                 }
             )

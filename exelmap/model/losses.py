@@ -12,12 +12,13 @@ Losses, for every decoder layer (auxiliary outputs) and summed:
 - topology: sigmoid focal loss on the successor logits between matched queries, averaged over those pairs;
 - BEV cells (models with `selected_queries`, once, not per layer): sigmoid focal loss of the cell class logits
   against `Target.cells`, summed and divided by max(1, covered cells);
-- insertion / deletion: binary cross-entropy over all queries (matched ones take the target's `change` label,
-  unmatched ones "no change"), summed and divided by max(1, matched); a changed query's term weighs
-  `insert_pos_weight` / `delete_pos_weight`. The evaluation flags a change where its probability reaches 0.5: with
-  weight 1 the heads are calibrated (p = how likely the query is a changed element), and a weight w > 1 moves the
-  flag to a calibrated probability of 1 / (1 + w), for the balanced accuracies the paper reports. (A focal loss,
-  as for the classes, holds every probability near its α-weighted equilibrium, about 0.3, below 0.5.)
+- each detected change (insertion, deletion, marking): binary cross-entropy over all queries (matched ones take
+  the target's `change` label, unmatched ones "no change"), summed and divided by max(1, matched); a changed
+  query's term weighs `ModelConfig.pos_weight(change)`. The evaluation flags a change where its probability
+  reaches 0.5: with weight 1 the heads are calibrated (p = how likely the query is a changed element), and a
+  weight w > 1 moves the flag to a calibrated probability of 1 / (1 + w), for the balanced accuracies the paper
+  reports. (A focal loss, as for the classes, holds every probability near its α-weighted equilibrium, about
+  0.3, below 0.5.)
 - queries that are padding (`valid` false in the outputs) are never matched (`match`).
 """
 
@@ -31,7 +32,7 @@ import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
-from exelmap.data.change import Change
+from exelmap.data.change import DETECTED
 from exelmap.model.config import ModelConfig
 
 
@@ -43,7 +44,7 @@ class Target:
         points: `(T, 3, P, 3)` centerline, left, right; ego frame, metres.
         kind: `(T,)` long class (0 lane, 1 ped_crossing).
         types: `(T, 2)` long left / right boundary types.
-        change: `(T,)` long, 0 unchanged, 1 inserted, 2 deleted.
+        change: `(T,)` long `Change` labels.
         topology: `(T, T)` float successor adjacency (`[i, j] = 1`: j succeeds i), or None.
         cells: `(num_classes, bev_h · bev_w)` 0/1 BEV cells covered by the current map's elements (the deleted
             ones are not painted), for models with `selected_queries`; else None.
@@ -100,8 +101,8 @@ def layer_losses(out: dict[str, Tensor], targets: list[Target], config: ModelCon
     b, q, c = out["logits"].shape
     device = out["logits"].device
     cls_target = torch.zeros(b, q, c, device=device)
-    ins_target = torch.zeros(b, q, device=device)
-    del_target = torch.zeros(b, q, device=device)
+    change_target = torch.zeros(b, q, len(DETECTED), device=device)
+    detected = torch.as_tensor([int(c) for c in DETECTED], device=device)
     reg, types, topo = [], [], []
     num_matched = 0
     for i, t in enumerate(targets):
@@ -111,8 +112,7 @@ def layer_losses(out: dict[str, Tensor], targets: list[Target], config: ModelCon
         r, k = torch.as_tensor(rows, device=device), torch.as_tensor(cols, device=device)
         num_matched += len(rows)
         cls_target[i, r, t.kind[k]] = 1
-        ins_target[i, r] = (t.change[k] == Change.INSERTED).float()
-        del_target[i, r] = (t.change[k] == Change.DELETED).float()
+        change_target[i, r] = (t.change[k, None] == detected).float()
         reg.append((out["points"][i, r] - t.points[k]).abs().sum())
         types.append(
             F.cross_entropy(
@@ -129,8 +129,10 @@ def layer_losses(out: dict[str, Tensor], targets: list[Target], config: ModelCon
         "reg": cfg.w_reg * (torch.stack(reg).sum() if reg else zero) / norm,
         "types": cfg.w_type * (torch.stack(types).sum() if types else zero) / norm,
         "topology": cfg.w_topo * (torch.stack(topo).mean() if topo else zero + out["topology"].sum() * 0),
-        "insert": cfg.w_change * _change_bce(out["insert"], ins_target, cfg.insert_pos_weight) / norm,
-        "delete": cfg.w_change * _change_bce(out["delete"], del_target, cfg.delete_pos_weight) / norm,
+        **{
+            c.noun: cfg.w_change * _change_bce(out["change"][..., k], change_target[..., k], cfg.pos_weight(c)) / norm
+            for k, c in enumerate(DETECTED)
+        },
     }
 
 

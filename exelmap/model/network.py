@@ -98,7 +98,7 @@ def full_precision(output: dict[str, Tensor]) -> dict[str, Tensor]:
 def outputs_to_elements(output: dict[str, Tensor]) -> FrameElements:
     """The last layer's outputs → predicted elements of the B frames (the evaluate interchange format).
 
-    Every query is an element: kind = the most likely class, score = its probability, p_insert / p_delete = the
+    Every query is an element: kind = the most likely class, score = its probability, p_change = the
     change heads' probabilities, boundary types = the most likely types.
     """
     probs = output["logits"].detach().float().sigmoid()
@@ -112,8 +112,8 @@ def outputs_to_elements(output: dict[str, Tensor]) -> FrameElements:
         left_type=types[..., 0].reshape(-1).cpu().numpy().astype(np.int8),
         right_type=types[..., 1].reshape(-1).cpu().numpy().astype(np.int8),
         score=score.reshape(-1).cpu().numpy().astype(np.float32),
-        p_insert=output["insert"].detach().float().sigmoid().reshape(-1).cpu().numpy().astype(np.float32),
-        p_delete=output["delete"].detach().float().sigmoid().reshape(-1).cpu().numpy().astype(np.float32),
+        p_change=output["change"].detach().float().sigmoid().reshape(b * q, -1).cpu().numpy().astype(np.float32),
+        changed_sides=np.zeros(b * q, np.int8),
     )
 
 

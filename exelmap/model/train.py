@@ -80,6 +80,8 @@ class TrainConfig:
         augment_fake: chance that each fake candidate of a training sample (a crossing placed by the proposals'
             rule where there is no paint) is added to its prior (an online deletion).
         augment_undo: chance that each of the pairs' own changes is undone in a training sample.
+        augment_flip: chance that each painted line (solid or dashed, every copy of it) of a training sample's
+            prior is flipped to the other type (an online marking change).
     """
 
     epochs: int | None = None
@@ -100,6 +102,7 @@ class TrainConfig:
     augment_drop: float = 0.0
     augment_fake: float = 0.0
     augment_undo: float = 0.0
+    augment_flip: float = 0.0
 
     def validate(self) -> None:
         """Raise `UsageError` for settings that cannot train: give exactly one of epochs and steps, counts >= 1,
@@ -118,7 +121,7 @@ class TrainConfig:
             raise UsageError(f"num_workers must be >= 0, got {self.num_workers}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise UsageError(f"lr must be a positive number, got {self.lr}")
-        for name in ("augment_drop", "augment_fake", "augment_undo"):
+        for name in ("augment_drop", "augment_fake", "augment_undo", "augment_flip"):
             if not 0 <= getattr(self, name) <= 1:
                 raise UsageError(f"{name} must be a chance within [0, 1], got {getattr(self, name)}")
 
@@ -324,7 +327,6 @@ def _train(
     backbone_weights: Path | None,
     progress: bool,
 ) -> TrainResult:
-    drop, fake, undo = config.augment_drop, config.augment_fake, config.augment_undo
     val_pairs, scorer = validation_data
     rank, world = _world()
     device = _device()
@@ -350,7 +352,7 @@ def _train(
         model_config,
         image_root,
         skip_missing=config.skip_missing,
-        augment=(drop, fake, undo),
+        augment=(config.augment_drop, config.augment_fake, config.augment_undo, config.augment_flip),
         seed=config.seed,
     )
     if len(dataset) == 0:

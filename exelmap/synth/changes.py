@@ -5,7 +5,8 @@ world as it is now. The change map labels every element of either map:
 
 - 0 unchanged: in both maps;
 - 1 inserted: in the current map only (the world has it, the prior lacks it: insert it into the map);
-- 2 deleted: in the stale map only (the prior has it, the world no longer does: delete it from the map).
+- 2 deleted: in the stale map only (the prior has it, the world no longer does: delete it from the map);
+- 3 marking: in both maps, with another boundary type on one side or both (repaint it in the map).
 
 A log's prepared map M is one of the two maps and the changes say how the other differs:
 
@@ -15,6 +16,8 @@ A log's prepared map M is one of the two maps and the changes say how the other 
 | manual crossing insertion (GeoJSON edit) | manual | current | stale = M + crossing → crossing deleted |
 | TbV `insert_crosswalk` | tbv | stale | current = M + polygon → polygon inserted |
 | TbV `delete_crosswalk` | tbv | stale | current = M − matched crossing → crossing deleted |
+| random boundary flip, solid ↔ dashed (`exelmap.synth.marking`) | random | current | stale = M retyped → marking |
+| manual boundary retype (GeoJSON edit) | manual | current | stale = M retyped → marking |
 
 All changes are applied in the city frame, so every frame of the log sees the same stale map.
 """
@@ -22,7 +25,7 @@ All changes are applied in the city frame, so every frame of the log sees the sa
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import shapely
@@ -30,7 +33,7 @@ from av2.map.map_primitives import Polyline
 from av2.map.pedestrian_crossing import PedestrianCrossing
 from numpy.typing import NDArray
 
-from exelmap.data.change import Change
+from exelmap.data.change import LEFT_SIDE, RIGHT_SIDE, Change
 from exelmap.data.elements import PED_CROSSING, MapElements
 from exelmap.data.resegment import crossing_elements
 
@@ -44,6 +47,8 @@ class LogChanges:
         remove_from_current: ids of M's elements missing from the current map (labelled deleted).
         add_to_stale: new elements only in the stale map (labelled deleted).
         add_to_current: new elements only in the current map (labelled inserted).
+        stale_types: id of an element of M → its `(left, right)` boundary types in the stale map (labelled marking
+            where they differ from M's).
         source: element id → "random", "manual" or "tbv".
     """
 
@@ -51,6 +56,7 @@ class LogChanges:
     remove_from_current: list[int] = field(default_factory=list)
     add_to_stale: list[MapElements] = field(default_factory=list)
     add_to_current: list[MapElements] = field(default_factory=list)
+    stale_types: dict[int, tuple[int, int]] = field(default_factory=dict)
     source: dict[int, str] = field(default_factory=dict)
 
 
@@ -59,20 +65,36 @@ class ChangeMap:
     """The union of the stale and current maps with a change label per element.
 
     Args:
-        elements: all elements of either map (city frame): M first, then the added ones.
+        elements: all elements of either map (city frame), with their current boundary types: M first, then the
+            added ones.
         change: `(U,)` int8 `Change` labels.
+        stale_left_type, stale_right_type: `(U,)` int8 boundary types in the stale map (those of `elements` except
+            on MARKING elements).
     """
 
     elements: MapElements
     change: NDArray[np.int8]
+    stale_left_type: NDArray[np.int8]
+    stale_right_type: NDArray[np.int8]
 
     @property
     def in_stale(self) -> NDArray[np.bool_]:
         """Elements of the stale map (the prior)."""
         return self.change != Change.INSERTED
 
+    @property
+    def changed_sides(self) -> NDArray[np.int8]:
+        """`(U,)` int8 which boundaries changed type (`LEFT_SIDE` | `RIGHT_SIDE` bits; 0 unless MARKING)."""
+        left = (self.stale_left_type != self.elements.left_type) * LEFT_SIDE
+        right = (self.stale_right_type != self.elements.right_type) * RIGHT_SIDE
+        return (left | right).astype(np.int8)
+
+    def stale_typed(self) -> MapElements:
+        """All elements with their stale-map boundary types."""
+        return replace(self.elements, left_type=self.stale_left_type, right_type=self.stale_right_type)
+
     def stale_map(self) -> MapElements:
-        return self.elements.take(np.nonzero(self.in_stale)[0])
+        return self.stale_typed().take(np.nonzero(self.in_stale)[0])
 
 
 def apply_changes(prepared: MapElements, changes: LogChanges) -> ChangeMap:
@@ -86,7 +108,20 @@ def apply_changes(prepared: MapElements, changes: LogChanges) -> ChangeMap:
         (p, Change.INSERTED) for p in changes.add_to_current
     ]:
         change[np.isin(union.element_id, part.element_id)] = label
-    return ChangeMap(elements=union, change=change)
+    stale_left, stale_right = union.left_type.copy(), union.right_type.copy()
+    if changes.stale_types:
+        position = {int(e): i for i, e in enumerate(union.element_id)}
+        unknown = [e for e in changes.stale_types if e not in position]
+        if unknown:
+            raise ValueError(f"retyped element {unknown[0]} is not in the map")
+        index = np.asarray([position[e] for e in changes.stale_types], np.int64)
+        if (change[index] != Change.UNCHANGED).any():
+            raise ValueError(f"element {union.element_id[index][change[index] != 0][0]} is retyped and also changed")
+        types = np.asarray(list(changes.stale_types.values()), np.int8).reshape(-1, 2)
+        stale_left[index], stale_right[index] = types[:, 0], types[:, 1]
+        retyped = (stale_left != union.left_type) | (stale_right != union.right_type)
+        change[retyped] = Change.MARKING
+    return ChangeMap(elements=union, change=change, stale_left_type=stale_left, stale_right_type=stale_right)
 
 
 def choose_deletions(

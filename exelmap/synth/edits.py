@@ -1,12 +1,21 @@
-"""Manual crossing edits as GeoJSON: reading, validation, and writing proposals for human review.
+"""Manual map edits as GeoJSON: reading, validation, and writing proposals for human review.
 
-An edits file is a GeoJSON FeatureCollection. Each Feature is a Polygon with 4 corners (a crossing; the ring may
-repeat its first corner as GeoJSON requires) and properties `log_id` and `change: "insert_crossing"`. Coordinates
+An edits file is a GeoJSON FeatureCollection of two kinds of Feature, each with a `log_id` property:
+
+- `change: "insert_crossing"`: a Polygon with 4 corners (a crossing; the ring may repeat its first corner as GeoJSON
+  requires), added to the stale map;
+- `change: "retype_boundary"`: the stale map gives a lane boundary another type (a marking change). Properties
+  `lane_segment_id` (an AV2 lane segment of the log's map; the element holding it is retyped), `side` ("left" or
+  "right", in the lane's direction of travel) and `boundary_type` ("none", "solid" or "dashed", the type the stale
+  map has; it must differ from the map's). The geometry is null, or a LineString that lies within
+  `BOUNDARY_MATCH_M` of the named boundary (a check that the right line was named). The copies of the line in the
+  neighbouring lanes are retyped with it (`exelmap.synth.marking`).
+ Coordinates
 are WGS84 longitude/latitude, as GeoJSON requires, so edits can be drawn over map tiles in QGIS or geojson.io; a
 file with a top-level `"frame": "city"` holds AV2 city-frame metres (x, y) instead. Conversion uses av2's
 city ↔ UTM ↔ WGS84 helpers for the log's city. Heights come from the log's ground-height raster.
 
-Validation (each failure is one line naming the file and the feature index):
+Validation of a crossing (each failure is one line naming the file and the feature index):
 
 - a Polygon of one ring with exactly 4 distinct corners that does not intersect itself: 4 positions, or 5 with the
   last repeating the first exactly (RFC 7946); each position 2 or 3 JSON numbers (strings and booleans are refused,
@@ -16,6 +25,9 @@ Validation (each failure is one line naming the file and the feature index):
 - a plausible size: width (mean of the two shorter opposite sides) 1–10 m, length (mean of the two longer) 2–60 m;
 - visible: inside the field of view of at least one frame of the log;
 - no overlap with an existing crossing or another edit of the log (polygon IoU ≤ 0.05).
+
+A boundary edit is refused for an unknown lane segment, a crossing, another side or type name, a type equal to the
+map's, a lane not visible from any frame, a second edit of the same boundary, or a LineString off the boundary.
 """
 
 from __future__ import annotations
@@ -23,7 +35,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import shapely
@@ -32,14 +44,19 @@ from numpy.typing import NDArray
 
 from exelmap.data.checks import positions, read_json
 from exelmap.data.dataset import LogView, PreparedDataset
-from exelmap.data.elements import PED_CROSSING, MapElements
+from exelmap.data.elements import LANE, PED_CROSSING, MapElements
 from exelmap.data.fov import crop_to_fov
+from exelmap.data.marks import DASHED, NONE, SOLID
 from exelmap.data.prepare import PrepareConfig
 from exelmap.data.schema import write_json_atomic
 from exelmap.errors import DataError
 from exelmap.synth.changes import polygon_crossing, polygon_iou
+from exelmap.synth.marking import SIDES
 
 INSERT_CROSSING = "insert_crossing"
+RETYPE_BOUNDARY = "retype_boundary"
+BOUNDARY_TYPE_NAMES = {"none": NONE, "solid": SOLID, "dashed": DASHED}
+BOUNDARY_MATCH_M = 1.0
 DETECTED_INSERTION = "inserted"  # a crossing `exelmap update` detected (changes.geojson), kept by a reviewer
 WIDTH_RANGE_M = (1.0, 10.0)
 LENGTH_RANGE_M = (2.0, 60.0)
@@ -58,6 +75,25 @@ class CrossingEdit:
 
     log_id: str
     corners: NDArray[np.float64]
+    where: str
+
+
+@dataclass(frozen=True)
+class BoundaryEdit:
+    """One validated boundary retype.
+
+    Args:
+        log_id: the log it applies to.
+        element_id: the lane element whose boundary is retyped (the one holding the named AV2 lane segment).
+        side: "left" or "right".
+        stale_type: the boundary type of the stale map.
+        where: "FILE: feature I", for messages.
+    """
+
+    log_id: str
+    element_id: int
+    side: Literal["left", "right"]
+    stale_type: int
     where: str
 
 
@@ -135,7 +171,53 @@ class _Parsed:
     where: str
 
 
-def _parse_file(path: Path, dataset: PreparedDataset, views: dict[str, LogView]) -> list[_Parsed]:
+def _boundary_edit(
+    feature: dict[str, Any], props: dict[str, Any], log: LogView, where: str, city_frame: bool
+) -> BoundaryEdit:
+    """A `retype_boundary` feature checked against the log's map (see the module docstring)."""
+    lane_id, side, name = props.get("lane_segment_id"), props.get("side"), props.get("boundary_type")
+    if not isinstance(lane_id, int) or isinstance(lane_id, bool):
+        raise DataError(f"is {json.dumps(lane_id)[:40]}, expected an integer", path=where, field="lane_segment_id")
+    elements = log.elements
+    holding = [k for k, ids in enumerate(elements.source_ids) if lane_id in ids]
+    if not holding:
+        raise DataError(f"no lane segment {lane_id} in the log's map", path=where, field="lane_segment_id")
+    index = holding[0]
+    if elements.kind[index] != LANE:
+        raise DataError(f"{lane_id} is a crossing, not a lane", path=where, field="lane_segment_id")
+    if side not in SIDES:
+        raise DataError(f"is {json.dumps(side)[:40]}, expected 'left' or 'right'", path=where, field="side")
+    if name not in BOUNDARY_TYPE_NAMES:
+        raise DataError(
+            f"is {json.dumps(name)[:40]}, expected one of {', '.join(BOUNDARY_TYPE_NAMES)}",
+            path=where,
+            field="boundary_type",
+        )
+    current = int((elements.left_type if side == "left" else elements.right_type)[index])
+    if BOUNDARY_TYPE_NAMES[name] == current:
+        raise DataError(f"the map's {side} boundary of {lane_id} is {name} already", path=where, field="boundary_type")
+    a, b = elements.offsets[index], elements.offsets[index + 1]
+    line = shapely.LineString((elements.left if side == "left" else elements.right)[a:b, :2])
+    geometry = feature.get("geometry")
+    if geometry is not None:
+        if not isinstance(geometry, dict) or geometry.get("type") != "LineString":
+            found = geometry.get("type") if isinstance(geometry, dict) else type(geometry).__name__
+            raise DataError(f"geometry is {found!r}, expected null or a LineString", path=where, field="geometry")
+        xy = positions(geometry.get("coordinates"), (2, 3), where, "geometry.coordinates")[:, :2]
+        xy = xy if city_frame else wgs84_to_city(xy, log.city)
+        off = float(np.max(shapely.distance(shapely.points(xy), line)))
+        if off > BOUNDARY_MATCH_M:
+            raise DataError(
+                f"the LineString is {off:.1f} m from the {side} boundary of {lane_id} (at most {BOUNDARY_MATCH_M:g} m)",
+                path=where,
+                field="geometry",
+            )
+    if not visible_in_frames(elements.take([index]), log.city_SE3_ego, log.dataset.config):
+        raise DataError(f"lane segment {lane_id} is not visible from any frame of the log", path=where)
+    return BoundaryEdit(log.log_id, int(elements.element_id[index]), side, BOUNDARY_TYPE_NAMES[name], where)
+
+
+def _parse_file(path: Path, dataset: PreparedDataset, views: dict[str, LogView]) -> list[_Parsed | BoundaryEdit]:
     """Every feature of one file checked on its own (shape, log, kind of change, size)."""
     doc = read_json(path, "GeoJSON")
     if not isinstance(doc, dict) or doc.get("type") != "FeatureCollection" or not isinstance(doc.get("features"), list):
@@ -160,16 +242,20 @@ def _parse_file(path: Path, dataset: PreparedDataset, views: dict[str, LogView])
                 f"unknown log_id {log_id[:60]!r} (not a converted log of {dataset.path})", path=where, field="log_id"
             )
         change = props.get("change")
-        if change not in (INSERT_CROSSING, DETECTED_INSERTION) or props.get("kind", "ped_crossing") != "ped_crossing":
-            raise DataError(
-                f"change is {json.dumps(change)[:60]} of kind {json.dumps(props.get('kind'))[:30]}, expected "
-                f"{INSERT_CROSSING!r} (or an 'inserted' ped_crossing of `exelmap update`; remove other features)",
-                path=where,
-                field="change",
-            )
         log = views.setdefault(log_id, LogView(dataset, log_id))
         if frame == "wgs84" and log.city is None:
             raise DataError("the log's city is unknown, so WGS84 cannot be converted", path=where)
+        if change == RETYPE_BOUNDARY:
+            parsed.append(_boundary_edit(feature, props, log, where, frame == "city"))
+            continue
+        if change not in (INSERT_CROSSING, DETECTED_INSERTION) or props.get("kind", "ped_crossing") != "ped_crossing":
+            raise DataError(
+                f"change is {json.dumps(change)[:60]} of kind {json.dumps(props.get('kind'))[:30]}, expected "
+                f"{INSERT_CROSSING!r}, {RETYPE_BOUNDARY!r} (or an 'inserted' ped_crossing of `exelmap update`; "
+                "remove other features)",
+                path=where,
+                field="change",
+            )
         xy = _corners(feature, where, frame == "city", log.city)
         width, length = crossing_size(xy)
         if not (WIDTH_RANGE_M[0] <= width <= WIDTH_RANGE_M[1] and LENGTH_RANGE_M[0] <= length <= LENGTH_RANGE_M[1]):
@@ -216,10 +302,10 @@ def _check_log(log: LogView, edits: list[_Parsed], config: PrepareConfig) -> lis
     ]
 
 
-def read_edits(paths: list[Path], dataset: PreparedDataset) -> list[CrossingEdit]:
+def read_edits(paths: list[Path], dataset: PreparedDataset) -> list[CrossingEdit | BoundaryEdit]:
     """Read and validate edit files against the dataset they apply to, in near-linear time.
 
-    Every feature is first checked on its own, in file order; then each log's edits are checked together for
+    Every feature is first checked on its own, in file order; then each log's crossings are checked together for
     visibility and overlap (one crop, a spatial index).
 
     Raises:
@@ -228,10 +314,16 @@ def read_edits(paths: list[Path], dataset: PreparedDataset) -> list[CrossingEdit
     views: dict[str, LogView] = {}
     parsed = [p for path in paths for p in _parse_file(Path(path), dataset, views)]
     by_log: dict[str, list[_Parsed]] = {}
+    seen: dict[tuple[str, int, str], str] = {}
     for p in parsed:
-        by_log.setdefault(p.log_id, []).append(p)
+        if isinstance(p, BoundaryEdit):
+            first = seen.setdefault((p.log_id, p.element_id, p.side), p.where)
+            if first != p.where:
+                raise DataError(f"retypes the same boundary as {first}", path=p.where)
+        else:
+            by_log.setdefault(p.log_id, []).append(p)
     checked = {log_id: iter(_check_log(views[log_id], edits, dataset.config)) for log_id, edits in by_log.items()}
-    return [next(checked[p.log_id]) for p in parsed]
+    return [p if isinstance(p, BoundaryEdit) else next(checked[p.log_id]) for p in parsed]
 
 
 def write_crossing_geojson(path: Path, features: list[dict[str, Any]], cities: dict[str, str | None]) -> None:

@@ -7,7 +7,8 @@ all pieces, each with its label, so an unchanged target element is identical to 
 
     PAIRS/manifest.json
     PAIRS/maps/<log_id>.parquet     the stale map, city frame (same schema as prepare's maps/)
-    PAIRS/frames/<log_id>.parquet   one row per frame: prior, target (with `change`), has_insertion, has_deletion
+    PAIRS/frames/<log_id>.parquet   one row per frame: prior, target (with `change`, `changed_sides`), and
+                                    has_insertion, has_deletion, has_marking
     PAIRS/changes.parquet           one row per changed element
     PAIRS/tbv_report.json           (synth tbv) what became of every TbV event
 """
@@ -31,11 +32,12 @@ from exelmap.data import schema
 from exelmap.data.change import DETECTED, Change
 from exelmap.data.dataset import LogView, PreparedDataset
 from exelmap.data.elements import MapElements
-from exelmap.data.fov import crop_to_fov
+from exelmap.data.fov import FrameCrops, crop_to_fov
 from exelmap.data.outputs import MANIFEST, check_output_folder, remove_own_temporaries, writer_lock
 from exelmap.errors import DataError, UsageError
 from exelmap.parallel import LogResult, RunSummary, check_executor, map_logs
 from exelmap.synth.changes import (
+    ChangeMap,
     LogChanges,
     apply_changes,
     choose_deletions,
@@ -43,7 +45,8 @@ from exelmap.synth.changes import (
     new_element_ids,
     polygon_crossing,
 )
-from exelmap.synth.edits import CrossingEdit, read_edits
+from exelmap.synth.edits import BoundaryEdit, CrossingEdit, read_edits
+from exelmap.synth.marking import random_flips, retype
 from exelmap.synth.tbv import CROSSWALK_EVENTS, TbvEvent, read_tbv_annotations, tbv_log_changes, tbv_log_ids
 
 KIND = "exelmap.pairs"
@@ -61,6 +64,8 @@ class SynthConfig:
             order or the number of workers.
         delete_rate: each crossing visible in at least one frame is deleted with this probability.
         deletions_per_log: or exactly this many visible crossings per log are deleted (default 1).
+        flips_per_log: painted lane boundaries per log, visible in at least one frame, whose type the stale map
+            flips (solid ↔ dashed, with every copy of the line: `exelmap.synth.marking`); default 0.
         edits: SHA-256 of each GeoJSON edit file applied (their content is part of the configuration).
         tbv_annotations: SHA-256 of the TbV annotation file (`synth tbv`), else None.
     """
@@ -68,6 +73,7 @@ class SynthConfig:
     seed: int = 0
     delete_rate: float | None = None
     deletions_per_log: int | None = 1
+    flips_per_log: int = 0
     edits: tuple[str, ...] = ()
     tbv_annotations: str | None = None
 
@@ -90,17 +96,30 @@ def synthetic_changes(
     visible_ids: np.ndarray,
     *,
     config: SynthConfig,
-    edits: list[CrossingEdit],
+    edits: list[CrossingEdit | BoundaryEdit],
 ) -> tuple[LogChanges, list[dict[str, Any]]]:
-    """Random crossing deletions plus the log's manual crossing insertions."""
+    """Random crossing deletions and boundary flips, plus the log's manual edits."""
     rng = log_rng(config.seed, log_id)
     changes = LogChanges()
     for element_id in choose_deletions(elements, visible_ids, rng, config.delete_rate, config.deletions_per_log):
         changes.remove_from_stale.append(element_id)
         changes.source[element_id] = "random"
-    for element_id, edit in zip(new_element_ids(elements.element_id, len(edits)), edits, strict=True):
+    crossings = [e for e in edits if isinstance(e, CrossingEdit)]
+    for element_id, edit in zip(new_element_ids(elements.element_id, len(crossings)), crossings, strict=True):
         changes.add_to_stale.append(polygon_crossing(edit.corners, element_id))
         changes.source[element_id] = "manual"
+    for edit in (e for e in edits if isinstance(e, BoundaryEdit)):
+        index = int(np.nonzero(elements.element_id == edit.element_id)[0][0])
+        retyped = retype(elements, index, edit.side, edit.stale_type)
+        changes.stale_types |= retyped
+        changes.source |= dict.fromkeys(retyped, "manual")
+    flips = {
+        e: t
+        for e, t in random_flips(elements, visible_ids, rng, config.flips_per_log).items()
+        if e not in changes.stale_types  # a manual retype wins
+    }
+    changes.stale_types |= flips
+    changes.source |= dict.fromkeys(flips, "random")
     return changes, []
 
 
@@ -110,6 +129,53 @@ def tbv_changes(
     """The log's labelled TbV crosswalk changes (the prepared map is the stale map)."""
     log = LogView(dataset, log_id)
     return tbv_log_changes(events, elements, lambda xy: log.heights(xy, f"{dataset.log_dir(log_id)}: TbV polygon"))
+
+
+def _frames_table(base: pa.Table, change_map: ChangeMap, crops: FrameCrops, num_points: int) -> pa.Table:
+    """The pairs' frames of one log: the base columns, prior (stale types), target (labels, sides), `has_*`."""
+    label = change_map.change[crops.element_index]
+    sides = change_map.changed_sides[crops.element_index]
+    prior = crops.select(label != Change.INSERTED)
+    frame_of_piece = crops.frame_of_piece()
+    extra = {"change": pa.array(label, pa.int8()), "changed_sides": pa.array(sides, pa.int8())}
+    return pa.Table.from_arrays(
+        [
+            *[base[c].combine_chunks() for c in ("log_id", "timestamp_ns", "city", "city_SE3_ego", "cameras")],
+            schema.list_per_frame(
+                schema.element_struct_array(change_map.stale_typed(), prior, num_points), prior.frame_offsets
+            ),
+            schema.list_per_frame(
+                schema.element_struct_array(change_map.elements, crops, num_points, extra=extra), crops.frame_offsets
+            ),
+            *(pa.array(np.bincount(frame_of_piece[label == c], minlength=base.num_rows) > 0) for c in DETECTED),
+        ],
+        schema=schema.pairs_frames_schema(num_points),
+    )
+
+
+def _change_rows(log_id: str, change_map: ChangeMap, crops: FrameCrops, source: dict[int, str]) -> list[dict]:
+    """One `changes.parquet` row per changed element of the log."""
+    frame_of_piece = crops.frame_of_piece()
+    changed = np.nonzero(change_map.change != Change.UNCHANGED)[0]
+    polygons = change_map.elements.take(changed)
+    rows = []
+    for k, e in enumerate(changed.tolist()):
+        a, b = polygons.offsets[k], polygons.offsets[k + 1]
+        ring = np.concatenate([polygons.left[a:b], polygons.right[a:b][::-1], polygons.left[a : a + 1]])
+        element_id = int(change_map.elements.element_id[e])
+        rows.append(
+            {
+                "log_id": log_id,
+                "element_id": element_id,
+                "type": Change(int(change_map.change[e])).noun,
+                "changed_sides": int(change_map.changed_sides[e]),
+                "kind": int(change_map.elements.kind[e]),
+                "polygon": ring.reshape(-1).tolist(),
+                "source": source[element_id],
+                "frames_visible": len(np.unique(frame_of_piece[crops.element_index == e])),
+            }
+        )
+    return rows
 
 
 def synth_log(data: Path, log_id: str, out: Path, config_hash: str, build: ChangeBuilder) -> LogResult:
@@ -126,54 +192,15 @@ def synth_log(data: Path, log_id: str, out: Path, config_hash: str, build: Chang
         cfg = dataset.config
         poses = base["city_SE3_ego"].combine_chunks().flatten().to_numpy().reshape(-1, 4, 4)
         crops = crop_to_fov(change_map.elements, poses, cfg.fov_x, cfg.fov_y, cfg.num_points, cfg.min_piece_length)
-        label = change_map.change[crops.element_index]
-        prior = crops.select(label != Change.INSERTED)
-        frame_of_piece = crops.frame_of_piece()
-        num_frames = base.num_rows
-        has = {c: np.bincount(frame_of_piece[label == c], minlength=num_frames) > 0 for c in DETECTED}
-        frames = pa.Table.from_arrays(
-            [
-                *[base[c].combine_chunks() for c in ("log_id", "timestamp_ns", "city", "city_SE3_ego", "cameras")],
-                schema.list_per_frame(
-                    schema.element_struct_array(change_map.elements, prior, cfg.num_points), prior.frame_offsets
-                ),
-                schema.list_per_frame(
-                    schema.element_struct_array(
-                        change_map.elements, crops, cfg.num_points, extra={"change": pa.array(label, pa.int8())}
-                    ),
-                    crops.frame_offsets,
-                ),
-                pa.array(has[Change.INSERTED]),
-                pa.array(has[Change.DELETED]),
-            ],
-            schema=schema.pairs_frames_schema(cfg.num_points),
-        )
-        changed = np.nonzero(change_map.change != 0)[0]
-        frames_visible = {int(e): len(np.unique(frame_of_piece[crops.element_index == e])) for e in changed.tolist()}
-        polygons = change_map.elements.take(changed)
-        rows = []
-        for k, e in enumerate(changed.tolist()):
-            a, b = polygons.offsets[k], polygons.offsets[k + 1]
-            ring = np.concatenate([polygons.left[a:b], polygons.right[a:b][::-1], polygons.left[a : a + 1]])
-            element_id = int(change_map.elements.element_id[e])
-            rows.append(
-                {
-                    "log_id": log_id,
-                    "element_id": element_id,
-                    "type": Change(int(change_map.change[e])).noun,
-                    "kind": int(change_map.elements.kind[e]),
-                    "polygon": ring.reshape(-1).tolist(),
-                    "source": changes.source[element_id],
-                    "frames_visible": frames_visible[e],
-                }
-            )
+        frames = _frames_table(base, change_map, crops, cfg.num_points)
+        rows = _change_rows(log_id, change_map, crops, changes.source)
         counts = {
-            "frames": num_frames,
+            "frames": base.num_rows,
             "insertions": int(np.sum(change_map.change == Change.INSERTED)),
             "deletions": int(np.sum(change_map.change == Change.DELETED)),
-            "frames_with_insertion": int(has[Change.INSERTED].sum()),
-            "frames_with_deletion": int(has[Change.DELETED].sum()),
-            "prior_elements": len(prior),
+            "markings": int(np.sum(change_map.change == Change.MARKING)),
+            **{f"frames_with_{c.noun}": int(frames[schema.has_change(c)].to_numpy().sum()) for c in DETECTED},
+            "prior_elements": int(np.sum(change_map.in_stale[crops.element_index])),
             "target_elements": len(crops),
         }
         metadata = schema.shard_metadata(config_hash, counts)
@@ -305,6 +332,8 @@ def synthesize(
         raise UsageError(f"delete rate must be within [0, 1], got {config.delete_rate}")
     if config.deletions_per_log is not None and config.deletions_per_log < 0:
         raise UsageError(f"deletions per log must be >= 0, got {config.deletions_per_log}")
+    if config.flips_per_log < 0:
+        raise UsageError(f"boundary flips per log must be >= 0, got {config.flips_per_log}")
     dataset = PreparedDataset(data)
     config = SynthConfig(**{**asdict(config), "edits": tuple(_sha256(p) for p in edits)})
     all_edits = read_edits(list(edits), dataset)
@@ -383,8 +412,10 @@ def _manifest(
         "frames",
         "insertions",
         "deletions",
+        "markings",
         "frames_with_insertion",
         "frames_with_deletion",
+        "frames_with_marking",
         "prior_elements",
         "target_elements",
     )
@@ -424,7 +455,12 @@ def format_summary(summary: SynthSummary) -> str:
             f"{frames} ({summary.total('frames_with_insertion')} with an insertion, "
             f"{summary.total('frames_with_deletion')} with a deletion)",
         ),
-        ("changes", f"{ins} insertions, {dels} deletions" + (f" (ratio {ins / dels:.1f}:1)" if dels else "")),
+        (
+            "changes",
+            f"{ins} insertions, {dels} deletions"
+            + (f" (ratio {ins / dels:.1f}:1)" if dels else "")
+            + f", {summary.total('markings')} boundary-type changes",
+        ),
         ("time", f"{summary.seconds:.2f} s ({frames / max(summary.seconds, 1e-9):.0f} frames/s)"),
         ("output", str(summary.out)),
     ]

@@ -202,7 +202,7 @@ def _insertions(
     city = to_city(pred.points[candidates], poses[frame_of[candidates]])
     polygons = outlines(city)
     areas = shapely.area(polygons)
-    flagged = pred.p_insert[candidates] >= FLAG_THRESHOLD
+    flagged = pred.p_change[:, Change.INSERTED.column][candidates] >= FLAG_THRESHOLD
     members: list[list[int]] = []  # per hypothesis, indices into `candidates`
     representative: list[int] = []
     for j in np.nonzero(flagged)[0]:  # frame-major: time order
@@ -230,7 +230,7 @@ def _insertions(
         near = same_kind[overlap(np.full(len(same_kind), polygons[rep]), polygons[same_kind]) >= config.assoc_overlap]
         near = np.union1d(near, members[h])
         vote = np.zeros(len(poses))
-        np.maximum.at(vote, frame_of[candidates[near]], pred.p_insert[candidates[near]])
+        np.maximum.at(vote, frame_of[candidates[near]], pred.p_change[:, Change.INSERTED.column][candidates[near]])
         seen_frames = set(frame_of[candidates[members[h]]].tolist())
         evidence = sorted(set(visible.tolist()) | seen_frames)
         mine = np.asarray(members[h])
@@ -277,7 +277,7 @@ def _deletions(
     order = np.lexsort((-v, a))  # per prior piece, its largest overlap first
     a, b = a[order], b[order]
     first = np.concatenate([np.ones(min(len(a), 1), bool), a[1:] != a[:-1]])
-    piece_vote[a[first]] = pred.p_delete[b[first]]
+    piece_vote[a[first]] = pred.p_change[:, Change.DELETED.column][b[first]]
     fused = []
     row_of = {int(e): k for k, e in enumerate(stale.element_id.tolist())}
     for element_id in np.unique(prior_ids[piece_vote >= FLAG_THRESHOLD]).tolist():

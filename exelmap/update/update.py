@@ -149,7 +149,7 @@ def _fingerprint(pairs: PairsDataset, log_id: str, pred: FrameElements, config: 
     h = hashlib.sha256()
     h.update(json.dumps([pairs.manifest["logs"][log_id]["shards"], pairs.manifest.get("shards")]).encode())
     h.update(config.hash().encode())
-    for name in ("frame_offsets", "kind", "points", "score", "p_insert", "p_delete"):
+    for name in ("frame_offsets", "kind", "points", "score", "p_change"):
         h.update(np.ascontiguousarray(getattr(pred, name)).tobytes())
     return h.hexdigest()[:16]
 

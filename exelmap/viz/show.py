@@ -2,7 +2,8 @@
 
 Per frame, one PNG: the 7 ring cameras arranged as the rig (when the frame has images), then bird's-eye panels in the
 ego frame (forward up, left to the left; metres; ego marker; field-of-view box): the stale prior, the change map
-(ground truth and prediction: insertions green, deletions dashed red, unchanged grey) and the updated map (ground
+(ground truth and prediction: insertions green, deletions dashed red, the boundaries of a boundary-type change
+orange, unchanged grey) and the updated map (ground
 truth and prediction). Per log, an overview of the whole stale map in the city frame with the trajectory and every
 change. Works on `synth` pairs (with or without predictions) and on `prepare` datasets (the map only).
 """
@@ -23,7 +24,7 @@ from matplotlib.patches import Patch
 from PIL import Image
 from tqdm import tqdm
 
-from exelmap.data.change import Change
+from exelmap.data.change import LEFT_SIDE, RIGHT_SIDE, Change
 from exelmap.data.dataset import PairsDataset, PreparedDataset
 from exelmap.data.elements import PED_CROSSING
 from exelmap.data.marks import DASHED, NONE, SOLID
@@ -33,6 +34,8 @@ from exelmap.errors import UsageError
 from exelmap.update.update import read_update_report
 
 GREY, LANE_GREY, GREEN, RED, EGO_BLUE = "#8a8a8a", "#6e6e6e", "#00c800", "#e00000", "#1f4fff"
+ORANGE = "#ff8c00"
+CHANGE_COLOURS = {Change.INSERTED: GREEN, Change.DELETED: RED, Change.MARKING: ORANGE}
 CROSSING_FILL, CROSSING_EDGE = "#a9c1e6", "#4d6fa8"
 BOUNDARY_STYLE = {NONE: ":", SOLID: "-", DASHED: "--"}
 SCORE_THRESHOLD = 0.3  # predictions below this score are not drawn (the panels say so)
@@ -79,7 +82,8 @@ def _open(data: Path, image_root: Path | None) -> _Source:
 def _draw(ax: plt.Axes, e: FrameElements, colour: np.ndarray | None = None) -> None:
     """Draw elements in the ego frame, plotted as (−y, x), like the paper's Fig. 4: crossings as filled polygons,
     lanes as their two boundaries in their type's style (solid, dashed, dotted for none). `colour` gives a change
-    colour per element (None: unchanged); deleted ones are drawn dashed."""
+    colour per element (None: unchanged); deleted ones are drawn dashed; of a marking change (orange) only the
+    changed boundaries are coloured (`changed_sides`; both where it is not known, as in predictions)."""
     for i in range(len(e)):
         c = None if colour is None else colour[i]
         left, right = e.points[i, 1], e.points[i, 2]
@@ -97,7 +101,9 @@ def _draw(ax: plt.Axes, e: FrameElements, colour: np.ndarray | None = None) -> N
                 zorder=2 if c is None else 4,
             )
             continue
-        for pts, boundary in ((left, e.left_type[i]), (right, e.right_type[i])):
+        sides = (int(e.changed_sides[i]) or LEFT_SIDE | RIGHT_SIDE) if c == ORANGE else LEFT_SIDE | RIGHT_SIDE
+        for bit, pts, boundary in ((LEFT_SIDE, left, e.left_type[i]), (RIGHT_SIDE, right, e.right_type[i])):
+            c = None if colour is None or not sides & bit else colour[i]
             style = "--" if c == RED else BOUNDARY_STYLE.get(int(boundary), "-")
             ax.plot(
                 pts[:, 1],
@@ -125,8 +131,8 @@ def _frame_axes(ax: plt.Axes, title: str, fov: tuple[float, float]) -> None:
 
 def _change_colours(e: FrameElements) -> np.ndarray:
     colour = np.full(len(e), None, dtype=object)
-    colour[e.flagged_insert] = GREEN
-    colour[e.flagged_delete] = RED
+    for change, c in CHANGE_COLOURS.items():
+        colour[e.flagged(change)] = c
     return colour
 
 
@@ -178,9 +184,9 @@ def render_frame(
     if confident is not None:
         panels.append(("change map (prediction)" + shown, confident, _change_colours(confident)))
     if target is not None:
-        panels.append(("updated map (ground truth)", target.select(~target.flagged_delete), None))
+        panels.append(("updated map (ground truth)", target.select(~target.flagged(Change.DELETED)), None))
     if confident is not None:
-        panels.append(("updated map (prediction)" + shown, confident.select(~confident.flagged_delete), None))
+        panels.append(("updated map (prediction)" + shown, confident.select(~confident.flagged(Change.DELETED)), None))
     n = len(panels)
     has_cams = bool(cameras)
     width = 3.4 * max(n, 3)
@@ -203,6 +209,7 @@ def render_frame(
         Line2D([0], [0], color=LANE_GREY, lw=1.2, ls=":", label="none (virtual)"),
         Patch(facecolor=GREEN, edgecolor=GREEN, alpha=0.7, label="inserted"),
         Patch(facecolor=RED, edgecolor=RED, alpha=0.7, ls="--", label="deleted"),
+        Line2D([0], [0], color=ORANGE, lw=2.4, label="boundary type changed"),
         Line2D([0], [0], marker=(3, 0, 0), color=EGO_BLUE, lw=0, label="ego"),
     ]
     legend_ax = fig.add_subplot(grid[-1])
@@ -338,15 +345,15 @@ def overview(src: _Source, log_id: str, path: Path) -> Path:
             if row["log_id"] != log_id:
                 continue
             ring = np.asarray(row["polygon"]).reshape(-1, 3)
-            insertion = row["type"] == Change.INSERTED.noun
+            change = Change.from_noun(row["type"])
             ax.fill(
                 ring[:, 0],
                 ring[:, 1],
-                color=GREEN if insertion else RED,
+                color=CHANGE_COLOURS[change],
                 alpha=0.6,
-                ls="-" if insertion else "--",
+                ls="--" if change == Change.DELETED else "-",
                 lw=1.5,
-                ec=GREEN if insertion else RED,
+                ec=CHANGE_COLOURS[change],
             )
     ax.set_title(f"log {log_id}: stale map, trajectory, changes (green inserted, red deleted)", fontsize=9)
     return _save(fig, path)

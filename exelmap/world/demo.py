@@ -66,6 +66,7 @@ DEMO_MODEL_OVERRIDES: dict[str, object] = {
     "delete_pos_weight": 2.0,
 }
 DEMO_TRAINING = TrainConfig(lr=1e-3, warmup_steps=100, augment_drop=0.2, augment_fake=0.1, augment_undo=0.5)
+DEMO_FLIP = 0.1  # `augment_flip` of the demo's training when its pairs hold marking changes (`flips_per_log`)
 
 
 def split_sizes(logs: int) -> dict[str, int]:
@@ -92,6 +93,7 @@ def format_comparison(reports: dict[str, Report]) -> str:
         "(a) SF mAcc ε=0.3": lambda r: pick(r.rows, "a", "all", 0.3),
         "(c) insertion mAcc": lambda r: pick(r.rows, "c", "insertion", 0.3),
         "(c) deletion mAcc": lambda r: pick(r.rows, "c", "deletion", 0.3),
+        "(c) marking mAcc": lambda r: pick(r.rows, "c", "marking", 0.3),
         "(b) MF mAcc": lambda r: pick(r.rows, "b", "all", 0.3),
         "(i) AP lane": lambda r: pick(r.rows, "i", obj="lane"),
         "(i) AP crossing": lambda r: pick(r.rows, "i", obj="ped_crossing"),
@@ -116,6 +118,7 @@ def run_demo(
     seed: int = 0,
     train_steps: int = 3000,
     changes_per_log: int = 1,
+    flips_per_log: int = 0,
     no_train: bool = False,
     images: bool = True,
     workers: int = 1,
@@ -134,6 +137,8 @@ def run_demo(
         train_steps: training steps of the `tiny` network.
         changes_per_log: synthetic crossing changes of each kind per train / val log (random deletions, and
             proposals accepted as manual insertions); one of each leaves about a third of the frames unchanged.
+        flips_per_log: boundary-type changes per train / val log (painted lines flipped solid ↔ dashed); with any,
+            training flips lines online too (`augment_flip = DEMO_FLIP`).
         no_train: stop after the pairs are made.
         images: render camera images (training needs them).
         workers: processes for prepare and synth.
@@ -163,7 +168,7 @@ def run_demo(
             summary.synth[split] = synthesize(
                 out / "dataset" / split,
                 out / "pairs" / split,
-                SynthConfig(seed=seed, deletions_per_log=changes_per_log),
+                SynthConfig(seed=seed, deletions_per_log=changes_per_log, flips_per_log=flips_per_log),
                 edits=[edits],
                 workers=workers,
                 progress=progress,
@@ -179,7 +184,13 @@ def run_demo(
         return summary
     overrides = DEMO_MODEL_OVERRIDES if model_overrides is None else model_overrides
     model = replace(PRESETS["tiny"], **overrides)
-    training = replace(DEMO_TRAINING, steps=train_steps, seed=seed, checkpoint_every=max(100, train_steps // 5))
+    training = replace(
+        DEMO_TRAINING,
+        steps=train_steps,
+        seed=seed,
+        checkpoint_every=max(100, train_steps // 5),
+        augment_flip=DEMO_FLIP if flips_per_log else 0.0,
+    )
     runs = {RUNS["model"]: model, RUNS["no-image model"]: replace(model, images=False)}
     summary.training, summary.control = train_side_by_side(out / "pairs" / "train", out, runs, training, progress)
     for split in ("val", "test"):

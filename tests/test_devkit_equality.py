@@ -262,7 +262,7 @@ def test_export_runs_in_the_devkit_evaluate(devkit, tmp_path: Path) -> None:
     evaluate_module, _ = devkit
     metrics = evaluate_module.evaluate(exported["ground_truth"], exported["predictions"], verbose=False)
     report = evaluate(demo.pairs, preds, progress=False)
-    ap = {r["object"]: r["metrics"]["ap"] for r in report.rows if r["strategy"] == "i"}
+    ap = {r.object: r.metrics["ap"] for r in report.rows if r.strategy == "i"}
     uni = metrics["OpenLane-V2 UniScore"]
     assert np.isclose(uni["DET_l"], ap["lane"], atol=1e-6)
     # DET_a averages crossings with road boundaries, which have no gt and no prediction here (AP 1).

@@ -17,8 +17,9 @@ from exelmap.data.elements import LANE, PED_CROSSING
 from exelmap.data.predictions import FrameElements, probabilities, read_predictions, write_predictions
 from exelmap.errors import DataError
 from exelmap.eval.baselines import diff_against_prior, passthrough
-from exelmap.eval.evaluate import evaluate
-from exelmap.eval.strategies import EvalConfig, accuracies, all_strategies
+from exelmap.eval.evaluate import evaluate, read_report
+from exelmap.eval.evaluate import pick as lookup
+from exelmap.eval.strategies import EvalConfig, ReportRow, accuracies, all_strategies
 
 
 def crossing(x0: float, y0: float = 0.0) -> np.ndarray:
@@ -81,34 +82,34 @@ def rows() -> list[dict]:
 RATES = ("acc_pos", "acc_neg", "macc", "acc_loca", "acc_loca_c", "ap")
 
 
-def pick(rows: list[dict], strategy: str, change: str | None, counts: bool = False, **keys: float | str) -> dict:
+def pick(rows: list[ReportRow], strategy: str, change: str | None, counts: bool = False, **keys: float | str) -> dict:
     """The metrics of one row: its rates (and, with `counts`, the numbers they are taken over)."""
     (row,) = [
         r
         for r in rows
-        if r["strategy"] == strategy and r["change"] == change and all(r[k] == v for k, v in keys.items())
+        if r.strategy == strategy and r.change == change and all(getattr(r, k) == v for k, v in keys.items())
     ]
-    return {k: v for k, v in row["metrics"].items() if counts or k in RATES}
+    return {k: v for k, v in row.metrics.items() if counts or k in RATES}
 
 
-def test_single_frame_type_agnostic(rows: list[dict]) -> None:
+def test_single_frame_type_agnostic(rows: list[ReportRow]) -> None:
     assert pick(rows, "a", "all", epsilon=0.2) == pytest.approx({"acc_pos": 1, "acc_neg": 1 / 3, "macc": 2 / 3})
     assert pick(rows, "a", "all", epsilon=0.3) == pytest.approx({"acc_pos": 1, "acc_neg": 2 / 3, "macc": 5 / 6})
     assert pick(rows, "a", "all", epsilon=0.4) == pytest.approx({"acc_pos": 0.5, "acc_neg": 2 / 3, "macc": 7 / 12})
 
 
-def test_multi_frame(rows: list[dict]) -> None:
+def test_multi_frame(rows: list[ReportRow]) -> None:
     assert pick(rows, "b", "all", epsilon=0.3) == pytest.approx({"acc_pos": 1, "acc_neg": 0, "macc": 0.5})
     assert pick(rows, "d", "insertion", epsilon=0.3) == pytest.approx({"acc_pos": 1, "acc_neg": 1, "macc": 1})
 
 
-def test_single_frame_type_aware(rows: list[dict]) -> None:
+def test_single_frame_type_aware(rows: list[ReportRow]) -> None:
     assert pick(rows, "c", "insertion", epsilon=0.3) == pytest.approx({"acc_pos": 1, "acc_neg": 1, "macc": 1})
     assert pick(rows, "c", "deletion", epsilon=0.3) == pytest.approx({"acc_pos": 1, "acc_neg": 0.75, "macc": 0.875})
     assert pick(rows, "c", "insertion", epsilon=0.2)["acc_neg"] == pytest.approx(0.75)
 
 
-def test_localisation(rows: list[dict]) -> None:
+def test_localisation(rows: list[ReportRow]) -> None:
     assert pick(rows, "e", "all", theta=0.5) == pytest.approx({"acc_loca": 2 / 3, "acc_loca_c": 1.0})
     assert pick(rows, "e", "all", theta=0.8) == pytest.approx({"acc_loca": 1 / 3, "acc_loca_c": 0.5})
     assert pick(rows, "f", "insertion", theta=0.5) == pytest.approx({"acc_loca": 1.0, "acc_loca_c": 1.0})
@@ -116,22 +117,22 @@ def test_localisation(rows: list[dict]) -> None:
     assert pick(rows, "f", "deletion", theta=0.5) == pytest.approx({"acc_loca": 0.5, "acc_loca_c": 1.0})
 
 
-def test_row_layout(rows: list[dict]) -> None:
-    assert {r["strategy"] for r in rows} == set("abcdefghi")
-    assert len([r for r in rows if r["strategy"] in "abcd"]) == 3 * 2 * len(CHANGE_TYPES)  # ε × SF, MF × changes
-    ap_rows = [r for r in rows if r["strategy"] in "ghi"]
-    assert {(r["strategy"], r["change"], r["object"]) for r in ap_rows} == {
+def test_row_layout(rows: list[ReportRow]) -> None:
+    assert {r.strategy for r in rows} == set("abcdefghi")
+    assert len([r for r in rows if r.strategy in "abcd"]) == 3 * 2 * len(CHANGE_TYPES)  # ε × SF, MF × changes
+    ap_rows = [r for r in rows if r.strategy in "ghi"]
+    assert {(r.strategy, r.change, r.object) for r in ap_rows} == {
         (s, c, o)
         for s, c in (("g", "all"), ("h", "insertion"), ("h", "deletion"), ("h", "marking"), ("i", None))
         for o in ("lane", "ped_crossing")
     }
-    assert all(set(r) == {"strategy", "modality", "change", "object", "epsilon", "theta", "metrics"} for r in rows)
+    assert all(isinstance(r, ReportRow) for r in rows)
     # (h) insertion on crossings: one inserted gt, found with the 0.75 m offset (Chamfer 0.75): AP over
     # thresholds 0.5 (miss), 1.0 and 1.5 (hits; the weak false insertion Z ranks last).
     assert pick(rows, "h", "insertion", object="ped_crossing")["ap"] == pytest.approx(2 / 3, abs=1e-6)
 
 
-def test_counts_behind_the_rates_and_vacuous_marks_in_the_report(rows: list[dict]) -> None:
+def test_counts_behind_the_rates_and_vacuous_marks_in_the_report(rows: list[ReportRow]) -> None:
     from exelmap.eval.evaluate import Report, format_report
 
     a = pick(rows, "a", "all", counts=True, epsilon=0.3)
@@ -151,8 +152,7 @@ def test_counts_behind_the_rates_and_vacuous_marks_in_the_report(rows: list[dict
     assert "²" in format_report(Report(only_changed, {**counts, "frames_without_predictions": 0}, {}))
 
 
-def test_report_lookup_finds_exactly_one_row(rows: list[dict]) -> None:
-    from exelmap.eval.evaluate import pick as lookup
+def test_report_lookup_finds_exactly_one_row(rows: list[ReportRow]) -> None:
 
     assert lookup(rows, "a", "all", 0.3) == pick(rows, "a", "all", counts=True, epsilon=0.3)
     assert lookup(rows, "i", obj="lane")["ap"] == pick(rows, "i", None, object="lane")["ap"]
@@ -255,6 +255,12 @@ def test_evaluate_command_on_the_demo(tmp_path: Path) -> None:
     report = json.loads((tmp_path / "report" / "report.json").read_text())
     frames = pq.read_table(next((demo.pairs / "frames").iterdir())).num_rows
     assert report["metric_version"] == "1.0" and report["counts"]["frames"] == frames
+    typed = read_report(tmp_path / "report" / "report.json")  # the rows come back typed, and the same
+    assert lookup(typed.rows, "a", "all", 0.3)["macc"] == 0.5 and len(typed.rows) == len(report["rows"])
+    stale = tmp_path / "stale.json"
+    stale.write_text(json.dumps({**report, "metric_version": "0.9"}))
+    with pytest.raises(DataError, match=r"metric version '0\.9'"):
+        read_report(stale)
     assert (tmp_path / "report" / "report.md").read_text().startswith("# exelmap evaluation")
     # With TbV's frustum test, fewer (or as many) changes count, all of them among the field-of-view ones.
     seen = evaluate(

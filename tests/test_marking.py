@@ -189,9 +189,9 @@ def lanes(per_frame: list[list[tuple[float, int]]], p_marking: list[float] | Non
 
 def pick(rows: list[dict], strategy: str, change: str, **extra: object) -> dict:
     return next(
-        r["metrics"]
+        r.metrics
         for r in rows
-        if r["strategy"] == strategy and r["change"] == change and all(r[k] == v for k, v in extra.items())
+        if r.strategy == strategy and r.change == change and all(getattr(r, k) == v for k, v in extra.items())
     )
 
 

@@ -141,16 +141,16 @@ def test_perfect_predictions_on_the_demo_world(demo: Path, tmp_path: Path) -> No
     assert set(frame["change"]) == {"inserted", "deleted"}
     # Event-level evaluation: perfect predictions find every event; the pass-through prior finds none.
     report = evaluate(pairs, pred, tmp_path / "r", progress=False, update_dir=out)
-    (j,) = [r for r in report.rows if r["strategy"] == "j" and r["change"] == "all" and r["object"] == "ped_crossing"]
-    assert j["metrics"]["recall"] == 1.0 and j["metrics"]["precision"] == 1.0 and j["metrics"]["fn"] == 0
+    (j,) = [r for r in report.rows if r.strategy == "j" and r.change == "all" and r.object == "ped_crossing"]
+    assert j.metrics["recall"] == 1.0 and j.metrics["precision"] == 1.0 and j.metrics["fn"] == 0
     assert "Log-level change events (j)" in (tmp_path / "r" / "report.md").read_text()
     write_passthrough(pairs, tmp_path / "prior.parquet")
     update(pairs, tmp_path / "prior.parquet", tmp_path / "prior_update", progress=False)
     prior = evaluate(
         pairs, tmp_path / "prior.parquet", tmp_path / "r2", progress=False, update_dir=tmp_path / "prior_update"
     )
-    (j,) = [r for r in prior.rows if r["strategy"] == "j" and r["change"] == "all" and r["object"] == "ped_crossing"]
-    assert j["metrics"]["recall"] == 0.0 and j["metrics"]["tp"] == 0
+    (j,) = [r for r in prior.rows if r.strategy == "j" and r.change == "all" and r.object == "ped_crossing"]
+    assert j.metrics["recall"] == 0.0 and j.metrics["tp"] == 0
     # The picture of the update: the fused changes in their colours over the stale map.
     result = CliRunner().invoke(
         app, ["show", "--update", str(out), "--log", accepted[0].log_id, "--out", str(tmp_path / "s")]
@@ -292,9 +292,7 @@ def test_event_matching_known_answer() -> None:
     wrong_log = FusedChange("b", Change.INSERTED, 1, -1, box, confidence=0.8, accepted=True)
     wrong_type = FusedChange("a", Change.DELETED, 1, 3, box, confidence=0.7, accepted=True)
     rejected = FusedChange("a", Change.DELETED, 1, 4, crossing(20, 0), confidence=0.2, accepted=False)
-    rows = {
-        (r["change"], r["object"]): r["metrics"] for r in event_rows([hit, wrong_log, wrong_type, rejected], events)
-    }
+    rows = {(r.change, r.object): r.metrics for r in event_rows([hit, wrong_log, wrong_type, rejected], events)}
     ins = rows[("insertion", "ped_crossing")]
     assert (ins["tp"], ins["fp"], ins["fn"]) == (1, 1, 0) and ins["precision"] == 0.5 and ins["recall"] == 1.0
     assert ins["loc_error_m"] == pytest.approx(0.5)

@@ -17,6 +17,7 @@ from typer.testing import CliRunner
 from exelmap.cli import app
 from exelmap.data.poses import read_poses
 from exelmap.data.prepare import prepare
+from exelmap.eval.evaluate import pick, read_report
 from exelmap.world.town import generate_log
 from tests.helpers import REPO
 
@@ -130,14 +131,12 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
     for who in ("model", "no-image model", "model, other log's images", "passthrough"):
         assert f"| val | {who} |" in done.stdout
     reports = {
-        who: json.loads((out / "reports" / "val" / who / "report.json").read_text())
+        who: read_report(out / "reports" / "val" / who / "report.json")
         for who in ("model", "no_image_model", "model_other_log_images", "passthrough")
     }
 
     def macc(who: str, change: str) -> float:
-        rows = reports[who]["rows"]
-        (row,) = [r for r in rows if r["strategy"] in "ac" and r["change"] == change and r["epsilon"] == 0.3]
-        return row["metrics"]["macc"]
+        return pick(reports[who].rows, "a" if change == "all" else "c", change, 0.3)["macc"]
 
     # Measured (seed 0): SF 72.0, insertion 73.5, deletion 82.8; no-image 47.0 / 50.0 / 58.4; another log's
     # images 51.2 / 63.5 / 58.9; pass-through 50.0.

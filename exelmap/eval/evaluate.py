@@ -14,6 +14,7 @@ import numpy as np
 
 from exelmap import __version__
 from exelmap.data.change import ALL, CHANGE_TYPES, DETECTED
+from exelmap.data.checks import read_json
 from exelmap.data.dataset import PairsDataset, load_pairs
 from exelmap.data.elements import KIND_NAMES
 from exelmap.data.outputs import check_output_folder
@@ -22,7 +23,7 @@ from exelmap.data.schema import write_json_atomic, write_text_atomic
 from exelmap.errors import DataError, UsageError
 from exelmap.eval.baselines import diff_against_prior
 from exelmap.eval.events import event_rows, truth_events
-from exelmap.eval.strategies import EvalConfig, all_strategies, frame_has
+from exelmap.eval.strategies import EvalConfig, ReportRow, all_strategies, frame_has
 from exelmap.eval.visibility import visible_elements
 from exelmap.update.fusion import FusedChange
 from exelmap.update.update import read_update_report
@@ -45,7 +46,7 @@ def read_update(update_dir: Path, pairs: Path) -> list[FusedChange]:
 
 
 def pick(
-    rows: list[dict[str, Any]],
+    rows: list[ReportRow],
     strategy: str,
     change: str | None = None,
     epsilon: float | None = None,
@@ -58,17 +59,17 @@ def pick(
         KeyError: no row, or more than one, has them.
     """
     keys = {"strategy": strategy, "change": change, "epsilon": epsilon, "theta": theta, "object": obj}
-    found = [r for r in rows if all(r[k] == v for k, v in keys.items())]
+    found = [r for r in rows if all(getattr(r, k) == v for k, v in keys.items())]
     if len(found) != 1:
         raise KeyError(f"{len(found)} report rows with {keys}")
-    return found[0]["metrics"]
+    return found[0].metrics
 
 
 @dataclass
 class Report:
     """An evaluation: its rows (`strategy`, `modality`, `change`, `object`, `epsilon`, `theta`, `metrics`)."""
 
-    rows: list[dict[str, Any]]
+    rows: list[ReportRow]
     counts: dict[str, Any]
     config: dict[str, Any]
 
@@ -78,8 +79,25 @@ class Report:
             "exelmap_version": __version__,
             "config": self.config,
             "counts": self.counts,
-            "rows": self.rows,
+            "rows": [asdict(r) for r in self.rows],
         }
+
+
+def read_report(path: Path) -> Report:
+    """A `report.json` as written by `evaluate`, with typed rows.
+
+    Raises:
+        DataError: unreadable, or written with another metric version (its numbers are not comparable).
+    """
+    doc = read_json(path, "evaluation report")
+    if not isinstance(doc, dict) or doc.get("metric_version") != METRIC_VERSION:
+        found = doc.get("metric_version") if isinstance(doc, dict) else None
+        raise DataError(f"metric version {found!r}, expected {METRIC_VERSION!r}: evaluate again", path=path)
+    try:
+        rows = [ReportRow(**r) for r in doc["rows"]]
+    except (KeyError, TypeError) as e:
+        raise DataError(f"not a report row: {e}", path=path, field="rows") from None
+    return Report(rows=rows, counts=doc["counts"], config=doc["config"])
 
 
 def evaluate(
@@ -212,22 +230,22 @@ def format_report(report: Report) -> str:
         "## Change detection accuracy (a)–(d): Acc⁺ / Acc⁻ / mAcc",
         "",
     ]
-    epsilons = sorted({r["epsilon"] for r in rows if r["strategy"] in ("a", "b", "c", "d")})
+    epsilons = sorted({r.epsilon for r in rows if r.strategy in ("a", "b", "c", "d")})
     lines.append("| strategy | modality | change | " + " | ".join(f"ε = {e:g}" for e in epsilons) + " |")
     lines.append("|---|---|---|" + "---|" * len(epsilons))
     table: list[str] = []
     for strategy in "abcd":
         for change in CHANGE_TYPES:
-            sel = [r for r in rows if r["strategy"] == strategy and r["change"] == change]
+            sel = [r for r in rows if r.strategy == strategy and r.change == change]
             if not sel:
                 continue
-            cells = [_acc_cell(next(r["metrics"] for r in sel if r["epsilon"] == e)) for e in epsilons]
+            cells = [_acc_cell(next(r.metrics for r in sel if r.epsilon == e)) for e in epsilons]
             table += cells
-            lines.append(f"| ({strategy}) | {sel[0]['modality']} | {change} | " + " | ".join(cells) + " |")
+            lines.append(f"| ({strategy}) | {sel[0].modality} | {change} | " + " | ".join(cells) + " |")
     lines += _footnotes(table)
-    loc = [r for r in rows if r["strategy"] in ("e", "f")]
-    thetas = sorted({r["theta"] for r in loc})
-    lines += ["", f"## Change localisation (e), (f) at ε = {loc[0]['epsilon']:g}: Acc_loca / Acc_loca^c", ""]
+    loc = [r for r in rows if r.strategy in ("e", "f")]
+    thetas = sorted({r.theta for r in loc})
+    lines += ["", f"## Change localisation (e), (f) at ε = {loc[0].epsilon:g}: Acc_loca / Acc_loca^c", ""]
     lines.append("| strategy | change | " + " | ".join(f"θ = {t:g}" for t in thetas) + " |")
     lines.append("|---|---|" + "---|" * len(thetas))
     table = []
@@ -235,9 +253,7 @@ def format_report(report: Report) -> str:
         strategy = "e" if change == ALL else "f"
         cells = []
         for t in thetas:
-            m = next(
-                r["metrics"] for r in loc if r["strategy"] == strategy and r["change"] == change and r["theta"] == t
-            )
+            m = next(r.metrics for r in loc if r.strategy == strategy and r.change == change and r.theta == t)
             none = "³" if m.get("detections") == 0 else ""
             cells.append(f"{_fmt(m['acc_loca'])}{none} / {_fmt(m['acc_loca_c'])}{none}")
         table += cells
@@ -257,12 +273,12 @@ def format_report(report: Report) -> str:
     }
     table = []
     for (strategy, change), label in what.items():
-        ap = {r["object"]: r["metrics"] for r in rows if r["strategy"] == strategy and r["change"] == change}
+        ap = {r.object: r.metrics for r in rows if r.strategy == strategy and r.change == change}
         cells = [_ap_cell(ap["lane"]), _ap_cell(ap["ped_crossing"])]
         table += cells
         lines.append(f"| ({strategy}) | {label} | {cells[0]} | {cells[1]} |")
     lines += _footnotes(table)
-    events = [r for r in rows if r["strategy"] == "j"]
+    events = [r for r in rows if r.strategy == "j"]
     if events:
         lines += [
             "",
@@ -274,7 +290,7 @@ def format_report(report: Report) -> str:
         for change in CHANGE_TYPES:
             cells = []
             for name in KIND_NAMES:
-                m = next(r["metrics"] for r in events if r["change"] == change and r["object"] == name)
+                m = next(r.metrics for r in events if r.change == change and r.object == name)
                 loc = "–" if m["loc_error_m"] is None else f"{m['loc_error_m']:.2f}"
                 cells.append(
                     f"{_fmt(m['precision'])} / {_fmt(m['recall'])} / **{_fmt(m['f1'])}**, {loc} "
@@ -284,14 +300,14 @@ def format_report(report: Report) -> str:
     return "\n".join(lines)
 
 
-def headline(rows: list[dict[str, Any]]) -> dict[str, float | None]:
+def headline(rows: list[ReportRow]) -> dict[str, float | None]:
     """The report rows most worth a glance: SF accuracies at ε = 0.3 and the updated-map APs."""
     out: dict[str, float | None] = {}
     for r in rows:
-        if r["strategy"] in ("a", "c") and r["epsilon"] == 0.3:
-            out[f"{r['strategy']}_{r['change']}_macc"] = r["metrics"]["macc"]
-        if r["strategy"] == "i":
-            out[f"i_ap_{r['object']}"] = r["metrics"]["ap"]
+        if r.strategy in ("a", "c") and r.epsilon == 0.3:
+            out[f"{r.strategy}_{r.change}_macc"] = r.metrics["macc"]
+        if r.strategy == "i":
+            out[f"i_ap_{r.object}"] = r.metrics["ap"]
     return out
 
 

@@ -19,6 +19,7 @@ import shapely
 
 from exelmap.data.change import ALL, CHANGE_TYPES, DETECTED, Change
 from exelmap.data.elements import KIND_NAMES
+from exelmap.eval.strategies import ReportRow
 from exelmap.update.fusion import FusedChange
 
 EVENT_IOU = 0.1
@@ -64,9 +65,7 @@ def match_events(
     return out, taken
 
 
-def event_rows(
-    fused: list[FusedChange], events: list[tuple[str, Change, int, shapely.Polygon]]
-) -> list[dict[str, Any]]:
+def event_rows(fused: list[FusedChange], events: list[tuple[str, Change, int, shapely.Polygon]]) -> list[ReportRow]:
     """Report rows of strategy (j): per change type (`all` too) and class, precision, recall, F1, localisation
     error, and the counts `tp`, `fp`, `fn` they come from. Only accepted changes count."""
     matched, taken = match_events([c for c in fused if c.accepted], events)
@@ -93,15 +92,5 @@ def event_rows(
                 "fp": fp,
                 "fn": fn,
             }
-            rows.append(
-                {
-                    "strategy": "j",
-                    "modality": "log",
-                    "change": change_type,
-                    "object": name,
-                    "epsilon": None,
-                    "theta": EVENT_IOU,
-                    "metrics": metrics,
-                }
-            )
+            rows.append(ReportRow("j", "log", change_type, name, None, EVENT_IOU, metrics))
     return rows

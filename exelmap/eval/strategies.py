@@ -200,24 +200,28 @@ class DetectionAP:
         return out
 
 
-def row(
-    strategy: str,
-    modality: str | None,
-    change: str | None,
-    obj: str | None,
-    epsilon: float | None,
-    theta: float | None,
-    metrics: dict[str, Any],
-) -> dict[str, Any]:
-    return {
-        "strategy": strategy,
-        "modality": modality,
-        "change": change,
-        "object": obj,
-        "epsilon": epsilon,
-        "theta": theta,
-        "metrics": metrics,
-    }
+@dataclass(frozen=True)
+class ReportRow:
+    """One row of an evaluation report (`docs/format.md`, "Evaluation report"; looked up with
+    `exelmap.eval.evaluate.pick`).
+
+    Args:
+        strategy: "a"–"i" (the paper's), "j" (log-level events).
+        modality: "SF" (single frame), "MF" (multi frame, per log), "log" ((j)).
+        change: a `CHANGE_TYPES` name ("all", "insertion", ...), or None ((i): the updated map).
+        object: the class name of AP and event rows, else None.
+        epsilon: the score threshold ε, or None.
+        theta: the IoU threshold θ, or None.
+        metrics: the row's values (`accuracies`, `localisation`, `DetectionAP` or event metrics).
+    """
+
+    strategy: str
+    modality: str | None
+    change: str | None
+    object: str | None
+    epsilon: float | None
+    theta: float | None
+    metrics: dict[str, Any]
 
 
 def all_strategies(
@@ -226,7 +230,7 @@ def all_strategies(
     log_of_frame: NDArray[np.int64],
     config: EvalConfig,
     visible: NDArray[np.bool_] | None = None,
-) -> list[dict[str, Any]]:
+) -> list[ReportRow]:
     """Every row of the report: strategies (a)–(i).
 
     Args:
@@ -247,13 +251,15 @@ def all_strategies(
         truth = frame_has(target, _flags(target, change) if counted is None else _flags(target, change) & counted)
         for eps in config.epsilons:
             predicted = frame_has(pred, (pred.score >= eps) & _flags(pred, change))
-            rows.append(row(sf, "SF", change, None, eps, None, accuracies(predicted, truth, log_of_frame)))
+            rows.append(ReportRow(sf, "SF", change, None, eps, None, accuracies(predicted, truth, log_of_frame)))
             logs = np.arange(num_logs)
-            rows.append(row(mf, "MF", change, None, eps, None, accuracies(per_log(predicted), per_log(truth), logs)))
+            rows.append(
+                ReportRow(mf, "MF", change, None, eps, None, accuracies(per_log(predicted), per_log(truth), logs))
+            )
     for change in CHANGE_TYPES:
         strategy = "e" if change == ALL else "f"
         for theta, metrics in localisation(target, pred, change, config.loc_epsilon, config.thetas, counted).items():
-            rows.append(row(strategy, "SF", change, None, config.loc_epsilon, theta, metrics))
+            rows.append(ReportRow(strategy, "SF", change, None, config.loc_epsilon, theta, metrics))
     variants = [
         *(
             ("g" if change == ALL else "h", change, _flags(target, change), _flags(pred, change))
@@ -269,5 +275,5 @@ def all_strategies(
     detection_ap = DetectionAP(target, pred)
     for strategy, change, gt_select, pred_select in variants:
         for obj, metrics in detection_ap(gt_select, pred_select).items():
-            rows.append(row(strategy, "SF", change, obj, None, None, metrics))
+            rows.append(ReportRow(strategy, "SF", change, obj, None, None, metrics))
     return rows

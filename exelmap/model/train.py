@@ -316,6 +316,109 @@ def train(
         )
 
 
+def _open_run(
+    out: Path, resume: bool, model_config: ModelConfig, config: TrainConfig, rank: int
+) -> tuple[dict[str, Any] | None, TrainConfig]:
+    """The checkpoint to resume from (None for a new run) and the training config it was made with."""
+    last = out / "checkpoints" / "last.pt"
+    if not resume and last.exists():
+        raise UsageError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    checkpoint = read_checkpoint(last) if resume else None
+    if checkpoint is None:
+        return None, config
+    saved = ModelConfig.from_dict(checkpoint["config"])
+    if saved != model_config:
+        raise UsageError(
+            f"{last} was trained with another model config (differs in "
+            f"{', '.join(_config_diff(saved, model_config))}); resume with the same preset and --set"
+        )
+    if rank == 0:
+        tqdm.write(f"resuming {out} from step {checkpoint['step']} of {last}", file=sys.stderr)
+    return checkpoint, TrainConfig(**{**checkpoint["train_config"], "num_workers": config.num_workers})
+
+
+def _training_data(
+    pairs: Path, model_config: ModelConfig, config: TrainConfig, image_root: Path | None, rank: int
+) -> FrameDataset:
+    """The training frames with the config's online prior changes; what the loader leaves out is reported."""
+    dataset = FrameDataset(
+        pairs,
+        model_config,
+        image_root,
+        skip_missing=config.skip_missing,
+        augment=(config.augment_drop, config.augment_fake, config.augment_undo, config.augment_flip),
+        seed=config.seed,
+    )
+    if len(dataset) == 0:
+        raise DataError("no frames to train on", path=pairs)
+    if rank == 0:
+        for note in dataset.notes():
+            tqdm.write(f"warning: {note}", file=sys.stderr)
+    return dataset
+
+
+def _warn_random_backbone(model_config: ModelConfig) -> None:
+    tqdm.write(
+        f"warning: the {model_config.backbone} backbone starts from random weights, with its first stage and its "
+        "BatchNorm frozen (as in LaneSegNet and the paper, which start from ImageNet weights): give a torchvision "
+        f"{model_config.backbone} state dict with --backbone-weights",
+        file=sys.stderr,
+    )
+
+
+def _optimizer(model: ExelMap, config: TrainConfig) -> torch.optim.AdamW:
+    """AdamW with the backbone at `backbone_lr_mult` of the learning rate (as LaneSegNet)."""
+    backbone = [p for p in model.backbone.parameters() if p.requires_grad] if model.backbone is not None else []
+    others = [p for n, p in model.named_parameters() if p.requires_grad and not n.startswith("backbone.")]
+    return torch.optim.AdamW(
+        [{"params": backbone, "lr": config.lr * config.backbone_lr_mult}, {"params": others, "lr": config.lr}],
+        weight_decay=config.weight_decay,
+    )
+
+
+def _write_run_config(out: Path, model_config: ModelConfig, config: TrainConfig, pairs: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {
+        "exelmap_version": __version__,
+        "model": model_config.to_dict(),
+        "train": asdict(config),
+        "pairs": str(pairs),
+    }
+    (out / "config.json").write_text(json.dumps(doc, indent=2) + "\n")
+
+
+@dataclass
+class _State:
+    """What a checkpoint holds besides the weights: where the run is."""
+
+    step: int = 0
+    epoch: int = 0
+    position: int = 0  # batches of the current epoch done
+
+
+def _save_checkpoint(
+    path: Path,
+    model: ExelMap,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    state: _State,
+    config: TrainConfig,
+) -> None:
+    """`checkpoints/last.pt` with every rank's random state (collective: every rank calls it)."""
+    rank, world = _world()
+    states: list[Any] = [None] * world
+    local = _rng_state()
+    if world > 1:
+        dist.all_gather_object(states, local)
+    else:
+        states = [local]
+    if rank == 0:
+        extra = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), **asdict(state)}
+        save_model(path, model, {**extra, "rng": states, "train_config": asdict(config)})
+    if world > 1:
+        dist.barrier()
+
+
 def _train(
     pairs: Path,
     out: Path,
@@ -331,142 +434,63 @@ def _train(
     rank, world = _world()
     device = _device()
     out = Path(out)
-    last = out / "checkpoints" / "last.pt"
-    if not resume and last.exists():
-        raise UsageError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
-    checkpoint = read_checkpoint(last) if resume else None
-    if checkpoint is not None:
-        saved = ModelConfig.from_dict(checkpoint["config"])
-        if saved != model_config:
-            raise UsageError(
-                f"{last} was trained with another model config (differs in "
-                f"{', '.join(_config_diff(saved, model_config))}); resume with the same preset and --set"
-            )
-        config = TrainConfig(**{**checkpoint["train_config"], "num_workers": config.num_workers})
-        if rank == 0:
-            tqdm.write(f"resuming {out} from step {checkpoint['step']} of {last}", file=sys.stderr)
-
+    checkpoint, config = _open_run(out, resume, model_config, config, rank)
     _seed(config.seed)
-    dataset = FrameDataset(
-        pairs,
-        model_config,
-        image_root,
-        skip_missing=config.skip_missing,
-        augment=(config.augment_drop, config.augment_fake, config.augment_undo, config.augment_flip),
-        seed=config.seed,
-    )
-    if len(dataset) == 0:
-        raise DataError("no frames to train on", path=pairs)
-    if rank == 0:
-        for note in dataset.notes():
-            tqdm.write(f"warning: {note}", file=sys.stderr)
-    if (
-        rank == 0
-        and checkpoint is None
-        and backbone_weights is None
-        and model_config.backbone != "tiny"
-        and model_config.images
-    ):
-        tqdm.write(
-            f"warning: the {model_config.backbone} backbone starts from random weights, with its first stage and its "
-            "BatchNorm frozen (as in LaneSegNet and the paper, which start from ImageNet weights): give a torchvision "
-            f"{model_config.backbone} state dict with --backbone-weights",
-            file=sys.stderr,
-        )
-    model = build_model(model_config, backbone_weights if checkpoint is None else None).to(device)
-    backbone = [p for p in model.backbone.parameters() if p.requires_grad] if model.backbone is not None else []
-    others = [p for n, p in model.named_parameters() if p.requires_grad and not n.startswith("backbone.")]
-    optimizer = torch.optim.AdamW(
-        [{"params": backbone, "lr": config.lr * config.backbone_lr_mult}, {"params": others, "lr": config.lr}],
-        weight_decay=config.weight_decay,
-    )
+    dataset = _training_data(pairs, model_config, config, image_root, rank)
+    fresh = checkpoint is None
+    if rank == 0 and fresh and backbone_weights is None and model_config.backbone != "tiny" and model_config.images:
+        _warn_random_backbone(model_config)
+    model = build_model(model_config, backbone_weights if fresh else None).to(device)
+    optimizer = _optimizer(model, config)
     per_epoch = max(1, len(epoch_order(len(dataset), 0, 0, rank, world)) // config.batch_size)
     total = config.steps if config.steps is not None else config.epochs * per_epoch
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, total, config))
-    step, epoch, position = 0, 0, 0
+    state = _State()
     if checkpoint is not None:
         model.load_state_dict(checkpoint["model"])
         optimizer.load_state_dict(checkpoint["optimizer"])
         scheduler.load_state_dict(checkpoint["scheduler"])
-        step, epoch, position = checkpoint["step"], checkpoint["epoch"], checkpoint["position"]
+        state = _State(checkpoint["step"], checkpoint["epoch"], checkpoint["position"])
         _set_rng_state(checkpoint["rng"][rank] if isinstance(checkpoint["rng"], list) else checkpoint["rng"])
     if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(
-            json.dumps(
-                {
-                    "exelmap_version": __version__,
-                    "model": model_config.to_dict(),
-                    "train": asdict(config),
-                    "pairs": str(pairs),
-                },
-                indent=2,
-            )
-            + "\n"
-        )
-    log = _Log(out, rank == 0, step if checkpoint is not None else -1)
+        _write_run_config(out, model_config, config, pairs)
+    log = _Log(out, rank == 0, -1 if fresh else state.step)
     net: torch.nn.Module = DistributedDataParallel(model) if world > 1 else model
     autocast = device.type == "cuda" and config.bf16
-
-    def save() -> None:
-        states = [None] * world
-        local = _rng_state()
-        if world > 1:
-            dist.all_gather_object(states, local)
-        else:
-            states = [local]
-        if rank == 0:
-            save_model(
-                last,
-                model,
-                {
-                    "optimizer": optimizer.state_dict(),
-                    "scheduler": scheduler.state_dict(),
-                    "step": step,
-                    "epoch": epoch,
-                    "position": position,
-                    "rng": states,
-                    "train_config": asdict(config),
-                },
-            )
-        if world > 1:
-            dist.barrier()
-
-    bar = tqdm(total=total, initial=step, desc="train", unit="step", disable=not progress or rank != 0)
+    bar = tqdm(total=total, initial=state.step, desc="train", unit="step", disable=not progress or rank != 0)
     last_loss = float("nan")
     validation: dict[str, float | None] = {}
     net.train()
-    while step < total:
-        order = epoch_order(len(dataset), config.seed, epoch, rank, world)
-        dataset.epoch = epoch  # the online prior changes of this epoch
-        batches = _batches(order[position * config.batch_size :], config.batch_size)
+    while state.step < total:
+        order = epoch_order(len(dataset), config.seed, state.epoch, rank, world)
+        dataset.epoch = state.epoch  # the online prior changes of this epoch
         loader = DataLoader(
             dataset,
-            batch_sampler=batches,
+            batch_sampler=_batches(order[state.position * config.batch_size :], config.batch_size),
             collate_fn=collate,
             num_workers=config.num_workers,
-            generator=torch.Generator().manual_seed(config.seed + epoch),
+            generator=torch.Generator().manual_seed(config.seed + state.epoch),
         )
         for inputs, targets, _ in loader:
             inputs = inputs.to(device)
             targets = [_target_to(t, device) for t in targets]
             with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=autocast):
                 outputs = net(inputs)
-            outputs = [full_precision(o) for o in outputs]
-            loss, terms = total_loss(outputs, targets, model_config)
+            loss, terms = total_loss([full_precision(o) for o in outputs], targets, model_config)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
             optimizer.step()
             scheduler.step()
-            step += 1
-            position += 1
+            state.step += 1
+            state.position += 1
             last_loss = float(loss.detach())
+            lr = scheduler.get_last_lr()[1]
             log.write(
                 {
-                    "step": step,
-                    "epoch": epoch,
-                    "lr": scheduler.get_last_lr()[1],
+                    "step": state.step,
+                    "epoch": state.epoch,
+                    "lr": lr,
                     "loss": last_loss,
                     "grad_norm": float(grad_norm),
                     **terms,
@@ -474,30 +498,27 @@ def _train(
             )
             bar.update()
             bar.set_postfix(loss=f"{last_loss:.3f}", **{k: f"{v:.2f}" for k, v in terms.items()})
-            if step % config.checkpoint_every == 0 or step == total:
-                save()
-            if (
-                val_pairs is not None
-                and rank == 0
-                and ((config.val_every and step % config.val_every == 0) or step == total)
-            ):
-                folder = out / "validation" / f"step_{step}"
+            if state.step % config.checkpoint_every == 0 or state.step == total:
+                _save_checkpoint(out / "checkpoints" / "last.pt", model, optimizer, scheduler, state, config)
+            due = (config.val_every and state.step % config.val_every == 0) or state.step == total
+            if val_pairs is not None and rank == 0 and due:
+                folder = out / "validation" / f"step_{state.step}"
                 saved = _rng_state()  # validating draws from the generators (its DataLoader's seed): train on as if not
                 validation = validate(model, val_pairs, folder, image_root, config.skip_missing, scorer)
                 _set_rng_state(saved)
-                log.write({"step": step, **{f"val/{k}": v for k, v in validation.items()}})
+                log.write({"step": state.step, **{f"val/{k}": v for k, v in validation.items()}})
                 net.train()
-            if step >= total:
+            if state.step >= total:
                 break
         else:
-            epoch += 1
-            position = 0
+            state.epoch += 1
+            state.position = 0
     bar.close()
     if rank == 0:
-        save_model(out / "model.pt", model, {"step": step})
+        save_model(out / "model.pt", model, {"step": state.step})
     if world > 1:
         dist.barrier()
-    return TrainResult(run=out, steps=step, last_loss=last_loss, validation=validation)
+    return TrainResult(run=out, steps=state.step, last_loss=last_loss, validation=validation)
 
 
 def _batches(order: list[int], batch_size: int) -> list[list[int]]:

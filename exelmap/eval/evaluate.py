@@ -28,7 +28,7 @@ from exelmap.eval.visibility import visible_elements
 from exelmap.update.fusion import FusedChange
 from exelmap.update.update import read_update_report
 
-METRIC_VERSION = "1.0"
+METRIC_VERSION = "1.1"  # 1.1: "all" ((a), (b), (e), (g)) counts marking changes too; rows for marking
 
 
 REPORT_NAMES = ("report.json", "report.md")

@@ -148,38 +148,13 @@ def run_demo(
     out = Path(out)
     summary = DemoSummary(out=out)
     sizes = split_sizes(logs)
-    i = 0
-    with tqdm(total=logs, desc="generate", unit="log", disable=not progress) as bar:
-        for split, count in sizes.items():
-            world = WorldConfig(render=images, real_changes=1 if split == "test" else 0)
-            for _ in range(count):
-                generate_log(out / "logs" / split, seed * 100003 + i, world)
-                i += 1
-                bar.update()
+    _generate_logs(out / "logs", sizes, seed, images, progress)
     for split, count in sizes.items():
         if count:
             summary.prepare[split] = prepare(
                 out / "logs" / split, out / "dataset" / split, PrepareConfig(), workers=workers, progress=progress
             )
-    for split in ("train", "val"):
-        if sizes[split]:
-            edits = out / "edits" / f"{split}.geojson"
-            propose(out / "dataset" / split, edits, per_log=changes_per_log, seed=seed, progress=progress)
-            summary.synth[split] = synthesize(
-                out / "dataset" / split,
-                out / "pairs" / split,
-                SynthConfig(seed=seed, deletions_per_log=changes_per_log, flips_per_log=flips_per_log),
-                edits=[edits],
-                workers=workers,
-                progress=progress,
-            )
-    if sizes["test"]:
-        labels = [json.loads(p.read_text()) for p in sorted((out / "logs" / "test").glob("*/map_changes.json"))]
-        annotations = out / "logs" / "test_annotations.json"
-        annotations.write_text(json.dumps(labels, indent=1))
-        summary.synth["test"] = synthesize_tbv(
-            out / "dataset" / "test", annotations, out / "pairs" / "test", workers=workers, progress=progress
-        )
+    summary.synth = _make_pairs(out, sizes, seed, changes_per_log, flips_per_log, workers, progress)
     if no_train or not images:
         return summary
     overrides = DEMO_MODEL_OVERRIDES if model_overrides is None else model_overrides
@@ -194,32 +169,78 @@ def run_demo(
     runs = {RUNS["model"]: model, RUNS["no-image model"]: replace(model, images=False)}
     summary.training, summary.control = train_side_by_side(out / "pairs" / "train", out, runs, training, progress)
     for split in ("val", "test"):
-        if not sizes[split]:
-            continue
-        pairs = out / "pairs" / split
-        preds = {who: out / "predictions" / f"{split}_{slug}.parquet" for who, slug in PREDICTIONS.items()}
-        predict(out / RUNS["model"] / "model.pt", pairs, preds["model"], batch_size=4, progress=progress)
-        predict(
-            out / RUNS["no-image model"] / "model.pt", pairs, preds["no-image model"], batch_size=4, progress=progress
-        )
-        if sizes[split] > 1:  # the image-swap control needs another log
-            swapped = preds["model, other log's images"]
-            predict(
-                out / RUNS["model"] / "model.pt",
-                pairs,
-                swapped,
-                batch_size=4,
-                progress=progress,
-                images_from="other_log",
+        if sizes[split]:
+            summary.reports |= _score_split(out, split, many_logs=sizes[split] > 1, progress=progress)
+            summary.pictures += _pictures(
+                out / "pairs" / split, out / "predictions" / f"{split}_model.parquet", out / "pictures" / split
             )
-        else:
-            del preds["model, other log's images"]
-        write_passthrough(pairs, preds["passthrough"])
-        for who, path in preds.items():
-            folder = out / "reports" / split / PREDICTIONS[who]
-            summary.reports[f"{split}/{who}"] = evaluate(pairs, path, folder, progress=progress)
-        summary.pictures += _pictures(pairs, preds["model"], out / "pictures" / split)
     return summary
+
+
+def _generate_logs(folder: Path, sizes: dict[str, int], seed: int, images: bool, progress: bool) -> None:
+    """The demo's logs: log i of all uses seed `seed * 100003 + i`; the test logs' worlds differ from their maps."""
+    i = 0
+    with tqdm(total=sum(sizes.values()), desc="generate", unit="log", disable=not progress) as bar:
+        for split, count in sizes.items():
+            world = WorldConfig(render=images, real_changes=1 if split == "test" else 0)
+            for _ in range(count):
+                generate_log(folder / split, seed * 100003 + i, world)
+                i += 1
+                bar.update()
+
+
+def _make_pairs(
+    out: Path,
+    sizes: dict[str, int],
+    seed: int,
+    changes_per_log: int,
+    flips_per_log: int,
+    workers: int,
+    progress: bool,
+) -> dict[str, SynthSummary]:
+    """Synthetic changes for train and val (accepted proposals, random deletions and flips); the test logs' real
+    changes from their TbV-format labels."""
+    done = {}
+    for split in ("train", "val"):
+        if sizes[split]:
+            edits = out / "edits" / f"{split}.geojson"
+            propose(out / "dataset" / split, edits, per_log=changes_per_log, seed=seed, progress=progress)
+            done[split] = synthesize(
+                out / "dataset" / split,
+                out / "pairs" / split,
+                SynthConfig(seed=seed, deletions_per_log=changes_per_log, flips_per_log=flips_per_log),
+                edits=[edits],
+                workers=workers,
+                progress=progress,
+            )
+    if sizes["test"]:
+        labels = [json.loads(p.read_text()) for p in sorted((out / "logs" / "test").glob("*/map_changes.json"))]
+        annotations = out / "logs" / "test_annotations.json"
+        annotations.write_text(json.dumps(labels, indent=1))
+        done["test"] = synthesize_tbv(
+            out / "dataset" / "test", annotations, out / "pairs" / "test", workers=workers, progress=progress
+        )
+    return done
+
+
+def _score_split(out: Path, split: str, many_logs: bool, progress: bool) -> dict[str, Report]:
+    """Predictions of the model, its controls and pass-through on one split, each evaluated: `"split/who"` → report.
+    The image-swap control needs another log (`many_logs`)."""
+    pairs = out / "pairs" / split
+    preds = {who: out / "predictions" / f"{split}_{slug}.parquet" for who, slug in PREDICTIONS.items()}
+    model, control = out / RUNS["model"] / "model.pt", out / RUNS["no-image model"] / "model.pt"
+    predict(model, pairs, preds["model"], batch_size=4, progress=progress)
+    predict(control, pairs, preds["no-image model"], batch_size=4, progress=progress)
+    swapped = "model, other log's images"
+    if many_logs:
+        predict(model, pairs, preds[swapped], batch_size=4, progress=progress, images_from="other_log")
+    else:
+        del preds[swapped]
+    write_passthrough(pairs, preds["passthrough"])
+    return {
+        f"{split}/{who}": evaluate(pairs, path, out / "reports" / split / PREDICTIONS[who], progress=progress)
+        for who, path in preds.items()
+    }
 
 
 RUNS = {"model": "run", "no-image model": "run_no_images"}

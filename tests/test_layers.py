@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import networkx as nx
@@ -54,3 +56,18 @@ def test_no_import_circle_between_modules() -> None:
         graph.add_edges_from((module, t) for t in targets if t != module and t.split(".")[-1] != "__init__")
     cycles = list(nx.simple_cycles(graph))
     assert not cycles, cycles[:5]
+
+
+def test_prepare_does_not_import_pyplot_and_pictures_still_can(tmp_path: Path) -> None:
+    """av2 imports matplotlib.pyplot at module level; exelmap defers it to its first use (`exelmap._Deferred`)."""
+    code = (
+        "import sys, exelmap.data.prepare, exelmap.synth.pairs\n"
+        "assert 'matplotlib.figure' not in sys.modules, 'pyplot was imported'\n"
+        "import matplotlib; matplotlib.use('Agg')\n"
+        "import matplotlib.pyplot as plt\n"
+        "fig, ax = plt.subplots(); ax.plot([0, 1]); fig.savefig(sys.argv[1])\n"
+        "assert type(sys.modules['matplotlib.pyplot']).__name__ == 'module'\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code, str(tmp_path / "a.png")], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (tmp_path / "a.png").stat().st_size > 1000

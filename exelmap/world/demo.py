@@ -108,7 +108,7 @@ def format_comparison(reports: dict[str, Report]) -> str:
         lines.append(f"| {split} | {who} | " + " | ".join(cells) + " |")
     if len(shown) < len(columns):
         left_out = ", ".join(c for c in columns if c not in shown)
-        lines.append(f"\n{left_out}: undefined on every set (no log without a change: no negative sequence).")
+        lines.append(f"\n{left_out}: undefined on every set (no frame or log with that change, or none without one).")
     return "\n".join(lines)
 
 

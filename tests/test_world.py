@@ -138,8 +138,8 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
     def macc(who: str, change: str) -> float:
         return pick(reports[who].rows, "a" if change == "all" else "c", change, 0.3)["macc"]
 
-    # Measured (seed 0): SF 72.0, insertion 73.5, deletion 82.8; no-image 47.0 / 50.0 / 58.4; another log's
-    # images 51.2 / 63.5 / 58.9; pass-through 50.0.
+    # Measured (seed 0): SF 72.0, insertion 69.2, deletion 84.7; no-image 49.2 / 50.0 / 53.0; another log's
+    # images 48.8 / 56.6 / 58.4; pass-through 50.0.
     assert macc("passthrough", "all") == 0.5
     assert macc("model", "all") >= macc("passthrough", "all") + 0.15
     for change in ("all", "insertion", "deletion"):

@@ -233,6 +233,7 @@ def test_predictions_are_validated_before_any_cast(world: dict[str, Path], tmp_p
         "boundary type 257": ("left_type", with_value(pa.int16(), 257), "value 257 not one of 0, 1, 2"),
         "score string": ("score", with_value(pa.string(), "high", "0.5"), "expected a number"),
         "score above 1": ("score", with_value(pa.float32(), 1.5, 0.5), "not a probability"),
+        "p_marking NaN": ("p_marking", with_value(pa.float32(), float("nan"), 0.0), "not a probability"),
         "null polyline": ("centerline", lambda a: pa.array([None] + a.to_pylist()[1:], a.type), "null polyline"),
         "city coordinates": (
             "left",

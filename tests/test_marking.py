@@ -8,6 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pytest
 from PIL import Image
 
@@ -230,3 +231,31 @@ def test_changed_boundary_is_drawn_orange(tmp_path: Path) -> None:
     png = tmp_path / "both.png"
     boxes = render_frame(png, "t", (25.0, 25.0), both, both, None, None)
     assert orange(boxes["change map (ground truth)"]) > 1.6 * one
+
+
+def test_stored_labels_are_range_checked_and_sides_agree_with_them(flipped: Path) -> None:
+    log = AV2_LOG_IDS[0]
+    target = PairsDataset(flipped).frames(log, ["target"])["target"].combine_chunks()
+    struct = target.values
+    children = {name: struct.field(name) for name in struct.type.names}
+    n = len(struct)
+
+    def with_field(name: str, values: list) -> pa.ListArray:
+        fields = {**children, name: pa.array(values, children[name].type)}
+        return pa.ListArray.from_arrays(target.offsets, pa.StructArray.from_arrays(list(fields.values()), list(fields)))
+
+    change = children["change"].to_numpy()
+    unchanged = int(np.nonzero(change == 0)[0][0])
+    cases = {
+        "label 4": (with_field("change", [4] + change[1:].tolist()), "change", "not one of 0, 1, 2, 3"),
+        "side 4": (with_field("changed_sides", [4] + [0] * (n - 1)), "changed_sides", "not one of 0, 1, 2, 3"),
+        "side on an unchanged element": (
+            with_field("changed_sides", [LEFT_SIDE if k == unchanged else 0 for k in range(n)]),
+            "changed_sides",
+            "disagrees with the change label",
+        ),
+    }
+    for name, (lists, field, message) in cases.items():
+        with pytest.raises(DataError, match=message) as info:
+            frame_elements_from_lists(lists, 10, "x.parquet", truth=True)
+        assert f"elements.{field}" in str(info.value), name

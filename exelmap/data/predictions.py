@@ -10,7 +10,7 @@ of the pairs without a row has no predictions (reported).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -84,13 +84,6 @@ class FrameElements:
         best = self.p_change.argmax(axis=1) if len(self) else np.zeros(0, np.int64)
         labels = np.asarray([int(c) for c in DETECTED], np.int8)[best]
         return np.where(self.changed, labels, np.int8(Change.UNCHANGED)).astype(np.int8)
-
-    def with_probabilities(self, **p: NDArray[np.float32]) -> FrameElements:
-        """A copy with the probabilities of the changes named by `prob_field` replaced (`p_delete=...`)."""
-        p_change = self.p_change.copy()
-        for name, values in p.items():
-            p_change[:, PROB_FIELDS.index(name)] = values
-        return replace(self, p_change=p_change)
 
     def take(self, index: NDArray[np.int64], frame_counts: NDArray[np.int64]) -> FrameElements:
         """The elements at `index`, in that order, grouped into frames of `frame_counts` elements."""

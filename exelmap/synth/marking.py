@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+import networkx as nx
 import numpy as np
 import shapely
 from numpy.typing import NDArray
@@ -57,21 +58,13 @@ def shared_copies(elements: MapElements) -> dict[Boundary, list[Boundary]]:
     overlap = shapely.length(shapely.intersection(geometries[b], shapely.buffer(geometries[a], SHARED_TOLERANCE_M)))
     shorter = np.minimum(shapely.length(geometries[a]), shapely.length(geometries[b]))
     shared = overlap >= np.minimum(SHARED_MIN_LENGTH_M, 0.5 * shorter)
-    neighbours: dict[int, set[int]] = {i: {i} for i in range(len(lines))}
-    for i, j in zip(a[shared].tolist(), b[shared].tolist(), strict=True):
-        neighbours[i].add(j)
-        neighbours[j].add(i)
+    graph = nx.Graph()
+    graph.add_nodes_from(range(len(lines)))
+    graph.add_edges_from(zip(a[shared].tolist(), b[shared].tolist(), strict=True))
     groups: dict[Boundary, list[Boundary]] = {}
-    for start in range(len(lines)):
-        if boundaries[start] in groups:
-            continue
-        group, todo = {start}, [start]
-        while todo:
-            for j in neighbours[todo.pop()] - group:
-                group.add(j)
-                todo.append(j)
-        members = sorted(boundaries[k] for k in group)
-        for k in group:
+    for component in nx.connected_components(graph):
+        members = sorted(boundaries[k] for k in component)
+        for k in component:
             groups[boundaries[k]] = members
     return groups
 

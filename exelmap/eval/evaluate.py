@@ -211,11 +211,11 @@ def format_report(report: Report) -> str:
     lines = [
         f"# exelmap evaluation (metric version {METRIC_VERSION})",
         "",
-        f"{c['frames']} frames in {c['logs']} logs ("
-        + ", ".join(f"{c.get(f'frames_with_{d.noun}', 0)} with a {d.noun}" for d in DETECTED)
-        + "; "
-        + ", ".join(f"{c.get(f'gt_{d.noun}s', 0)} {d.name.lower()} elements" for d in DETECTED)
-        + f"); {c['frames_without_predictions']} frames without predictions.",
+        f"{c['frames']} frames in {c['logs']} logs; frames with each change: "
+        + ", ".join(f"{d.noun} {c.get(f'frames_with_{d.noun}', 0)}" for d in DETECTED)
+        + "; changed elements: "
+        + ", ".join(f"{c.get(f'gt_{d.noun}s', 0)} {d.name.lower()}" for d in DETECTED)
+        + f"; {c['frames_without_predictions']} frames without predictions.",
         *(
             [
                 "",

@@ -66,8 +66,9 @@ def diff_against_prior(pred: FrameElements, prior: FrameElements, min_score: flo
             matched_ref[rows[r[ok]]] = True
             matched_pred[cols[c[ok]]] = True
             a, b = cand[cols[c[ok]]], ref[rows[r[ok]]]
-            retyped = (pred.left_type[a] != prior.left_type[b]) | (pred.right_type[a] != prior.right_type[b])
-            p_marking[a[retyped]] = 1.0
+            if kind == LANE:  # crossings have no boundary type
+                retyped = (pred.left_type[a] != prior.left_type[b]) | (pred.right_type[a] != prior.right_type[b])
+                p_marking[a[retyped]] = 1.0
         p_insert[cand[~matched_pred]] = 1.0
         deleted[ref[~matched_ref]] = True
     n = len(pred)

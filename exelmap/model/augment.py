@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 
 from exelmap.data.change import Change
 from exelmap.data.elements import PED_CROSSING
-from exelmap.synth.marking import FLIPPED
+from exelmap.data.marks import DASHED, SOLID
 
 
 @dataclass(frozen=True)
@@ -129,11 +129,11 @@ def _undo(maps: FrameMaps, chance: float, rng: np.random.Generator) -> FrameMaps
     keep_prior = ~np.isin(maps.prior_ids, maps.target_ids[remove])
     change = np.where(restore | retyped, Change.UNCHANGED, maps.target_change)
     keep = ~remove
+    # A retyped element's prior pieces get the target's (current) types back: pieces of one element share them.
     prior_types = maps.prior_types.copy()
-    current = dict(zip(maps.target_ids[retyped].tolist(), maps.target_types[retyped], strict=True))
-    for row, e in enumerate(maps.prior_ids.tolist()):
-        if e in current:
-            prior_types[row] = current[e]
+    ids, types = maps.target_ids[retyped], maps.target_types[retyped]
+    back = np.isin(maps.prior_ids, ids)
+    prior_types[back] = types[np.searchsorted(ids, maps.prior_ids[back], sorter=np.argsort(ids))]
     return FrameMaps(
         prior_points=np.concatenate([maps.prior_points[keep_prior], maps.target_points[restore]]),
         prior_types=np.concatenate([prior_types[keep_prior], maps.target_types[restore]]),
@@ -148,24 +148,19 @@ def _undo(maps: FrameMaps, chance: float, rng: np.random.Generator) -> FrameMaps
 
 
 def _flip(maps: FrameMaps, chance: float, lines: list[FlipGroup], rng: np.random.Generator) -> FrameMaps:
-    """Each line with an element in the prior and none changed in the target, with `chance`: solid ↔ dashed on
-    every copy in the prior, the target's elements of the line marked MARKING."""
-    draws = rng.random(len(lines))
-    change_of = dict(zip(maps.target_ids.tolist(), maps.target_change.tolist(), strict=True))
-    prior_types, change = maps.prior_types, maps.target_change
-    for (ids, sides), u in zip(lines, draws.tolist(), strict=True):
-        if u >= chance:
-            continue
-        rows = np.isin(maps.prior_ids, ids)
-        if not rows.any() or any(change_of.get(e, Change.UNCHANGED) != Change.UNCHANGED for e in ids.tolist()):
-            continue
-        if prior_types is maps.prior_types:
-            prior_types, change = prior_types.copy(), change.copy()
-        for e, side in zip(ids.tolist(), sides.tolist(), strict=True):
-            at = maps.prior_ids == e
-            prior_types[at, side] = [FLIPPED[int(t)] for t in prior_types[at, side]]
-        change[np.isin(maps.target_ids, ids)] = Change.MARKING
-        change_of.update(dict.fromkeys(ids.tolist(), int(Change.MARKING)))
-    if prior_types is maps.prior_types:
+    """Each line with an element in the prior and none changed by the pairs, with `chance`: solid ↔ dashed on every
+    copy in the prior, the target's elements of the line marked MARKING."""
+    chosen = [line for line, u in zip(lines, rng.random(len(lines)).tolist(), strict=True) if u < chance]
+    changed = maps.target_ids[maps.target_change != Change.UNCHANGED]
+    chosen = [
+        (ids, sides) for ids, sides in chosen if np.isin(maps.prior_ids, ids).any() and not np.isin(ids, changed).any()
+    ]
+    if not chosen:
         return maps
+    prior_types, change = maps.prior_types.copy(), maps.target_change.copy()
+    for ids, sides in chosen:
+        for side in (0, 1):
+            at = np.isin(maps.prior_ids, ids[sides == side])
+            prior_types[at, side] = np.where(prior_types[at, side] == SOLID, DASHED, SOLID)
+        change[np.isin(maps.target_ids, ids)] = Change.MARKING
     return replace(maps, prior_types=prior_types, target_change=change)

@@ -34,7 +34,7 @@ from exelmap.model.geometry import bev_cell_targets
 from exelmap.model.losses import Target
 from exelmap.model.network import ModelInputs
 from exelmap.synth.changes import log_rng, polygon_crossing
-from exelmap.synth.marking import FLIPPED, shared_copies
+from exelmap.synth.marking import painted_lines, shared_copies
 from exelmap.synth.propose import place_crossings
 
 # torchvision 0.29 flags its JPEG decoder as deprecated in favour of torchcodec; it is what this loader uses.
@@ -177,18 +177,11 @@ class FrameDataset(Dataset):
         return offsets, np.concatenate(points) if points else np.zeros((0, 3, cfg.num_points, 3))
 
     def _flip_lines(self, log_id: str) -> list[FlipGroup]:
-        """The painted lines of the log's stale map that online changes may flip: groups of copies of one solid or
-        dashed line (`exelmap.synth.marking.shared_copies`), mixed marks left out."""
+        """The painted lines of the log's stale map that online changes may flip, each with its copies
+        (`exelmap.synth.marking.painted_lines`), as element ids and sides."""
         stale = self.pairs.map_elements(log_id)
-        types = np.stack([stale.left_type, stale.right_type], axis=1)
-        lines, seen = [], set()
-        for group in shared_copies(stale).values():
-            if group[0] in seen or len({int(types[b]) for b in group}) > 1 or int(types[group[0]]) not in FLIPPED:
-                continue
-            seen.add(group[0])
-            index, sides = np.asarray(group, np.int64).T
-            lines.append((stale.element_id[index], sides))
-        return lines
+        lines = [np.asarray(line, np.int64).T for line in painted_lines(stale, shared_copies(stale))]
+        return [(stale.element_id[index], sides) for index, sides in lines]
 
     def notes(self) -> list[str]:
         """What the loader leaves out, one warning line each: frames skipped, prior elements beyond the cap."""

@@ -7,10 +7,9 @@ the copies are the boundaries that run along it (within `SHARED_TOLERANCE_M` ove
 or half the shorter one), closed transitively. A stale map that calls one copy solid and the other dashed would
 give the change away without any sensor.
 
-`random_flips` draws `per_log` flips among the visible solid and dashed lane boundaries (a boundary without paint,
-type 0, has nothing to flip, and a mixed mark, seen solid from one lane and dashed from the other, is left alone);
-`retype` applies one named boundary and type (GeoJSON edits, `exelmap.synth.edits`). Both return
-`LogChanges.stale_types` entries: M is the current map, the stale map gets the other type.
+`painted_lines` lists the lines that can flip (all copies solid, or all dashed); `random_flips` draws `per_log` of
+the visible ones uniformly; `retype` applies one named boundary and type (GeoJSON edits, `exelmap.synth.edits`).
+Both return `LogChanges.stale_types` entries: M is the current map, the stale map gets the other type.
 """
 
 from __future__ import annotations
@@ -81,42 +80,51 @@ def _stale_types(elements: MapElements, changed: dict[Boundary, int]) -> dict[in
     return {int(elements.element_id[e]): (int(types[e, 0]), int(types[e, 1])) for e in sorted({e for e, _ in changed})}
 
 
-def random_flips(
-    elements: MapElements, visible_ids: NDArray[np.int64], rng: np.random.Generator, per_log: int
-) -> dict[int, tuple[int, int]]:
-    """Flip `per_log` painted lane boundaries (solid ↔ dashed) visible in at least one frame, with their copies.
+def painted_lines(elements: MapElements, groups: dict[Boundary, list[Boundary]]) -> list[list[Boundary]]:
+    """Each painted line of the map once (its copies, from `shared_copies`), in order of its first boundary: the
+    groups whose copies are all solid or all dashed. A mixed mark (solid from one lane, dashed from the other) and
+    an unpainted boundary (type 0) have nothing to flip."""
+    types = _types(elements)
+    lines = {tuple(g) for g in groups.values() if len({int(types[b]) for b in g}) == 1 and int(types[g[0]]) in FLIPPED}
+    return [list(line) for line in sorted(lines)]
 
-    Candidates are taken in (element id, side) order, and a boundary whose copies are already flipped is skipped,
-    so the result depends only on the map, the visibility and the generator's state.
+
+def random_flips(
+    elements: MapElements,
+    groups: dict[Boundary, list[Boundary]],
+    visible_ids: NDArray[np.int64],
+    rng: np.random.Generator,
+    per_log: int,
+    keep: set[int] = frozenset(),
+) -> dict[int, tuple[int, int]]:
+    """Flip `per_log` painted lines (solid ↔ dashed, every copy), drawn uniformly among those with a copy on an
+    element visible in at least one frame and none on an element id in `keep`.
+
+    The result depends only on the map, the visibility and the generator's state.
     """
     if per_log <= 0:
         return {}
-    types = _types(elements)
-    groups = shared_copies(elements)
     visible = np.isin(elements.element_id, visible_ids)
-    candidates = sorted(
-        (b for b in groups if visible[b[0]] and types[b] in FLIPPED),
-        key=lambda b: (int(elements.element_id[b[0]]), b[1]),
-    )
-    changed: dict[Boundary, int] = {}
-    flips = 0
-    for k in rng.permutation(len(candidates)):
-        if flips == per_log:
-            break
-        group = groups[candidates[k]]
-        if group[0] in changed or len({int(types[b]) for b in group}) > 1:
-            continue  # flipped already, or a mixed mark (solid from one lane, dashed from the other): left alone
-        changed |= {b: FLIPPED[int(types[b])] for b in group}
-        flips += 1
-    return _stale_types(elements, changed)
+    candidates = [
+        line
+        for line in painted_lines(elements, groups)
+        if any(visible[e] for e, _ in line) and not any(int(elements.element_id[e]) in keep for e, _ in line)
+    ]
+    chosen = rng.choice(len(candidates), size=min(per_log, len(candidates)), replace=False) if candidates else []
+    types = _types(elements)
+    return _stale_types(elements, {b: FLIPPED[int(types[b])] for k in sorted(chosen) for b in candidates[k]})
 
 
 def retype(
-    elements: MapElements, element: int, side: Literal["left", "right"], stale_type: int
+    elements: MapElements,
+    groups: dict[Boundary, list[Boundary]],
+    element: int,
+    side: Literal["left", "right"],
+    stale_type: int,
 ) -> dict[int, tuple[int, int]]:
     """The stale map calls the `side` boundary of element index `element` `stale_type`, and so its copies of the same
     type (the other side of a mixed mark keeps its own)."""
     start = (element, SIDES.index(side))
     types = _types(elements)
-    group = [b for b in shared_copies(elements).get(start, [start]) if types[b] == types[start]]
+    group = [b for b in groups.get(start, [start]) if types[b] == types[start]]
     return _stale_types(elements, {b: stale_type for b in group})

@@ -46,7 +46,7 @@ from exelmap.synth.changes import (
     polygon_crossing,
 )
 from exelmap.synth.edits import BoundaryEdit, CrossingEdit, read_edits
-from exelmap.synth.marking import random_flips, retype
+from exelmap.synth.marking import random_flips, retype, shared_copies
 from exelmap.synth.tbv import CROSSWALK_EVENTS, TbvEvent, read_tbv_annotations, tbv_log_changes, tbv_log_ids
 
 KIND = "exelmap.pairs"
@@ -108,16 +108,17 @@ def synthetic_changes(
     for element_id, edit in zip(new_element_ids(elements.element_id, len(crossings)), crossings, strict=True):
         changes.add_to_stale.append(polygon_crossing(edit.corners, element_id))
         changes.source[element_id] = "manual"
-    for edit in (e for e in edits if isinstance(e, BoundaryEdit)):
+    retypes = [e for e in edits if isinstance(e, BoundaryEdit)]
+    if not retypes and config.flips_per_log == 0:
+        return changes, []
+    groups = shared_copies(elements)  # the copies of every painted line, found once per log
+    for edit in retypes:
         index = int(np.nonzero(elements.element_id == edit.element_id)[0][0])
-        retyped = retype(elements, index, edit.side, edit.stale_type)
+        retyped = retype(elements, groups, index, edit.side, edit.stale_type)
         changes.stale_types |= retyped
         changes.source |= dict.fromkeys(retyped, "manual")
-    flips = {
-        e: t
-        for e, t in random_flips(elements, visible_ids, rng, config.flips_per_log).items()
-        if e not in changes.stale_types  # a manual retype wins
-    }
+    # Random flips leave alone every line a manual retype touched.
+    flips = random_flips(elements, groups, visible_ids, rng, config.flips_per_log, keep=set(changes.stale_types))
     changes.stale_types |= flips
     changes.source |= dict.fromkeys(flips, "random")
     return changes, []

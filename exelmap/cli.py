@@ -565,7 +565,10 @@ def demo(
     ] = Path("exelmap-demo"),
     logs: Annotated[
         int,
-        typer.Option(help="Generated AV2-layout logs: a third to train on, 2/15 held out, the rest with real changes."),
+        typer.Option(
+            help="Generated drives: a third to train on; 2/15 to validate on and the rest to test on, each "
+            "with real changes and again as its unchanged twin."
+        ),
     ] = 30,
     seed: Annotated[int, typer.Option(help="Seed of the whole demo (same seed, same output).")] = 0,
     steps: Annotated[int, typer.Option(help="Training steps of the tiny network.")] = 3000,
@@ -578,7 +581,7 @@ def demo(
     no_images: Annotated[
         bool, typer.Option("--no-images", help="Do not render camera images (implies --no-train).")
     ] = False,
-    workers: Annotated[int, typer.Option(help="Processes for prepare and synth.")] = 1,
+    workers: Annotated[int, typer.Option(help="Processes for generating the logs, prepare and synth.")] = 2,
     set_: Annotated[
         list[str] | None,
         typer.Option(
@@ -628,7 +631,7 @@ def demo(
         )
     if summary.reports:
         typer.echo("\nchange detection on held-out logs: the trained model against the pass-through prior\n")
-        typer.echo(format_comparison(summary.reports))
+        typer.echo(format_comparison(summary.reports, summary.twins))
         typer.echo(f"\nfull reports: {out / 'reports'}/<set>/<predictions>/report.md")
     if summary.pictures:
         typer.echo("\npictures:\n" + "\n".join(str(p) for p in summary.pictures))

@@ -253,7 +253,7 @@ def test_evaluate_command_on_the_demo(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     assert "(a) | SF | all | 0.0 / 100.0 / **50.0**" in result.output  # the prior flags nothing
     report = json.loads((tmp_path / "report" / "report.json").read_text())
-    frames = pq.read_table(next((demo.pairs / "frames").iterdir())).num_rows
+    frames = sum(pq.read_table(f).num_rows for f in (demo.pairs / "frames").iterdir())
     assert report["metric_version"] == "1.1" and report["counts"]["frames"] == frames
     typed = read_report(tmp_path / "report" / "report.json")  # the rows come back typed, and the same
     assert lookup(typed.rows, "a", "all", 0.3)["macc"] == 0.5 and len(typed.rows) == len(report["rows"])

@@ -416,3 +416,32 @@ def test_validating_does_not_change_what_is_learnt(pairs: Path, tmp_path: Path) 
     plain, validated = (torch.load(tmp_path / run / "model.pt", weights_only=True)["model"] for run in ("plain", "val"))
     assert all(torch.equal(plain[k], validated[k]) for k in plain)
     assert (tmp_path / "val" / "validation" / "step_2" / "report.json").is_file()
+
+
+def test_other_log_images_pass_over_a_twin_of_the_same_drive(tmp_path: Path) -> None:
+    """The image-swap control gives each frame the cameras of another drive, never of a log driven along the
+    same poses (the demo's unchanged twins), where it would be no control."""
+    from exelmap.synth.pairs import synthesize_tbv
+
+    for seed in range(2):
+        for twin in (False, True):
+            generate_log(tmp_path / "logs" / "test", seed, WorldConfig(real_changes=1, twin=twin))
+    labels = [json.loads(p.read_text()) for p in sorted((tmp_path / "logs").glob("*/*/map_changes.json"))]
+    (tmp_path / "labels.json").write_text(json.dumps(labels))
+    prepare(tmp_path / "logs", tmp_path / "ds", progress=False)
+    synthesize_tbv(tmp_path / "ds", tmp_path / "labels.json", tmp_path / "pairs", progress=False)
+    ds = FrameDataset(tmp_path / "pairs", TINY, images_from="other_log")
+    drive = _drives(tmp_path / "logs" / "test")
+    logs = [k[0] for k in ds.keys]
+    assert len(set(logs)) == 4
+    for f in range(len(ds.keys)):
+        assert drive[logs[ds.image_frame[f]]] != drive[logs[f]]
+
+
+def _drives(folder: Path) -> dict[str, str]:
+    """Log id → the id of the changed log of its drive (itself, or the log it is the unchanged twin of)."""
+    from exelmap.world.town import twin_log_id
+
+    ids = [p.name for p in folder.iterdir()]
+    twins = {twin_log_id(i): i for i in ids}
+    return {i: twins.get(i, i) for i in ids}

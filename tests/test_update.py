@@ -79,7 +79,8 @@ def with_map(log_dir: Path, text: str, name: str, dst: Path) -> Path:
 
 def check_round_trip(pairs: Path, out: Path, tmp: Path) -> None:
     """Every log's updated map loads in av2, differs from the stale map only in its crossings, and prepares into
-    the current map's crossings (the fusion of perfect predictions is right everywhere)."""
+    the current map's crossings (the fusion of perfect predictions is right everywhere). The pairs must be
+    synthetic (the log folder's map is the current map)."""
     dataset = PairsDataset(pairs)
     for log_id in dataset.log_ids():
         (updated,) = (out / "maps" / log_id).glob("log_map_archive_*.json")
@@ -109,7 +110,7 @@ def check_round_trip(pairs: Path, out: Path, tmp: Path) -> None:
 
 
 def test_perfect_predictions_on_the_demo_world(demo: Path, tmp_path: Path) -> None:
-    pairs = demo / "pairs" / "val"
+    pairs = demo / "pairs" / "train"
     pred = oracle(pairs, tmp_path / "oracle.parquet")
     out = tmp_path / "update"
     summary = update(pairs, pred, out, progress=False)
@@ -166,7 +167,7 @@ def test_perfect_predictions_on_the_demo_world(demo: Path, tmp_path: Path) -> No
 
 
 def test_a_reviewer_keeps_a_detected_insertion_and_synth_accepts_it(demo: Path, tmp_path: Path) -> None:
-    pairs = demo / "pairs" / "val"
+    pairs = demo / "pairs" / "train"
     out = tmp_path / "update"
     update(pairs, oracle(pairs, tmp_path / "o.parquet"), out, progress=False)
     doc = json.loads((out / "changes.geojson").read_text())
@@ -308,7 +309,7 @@ def _ring(points: np.ndarray) -> list[float]:
 
 
 def test_bad_input_gives_one_line_and_writes_nothing(demo: Path, tmp_path: Path) -> None:
-    pairs, other = demo / "pairs" / "val", demo / "pairs" / "train"
+    pairs, other = demo / "pairs" / "train", demo / "pairs" / "val"
     runner = CliRunner()
     foreign = oracle(other, tmp_path / "other.parquet")  # frames not in these pairs
     empty = tmp_path / "empty.parquet"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,10 +16,14 @@ from av2.map.map_api import ArgoverseStaticMap
 from typer.testing import CliRunner
 
 from exelmap.cli import app
+from exelmap.data.dataset import PairsDataset, load_pairs
 from exelmap.data.poses import read_poses
+from exelmap.data.predictions import write_predictions
 from exelmap.data.prepare import prepare
+from exelmap.eval.baselines import passthrough
 from exelmap.eval.evaluate import pick, read_report
-from exelmap.world.town import generate_log
+from exelmap.world.town import WorldConfig, generate_log, twin_log_id
+from exelmap.world.twins import twin_accuracy
 from tests.helpers import REPO
 
 
@@ -32,6 +37,30 @@ def test_same_seed_same_bytes_other_seed_other_town(tmp_path: Path) -> None:
     c = generate_log(tmp_path / "c", seed=8)
     assert a.name == b.name and files(a) == files(b)
     assert c.name != a.name
+
+
+def test_an_unchanged_twin_differs_from_its_log_only_in_the_changed_paint(tmp_path: Path) -> None:
+    """The twin of a log with real changes: same drive, map and rig under another id, painted as mapped, no
+    changes listed; its images differ from the log's only where a changed crossing is in view."""
+    config = WorldConfig(real_changes=1)
+    log = generate_log(tmp_path / "log", seed=5, config=config)
+    twin = generate_log(tmp_path / "twin", seed=5, config=WorldConfig(real_changes=1, twin=True))
+    assert twin.name == twin_log_id(log.name) != log.name
+    a, b = files(log), files(twin)
+    rename = {k: k.replace(log.name, twin.name) for k in a}
+    assert sorted(rename.values()) == sorted(b)
+    for k, name in rename.items():
+        if k.endswith(".json") and "log_map_archive" in k:
+            assert json.loads(a[k]) == json.loads(b[name])  # the same map
+        elif k.endswith(".feather"):
+            assert a[k] == b[name]  # poses and rig
+    assert len(json.loads(a["map_changes.json"])["events"]) == 2
+    assert json.loads(b["map_changes.json"]) == {"log_id": twin.name, "events": []}
+    images = [k for k in a if k.endswith(".jpg")]
+    differ = [k for k in images if a[k] != b[rename[k]]]
+    assert 0 < len(differ) < len(images)
+    with pytest.raises(ValueError, match="twin"):
+        generate_log(tmp_path / "bad", seed=5, config=WorldConfig(twin=True))
 
 
 def test_av2_reads_the_map_with_raster_and_the_rig(tmp_path: Path) -> None:
@@ -101,9 +130,9 @@ def test_demo_command_runs_the_whole_pipeline(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     result = CliRunner().invoke(app, ["demo", "--out", str(out), "--logs", "3", "--steps", "10", "--quiet"])
     assert result.exit_code == 0, result.output
-    for split in ("train", "val", "test"):
-        assert len(list((out / "logs" / split).iterdir())) == 1
-        assert len(list((out / "dataset" / split / "frames").iterdir())) == 1
+    for split, logs in (("train", 1), ("val", 2), ("test", 2)):  # held-out drives come with their twins
+        assert len(list((out / "logs" / split).glob("*/map"))) == logs
+        assert len(list((out / "dataset" / split / "frames").iterdir())) == logs
     assert json.loads((out / "pairs" / "test" / "tbv_report.json").read_text())[0]["status"] == "labelled"
     for split in ("val", "test"):
         for who in ("model", "passthrough"):
@@ -138,11 +167,57 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
     def macc(who: str, change: str) -> float:
         return pick(reports[who].rows, "a" if change == "all" else "c", change, 0.3)["macc"]
 
-    # Measured (seed 0): SF 72.0, insertion 69.2, deletion 84.7; no-image 49.2 / 50.0 / 53.0; another log's
-    # images 48.8 / 56.6 / 58.4; pass-through 50.0.
+    # Measured (seed 0): SF 72.1, insertion 71.3, deletion 81.7; no-image 49.5 / 50.0 / 59.0; another log's
+    # images 53.0 / 56.8 / 58.0; pass-through 50.0.
     assert macc("passthrough", "all") == 0.5
     assert macc("model", "all") >= macc("passthrough", "all") + 0.15
     for change in ("all", "insertion", "deletion"):
         assert macc("model", change) >= 0.65, change
         assert macc("model", change) >= macc("no_image_model", change) + 0.15, change
     assert macc("model", "all") >= macc("model_other_log_images", "all") + 0.12
+    # On the matched logs a model that does not read the images ties every pair; the model wins most of them
+    # (measured, seed 0: insertion 72.2, deletion 90.8).
+    twins = {
+        who: twin_accuracy(out / "pairs" / "val", out / "predictions" / f"val_{who}.parquet")
+        for who in ("model", "no_image_model")
+    }
+    for change in ("insertion", "deletion"):
+        assert twins["no_image_model"][change]["acc"] == 0.5, change
+        assert twins["model"][change]["acc"] >= 0.65, change
+    assert "twin pairs: insertion" in done.stdout
+
+
+def test_held_out_splits_pair_every_changed_frame_with_the_same_prior_unchanged(tmp_path: Path) -> None:
+    """On the demo's val and test pairs, each log with real changes has an unchanged twin whose frames carry the
+    same prior, frame for frame; the paired accuracy on them gives its known answers."""
+    from exelmap.world.demo import run_demo
+
+    run_demo(tmp_path, logs=4, no_train=True, images=False, progress=False)
+    for split in ("val", "test"):
+        pairs = PairsDataset(tmp_path / "pairs" / split)
+        changed = {r["log_id"] for r in pairs.changes().to_pylist()}
+        assert changed and len(pairs.log_ids()) == 2 * len(changed)
+        for log_id in changed:
+            columns = ["city_SE3_ego", "prior", "has_insertion", "has_deletion"]
+            a = pairs.frames(log_id, columns).to_pydict()
+            b = pairs.frames(twin_log_id(log_id), columns).to_pydict()
+            assert a["city_SE3_ego"] == b["city_SE3_ego"] and a["prior"] == b["prior"]
+            assert any(a["has_insertion"]) and any(a["has_deletion"])
+            assert not any(b["has_insertion"]) and not any(b["has_deletion"])
+    # Perfect predictions win every pair, the prior ties every one, and each frame's perfect predictions given to
+    # the other log of its pair lose every one.
+    data = load_pairs(tmp_path / "pairs" / "test")
+    row = {key: f for f, key in enumerate(data.frames)}
+    changed_of = {twin_log_id(log): log for log in data.log_ids if twin_log_id(log) in data.log_ids}
+    partner = np.array([row[(changed_of.get(log) or twin_log_id(log), t)] for log, t in data.frames])
+    offsets = data.target.frame_offsets
+    swapped = data.target.take(
+        np.concatenate([np.arange(offsets[g], offsets[g + 1]) for g in partner]), np.diff(offsets)[partner]
+    )
+    cases = {"perfect": (data.target, 1.0), "prior": (passthrough(data.prior), 0.5), "swapped": (swapped, 0.0)}
+    for name, (elements, expected) in cases.items():
+        path = tmp_path / f"{name}.parquet"
+        write_predictions(path, data.frames, replace(elements, score=np.ones(len(elements), np.float32)))
+        scores = twin_accuracy(tmp_path / "pairs" / "test", path)
+        assert {c: v["acc"] for c, v in scores.items()} == {"insertion": expected, "deletion": expected}, name
+        assert all(v["pairs"] > 0 for v in scores.values())

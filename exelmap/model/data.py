@@ -81,8 +81,9 @@ class FrameDataset(Dataset):
             only; the draws come from `(seed, epoch, frame)`, with `epoch` set by the training loop.
         seed: seed of the online prior changes and of the fake candidates (`FAKES_PER_LOG` per log).
         images_from: "frame", or "other_log": each frame gets the cameras (images, K, poses) of the frame at the
-            same place in the next log (a control: a model that uses the images it is given loses what it
-            learnt from them).
+            same place in the next log of another drive (a control: a model that uses the images it is given
+            loses what it learnt from them; logs driven along the same poses, such as the demo's unchanged
+            twins, are passed over).
     """
 
     def __init__(
@@ -149,7 +150,7 @@ class FrameDataset(Dataset):
         if load_images:
             self._check_images(skip_missing)
             if images_from == "other_log":
-                self.image_frame = self._other_log_frames()
+                self.image_frame = self._other_log_frames(poses)
 
     def _fake_candidates(self, poses: dict[str, NDArray[np.float64]]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
         """Per frame, the fake crossings the online changes may add: `(F + 1,)` offsets into `(K, 3, P, 3)`
@@ -236,20 +237,22 @@ class FrameDataset(Dataset):
         self.skipped_logs = sorted(imageless)
         self.index = np.asarray(keep, dtype=np.int64)
 
-    def _other_log_frames(self) -> NDArray[np.int64]:
-        """Per frame, the frame with images at the same place (clipped) in the next log of the loaded frames."""
+    def _other_log_frames(self, poses: dict[str, NDArray[np.float64]]) -> NDArray[np.int64]:
+        """Per frame, the frame with images at the same place (clipped) in the next log of the loaded frames
+        that is not driven along the same poses."""
         image_frame = np.arange(len(self.keys))
         logs = [k[0] for k in self.keys]
         by_log: dict[str, list[int]] = {}
         for f in self.index.tolist():
             by_log.setdefault(logs[f], []).append(f)
         names = list(by_log)
-        if len(names) < 2:
-            raise UsageError("images from another log need at least two logs with images")
         for i, name in enumerate(names):
-            other = by_log[names[(i + 1) % len(names)]]
+            later = (names[(i + k) % len(names)] for k in range(1, len(names)))
+            other = next((n for n in later if not _same_drive(poses[name], poses[n])), None)
+            if other is None:
+                raise UsageError("images from another log need two logs with images from different drives")
             for j, f in enumerate(by_log[name]):
-                image_frame[f] = other[min(j, len(other) - 1)]
+                image_frame[f] = by_log[other][min(j, len(by_log[other]) - 1)]
         return image_frame
 
     def __len__(self) -> int:
@@ -381,3 +384,8 @@ def collate(samples: list[Sample]) -> tuple[ModelInputs, list[Target], list[tupl
         images = torch.zeros(b, n, 3, 1, 1)
     inputs = ModelInputs(images, K, pose, cam_mask, prior_points, prior_types, prior_mask, prior_kind)
     return inputs, [s.target for s in samples], [s.key for s in samples]
+
+
+def _same_drive(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
+    """Whether two logs' `(F, 4, 4)` city_SE3_ego frame poses trace the same drive (every position within 1 m)."""
+    return a.shape == b.shape and bool(np.allclose(a[:, :3, 3], b[:, :3, 3], rtol=0.0, atol=1.0))

@@ -1,11 +1,11 @@
 """`exelmap demo`: the whole pipeline on generated towns in AV2 layout, on a laptop in minutes.
 
-1. generate logs with rendered camera images (`exelmap.world.town`, `exelmap.world.render`): `train/` and `val/`
-   logs whose map matches the painted world, and `test/` logs where it does not (real changes, listed in the TbV
-   label format);
+1. generate logs with rendered camera images (`exelmap.world.town`, `exelmap.world.render`): `train/` logs whose
+   map matches the painted world, and `val/` and `test/` logs where it does not (real changes, listed in the TbV
+   label format), each beside its unchanged twin (the same drive and map, painted as mapped);
 2. `prepare` each split;
 3. `synth propose` (crossing proposals, accepted as if reviewed) and `synth` (random crossing deletions plus the
-   proposals as manual insertions) for train and val; `synth tbv` for the test logs' real changes;
+   proposals as manual insertions) for train; `synth tbv` for the val and test logs' real changes;
 4. `train` the `tiny` network on train with online prior changes (`DEMO_TRAINING`), by default with the prior
    elements as decoder queries and two-stage query selection (`DEMO_MODEL_OVERRIDES`), and beside it, in a
    second process, the same network without its camera branch (`images=False`): the no-image control;
@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -38,6 +38,7 @@ from exelmap.parallel import die_with_parent
 from exelmap.synth.pairs import SynthConfig, SynthSummary, synthesize, synthesize_tbv
 from exelmap.synth.propose import propose
 from exelmap.world.town import WorldConfig, generate_log
+from exelmap.world.twins import PAIRED, twin_accuracy
 
 
 @dataclass
@@ -50,6 +51,7 @@ class DemoSummary:
     training: TrainResult | None = None
     control: TrainResult | None = None
     reports: dict[str, Report] = field(default_factory=dict)
+    twins: dict[str, dict[str, dict]] = field(default_factory=dict)
     pictures: list[Path] = field(default_factory=list)
 
     @property
@@ -70,24 +72,28 @@ DEMO_FLIP = 0.1  # `augment_flip` of the demo's training when its pairs hold mar
 
 
 def split_sizes(logs: int) -> dict[str, int]:
-    """Logs per split: a third for training, 2/15 held out for validation, the rest (with real changes, one of each
-    kind per log: 32 changes on the default 30 logs) for testing."""
+    """Drives per split: a third for training, 2/15 held out for validation, the rest for testing. Each val and test
+    drive is written twice, with real changes (one of each kind) and as its unchanged twin: on the default 30, 8 val
+    logs with 8 changes and 32 test logs with 32."""
     if logs < 3:
         return {"train": 1, "val": logs - 1, "test": 0}
     train, val = max(1, round(logs / 3)), max(1, round(logs * 2 / 15))
     return {"train": train, "val": val, "test": logs - train - val}
 
 
-def format_comparison(reports: dict[str, Report]) -> str:
-    """Model against its controls and pass-through, per evaluation set: the headline rows of the report (values in
-    %, accuracies with their 95 % interval over logs)."""
+def format_comparison(reports: dict[str, Report], twins: dict[str, dict[str, dict]] | None = None) -> str:
+    """Model against its controls and pass-through, per evaluation set: the headline rows of the report and, with
+    `twins` (`exelmap.world.twins.twin_accuracy` by the same `"split/who"` keys), the paired accuracies on the
+    matched logs (values in %, accuracies with their 95 % interval over logs)."""
 
     def pct(v: float | None) -> str:
         return "–" if v is None else f"{100 * v:.1f}"
 
-    def acc(metrics: dict) -> str:
-        ci = metrics.get("macc_ci95")
-        return pct(metrics["macc"]) + ("" if not ci else f" [{pct(ci[0])}, {pct(ci[1])}]")
+    def acc(metrics: dict, key: str = "macc") -> str:
+        if metrics.get(key) is None:
+            return "–"
+        ci = metrics.get(f"{key}_ci95")
+        return pct(metrics[key]) + ("" if not ci else f" [{pct(ci[0])}, {pct(ci[1])}]")
 
     columns = {
         "(a) SF mAcc ε=0.3": lambda r: pick(r.rows, "a", "all", 0.3),
@@ -102,9 +108,14 @@ def format_comparison(reports: dict[str, Report]) -> str:
     # A column undefined for every set (MF mAcc when every log has a change: no negative sequence) is left out.
     shown = [c for c in columns if any(v[c].get("macc", v[c].get("ap")) is not None for v in values.values())]
     lines = ["| set | predictions | " + " | ".join(shown) + " |", "|---|---|" + "---|" * len(shown)]
+    twins = twins or {}
+    paired = [c.noun for c in PAIRED if any(c.noun in t for t in twins.values())]
+    lines[0] += "".join(f" twin pairs: {c} |" for c in paired)
+    lines[1] += "---|" * len(paired)
     for name, v in values.items():
         split, who = name.split("/")
         cells = [acc(v[c]) if "macc" in v[c] else pct(v[c]["ap"]) for c in shown]
+        cells += [acc(twins.get(name, {}).get(c, {}), "acc") for c in paired]
         lines.append(f"| {split} | {who} | " + " | ".join(cells) + " |")
     if len(shown) < len(columns):
         left_out = ", ".join(c for c in columns if c not in shown)
@@ -132,7 +143,8 @@ def run_demo(
 
     Args:
         out: demo folder: `logs/`, `dataset/`, `pairs/`, `run/`, `predictions/`, `reports/`.
-        logs: generated logs in all.
+        logs: generated drives in all (`split_sizes`; each val and test drive is written twice, with its
+            unchanged twin).
         seed: seed of everything; log i uses seed `seed * 100003 + i`.
         train_steps: training steps of the `tiny` network.
         changes_per_log: synthetic crossing changes of each kind per train / val log (random deletions, and
@@ -141,14 +153,14 @@ def run_demo(
             training flips lines online too (`augment_flip = DEMO_FLIP`).
         no_train: stop after the pairs are made.
         images: render camera images (training needs them).
-        workers: processes for prepare and synth.
+        workers: processes for generating the logs, prepare and synth.
         progress: show progress bars.
         model_overrides: fields of the `tiny` model config to change (default `DEMO_MODEL_OVERRIDES`).
     """
     out = Path(out)
     summary = DemoSummary(out=out)
     sizes = split_sizes(logs)
-    _generate_logs(out / "logs", sizes, seed, images, progress)
+    _generate_logs(out / "logs", sizes, seed, images, workers, progress)
     for split, count in sizes.items():
         if count:
             summary.prepare[split] = prepare(
@@ -170,22 +182,40 @@ def run_demo(
     summary.training, summary.control = train_side_by_side(out / "pairs" / "train", out, runs, training, progress)
     for split in ("val", "test"):
         if sizes[split]:
-            summary.reports |= _score_split(out, split, many_logs=sizes[split] > 1, progress=progress)
+            reports = _score_split(out, split, many_logs=sizes[split] > 1, progress=progress)
+            summary.reports |= reports
+            for name in reports:
+                predictions = out / "predictions" / f"{split}_{PREDICTIONS[name.split('/')[1]]}.parquet"
+                summary.twins[name] = twin_accuracy(out / "pairs" / split, predictions)
             summary.pictures += _pictures(
                 out / "pairs" / split, out / "predictions" / f"{split}_model.parquet", out / "pictures" / split
             )
     return summary
 
 
-def _generate_logs(folder: Path, sizes: dict[str, int], seed: int, images: bool, progress: bool) -> None:
-    """The demo's logs: log i of all uses seed `seed * 100003 + i`; the test logs' worlds differ from their maps."""
-    i = 0
-    with tqdm(total=sum(sizes.values()), desc="generate", unit="log", disable=not progress) as bar:
-        for split, count in sizes.items():
-            world = WorldConfig(render=images, real_changes=1 if split == "test" else 0)
-            for _ in range(count):
-                generate_log(folder / split, seed * 100003 + i, world)
-                i += 1
+def _generate_logs(folder: Path, sizes: dict[str, int], seed: int, images: bool, workers: int, progress: bool) -> None:
+    """The demo's logs: drive i of all uses seed `seed * 100003 + i`. The train logs' worlds match their maps; each
+    val and test drive's world differs from its map (`WorldConfig.real_changes`), and it comes with its unchanged
+    twin (`WorldConfig.twin`), so both held-out splits are drawn alike and balanced against every prior-only cue."""
+    jobs, drive = [], 0
+    for split, count in sizes.items():
+        world = WorldConfig(render=images, real_changes=0 if split == "train" else 1)
+        for _ in range(count):
+            for config in (world,) if split == "train" else (world, replace(world, twin=True)):
+                jobs.append((folder / split, seed * 100003 + drive, config))
+            drive += 1
+    with tqdm(total=len(jobs), desc="generate", unit="log", disable=not progress) as bar:
+        if workers <= 1:
+            for job in jobs:
+                generate_log(*job)
+                bar.update()
+            return
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(
+            workers, mp_context=context, initializer=die_with_parent, initargs=(os.getpid(),)
+        ) as pool:
+            for future in as_completed([pool.submit(generate_log, *job) for job in jobs]):
+                future.result()
                 bar.update()
 
 
@@ -198,28 +228,28 @@ def _make_pairs(
     workers: int,
     progress: bool,
 ) -> dict[str, SynthSummary]:
-    """Synthetic changes for train and val (accepted proposals, random deletions and flips); the test logs' real
+    """Synthetic changes for train (accepted proposals, random deletions and flips); the val and test logs' real
     changes from their TbV-format labels."""
     done = {}
-    for split in ("train", "val"):
-        if sizes[split]:
-            edits = out / "edits" / f"{split}.geojson"
-            propose(out / "dataset" / split, edits, per_log=changes_per_log, seed=seed, progress=progress)
-            done[split] = synthesize(
-                out / "dataset" / split,
-                out / "pairs" / split,
-                SynthConfig(seed=seed, deletions_per_log=changes_per_log, flips_per_log=flips_per_log),
-                edits=[edits],
-                workers=workers,
-                progress=progress,
-            )
-    if sizes["test"]:
-        labels = [json.loads(p.read_text()) for p in sorted((out / "logs" / "test").glob("*/map_changes.json"))]
-        annotations = out / "logs" / "test_annotations.json"
-        annotations.write_text(json.dumps(labels, indent=1))
-        done["test"] = synthesize_tbv(
-            out / "dataset" / "test", annotations, out / "pairs" / "test", workers=workers, progress=progress
+    if sizes["train"]:
+        edits = out / "edits" / "train.geojson"
+        propose(out / "dataset" / "train", edits, per_log=changes_per_log, seed=seed, progress=progress)
+        done["train"] = synthesize(
+            out / "dataset" / "train",
+            out / "pairs" / "train",
+            SynthConfig(seed=seed, deletions_per_log=changes_per_log, flips_per_log=flips_per_log),
+            edits=[edits],
+            workers=workers,
+            progress=progress,
         )
+    for split in ("val", "test"):
+        if sizes[split]:
+            labels = [json.loads(p.read_text()) for p in sorted((out / "logs" / split).glob("*/map_changes.json"))]
+            annotations = out / "logs" / f"{split}_annotations.json"
+            annotations.write_text(json.dumps(labels, indent=1))
+            done[split] = synthesize_tbv(
+                out / "dataset" / split, annotations, out / "pairs" / split, workers=workers, progress=progress
+            )
     return done
 
 

@@ -78,6 +78,10 @@ class WorldConfig:
         real_changes: crossings near the drive that the map and the world disagree on, each way: this many are
             painted but not mapped (to insert) and as many mapped but not painted (to delete). They are listed in
             `map_changes.json` in the TbV label format, for `exelmap synth tbv`.
+        twin: write the unchanged twin of the log with `real_changes`: the same town, drive, map and rig (all
+            drawn from the same seed), under another log id (`twin_log_id`), with the world painted exactly as
+            mapped and an empty change list. A changed log and its twin give a model that does not read the images
+            the same input frame for frame, so on a set of such pairs it cannot score above chance.
     """
 
     grid: int = 3
@@ -95,6 +99,12 @@ class WorldConfig:
     image_rate_hz: float = 2.0
     image_scale: float = 0.125
     real_changes: int = 0
+    twin: bool = False
+
+
+def twin_log_id(log_id: str) -> str:
+    """The log id of the unchanged twin of the generated log `log_id` (`WorldConfig.twin`)."""
+    return str(uuid.uuid5(uuid.UUID(log_id), "unchanged twin"))
 
 
 @dataclass
@@ -416,8 +426,12 @@ def generate_log(out: Path, seed: int, config: WorldConfig | None = None) -> Pat
         raise ValueError(f"a town needs at least a 2 x 2 grid, got {config.grid}")
     if config.city not in CityName.__members__:
         raise ValueError(f"unknown AV2 city {config.city!r}")
+    if config.twin and not config.real_changes:
+        raise ValueError("an unchanged twin needs a log with real changes (real_changes > 0)")
     rng = np.random.default_rng(seed)
     log_id = str(uuid.UUID(int=int(rng.integers(0, 2**63)) << 64 | int(rng.integers(0, 2**63)), version=4))
+    if config.twin:
+        log_id = twin_log_id(log_id)
     town = _Town(config, rng)
     log_dir = Path(out) / log_id
     map_dir = log_dir / "map"
@@ -467,13 +481,14 @@ def generate_log(out: Path, seed: int, config: WorldConfig | None = None) -> Pat
             {"change_type": change, "polygon": _corners(town.crossings[cid]).tolist()}
             for change, ids in (("insert_crosswalk", painted_only), ("delete_crosswalk", mapped_only))
             for cid in sorted(ids)
+            if not config.twin
         ]
         (log_dir / "map_changes.json").write_text(json.dumps({"log_id": log_id, "events": events}))
     if config.render:
         hi = lo + size
         write_camera_images(
             log_dir,
-            town.paint(unpainted=mapped_only),
+            town.paint(unpainted=painted_only if config.twin else mapped_only),
             (lo[0], lo[1], hi[0], hi[1]),
             config.image_rate_hz,
             config.image_scale,

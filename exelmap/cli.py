@@ -573,7 +573,7 @@ def demo(
     seed: Annotated[int, typer.Option(help="Seed of the whole demo (same seed, same output).")] = 0,
     steps: Annotated[int, typer.Option(help="Training steps of the tiny network.")] = 3000,
     flips_per_log: Annotated[
-        int, typer.Option(help="Boundary-type changes (solid <-> dashed) per train / val log; 0: none.")
+        int, typer.Option(help="Boundary-type changes (solid <-> dashed) per train log; 0: none.")
     ] = 0,
     no_train: Annotated[
         bool, typer.Option("--no-train", help="Stop after making the pairs (a scale generator).")

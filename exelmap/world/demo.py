@@ -145,11 +145,11 @@ def run_demo(
         out: demo folder: `logs/`, `dataset/`, `pairs/`, `run/`, `predictions/`, `reports/`.
         logs: generated drives in all (`split_sizes`; each val and test drive is written twice, with its
             unchanged twin).
-        seed: seed of everything; log i uses seed `seed * 100003 + i`.
+        seed: seed of everything; drive i uses seed `seed * 100003 + i`.
         train_steps: training steps of the `tiny` network.
-        changes_per_log: synthetic crossing changes of each kind per train / val log (random deletions, and
+        changes_per_log: synthetic crossing changes of each kind per train log (random deletions, and
             proposals accepted as manual insertions); one of each leaves about a third of the frames unchanged.
-        flips_per_log: boundary-type changes per train / val log (painted lines flipped solid ↔ dashed); with any,
+        flips_per_log: boundary-type changes per train log (painted lines flipped solid ↔ dashed); with any,
             training flips lines online too (`augment_flip = DEMO_FLIP`).
         no_train: stop after the pairs are made.
         images: render camera images (training needs them).

@@ -4,8 +4,8 @@ Each val and test drive of the demo is written twice (`WorldConfig.twin`): with 
 twin, the same drive, map and rig painted as mapped. A frame with a change and the same frame of the twin have the
 same prior, poses and timestamp; only the paint of the changed crossings differs in their images. For each change
 type, the paired accuracy is the share of such frame pairs in which the predictions score the changed frame above
-its twin (ties count half). A frame's score for a change is the highest probability of that change among its
-predicted elements with score σ ≥ ε (0 without one).
+its twin (ties, within `TIE`, count half). A frame's score for a change is the highest probability of that change
+among its predicted elements with score σ ≥ ε (0 without one).
 
 A model that does not read the images gives both frames of a pair the same score, so it scores exactly 50 %, whatever
 it reads off the prior: the number of crossings in view, their geometry or anything else. The frame-level accuracies
@@ -28,6 +28,8 @@ from exelmap.world.town import twin_log_id
 
 PAIRED = (Change.INSERTED, Change.DELETED)
 """The changes the demo's real-change logs hold (the twins' paint differs only in crossings)."""
+TIE = 1e-6
+"""Scores this close are a tie: the same input can come out a few ulps apart in another batch."""
 
 
 def frame_scores(elements: FrameElements, change: Change, epsilon: float) -> NDArray[np.float64]:
@@ -56,7 +58,8 @@ def twin_accuracy(
             log_id, timestamp = data.frames[f]
             g = row.get((twin_log_id(log_id), timestamp))
             if g is not None:
-                wins.setdefault(log_id, []).append(0.5 * (1.0 + np.sign(score[f] - score[g])))
+                d = score[f] - score[g]
+                wins.setdefault(log_id, []).append(0.5 if abs(d) <= TIE else float(d > 0))
         if not wins:
             continue
         per_drive = list(wins.values())

@@ -176,7 +176,7 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
         assert macc("model", change) >= macc("no_image_model", change) + 0.15, change
     assert macc("model", "all") >= macc("model_other_log_images", "all") + 0.12
     # On the matched logs a model that does not read the images ties every pair; the model wins most of them
-    # (measured, seed 0: insertion 72.2, deletion 90.8).
+    # (measured, seed 0: insertion 71.3, deletion 90.8).
     twins = {
         who: twin_accuracy(out / "pairs" / "val", out / "predictions" / f"val_{who}.parquet")
         for who in ("model", "no_image_model")

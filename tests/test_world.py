@@ -137,6 +137,8 @@ def test_demo_command_runs_the_whole_pipeline(tmp_path: Path) -> None:
     for split in ("val", "test"):
         for who in ("model", "passthrough"):
             assert (out / "reports" / split / who / "report.json").is_file()
+            twins = json.loads((out / "reports" / split / who / "twins.json").read_text())
+            assert set(twins) <= {"insertion", "deletion"} and all(v["pairs"] > 0 for v in twins.values())
     assert "| val | model |" in result.output and "| val | passthrough |" in result.output
     pictures = [line for line in result.output.splitlines() if line.endswith(".png")]
     assert len(pictures) >= 4 and all(Path(p).is_file() for p in pictures)

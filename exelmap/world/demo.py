@@ -11,7 +11,8 @@
    second process, the same network without its camera branch (`images=False`): the no-image control;
 5. `predict` on val and test with both, with the model given the cameras of another log (the image-swap
    control), and the pass-through baseline;
-6. `evaluate` both against val's and test's labels;
+6. `evaluate` both against val's and test's labels, and score the twin pairs (`exelmap.world.twins`,
+   `reports/<set>/<predictions>/twins.json`);
 7. `show` a few frames with changes (cameras, prior, change map and updated map, ground truth and prediction).
 
 `no_train` stops after step 3 (a scale generator for benchmarking prepare and synth); `images=False` skips rendering.
@@ -30,6 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from exelmap.data.prepare import PrepareConfig, PrepareSummary, prepare
+from exelmap.data.schema import write_json_atomic
 from exelmap.eval.baselines import write_passthrough
 from exelmap.eval.evaluate import Report, evaluate, pick, validation_scores
 from exelmap.model.config import PRESETS, ModelConfig
@@ -185,8 +187,11 @@ def run_demo(
             reports = _score_split(out, split, many_logs=sizes[split] > 1, progress=progress)
             summary.reports |= reports
             for name in reports:
-                predictions = out / "predictions" / f"{split}_{PREDICTIONS[name.split('/')[1]]}.parquet"
-                summary.twins[name] = twin_accuracy(out / "pairs" / split, predictions)
+                slug = PREDICTIONS[name.split("/")[1]]
+                summary.twins[name] = twin_accuracy(
+                    out / "pairs" / split, out / "predictions" / f"{split}_{slug}.parquet"
+                )
+                write_json_atomic(summary.twins[name], out / "reports" / split / slug / "twins.json")
             summary.pictures += _pictures(
                 out / "pairs" / split, out / "predictions" / f"{split}_model.parquet", out / "pictures" / split
             )

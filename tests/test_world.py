@@ -23,7 +23,7 @@ from exelmap.data.prepare import prepare
 from exelmap.eval.baselines import passthrough
 from exelmap.eval.evaluate import pick, read_report
 from exelmap.world.town import WorldConfig, generate_log, twin_log_id
-from exelmap.world.twins import twin_accuracy
+from exelmap.world.twins import twin_accuracy, twin_rows
 from tests.helpers import REPO
 
 
@@ -179,10 +179,9 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
     assert macc("model", "all") >= macc("model_other_log_images", "all") + 0.12
     # On the matched logs a model that does not read the images ties every pair; the model wins most of them
     # (measured, seed 0: insertion 71.3, deletion 90.8).
-    twins = {
-        who: twin_accuracy(out / "pairs" / "val", out / "predictions" / f"val_{who}.parquet")
-        for who in ("model", "no_image_model")
-    }
+    twins = twin_accuracy(
+        out / "pairs" / "val", {who: out / "predictions" / f"val_{who}.parquet" for who in ("model", "no_image_model")}
+    )
     for change in ("insertion", "deletion"):
         assert twins["no_image_model"][change]["acc"] == 0.5, change
         assert twins["model"][change]["acc"] >= 0.65, change
@@ -212,14 +211,17 @@ def test_held_out_splits_pair_every_changed_frame_with_the_same_prior_unchanged(
     row = {key: f for f, key in enumerate(data.frames)}
     changed_of = {twin_log_id(log): log for log in data.log_ids if twin_log_id(log) in data.log_ids}
     partner = np.array([row[(changed_of.get(log) or twin_log_id(log), t)] for log, t in data.frames])
+    assert (twin_rows(data.frames) == partner).all()
     offsets = data.target.frame_offsets
     swapped = data.target.take(
         np.concatenate([np.arange(offsets[g], offsets[g + 1]) for g in partner]), np.diff(offsets)[partner]
     )
     cases = {"perfect": (data.target, 1.0), "prior": (passthrough(data.prior), 0.5), "swapped": (swapped, 0.0)}
-    for name, (elements, expected) in cases.items():
-        path = tmp_path / f"{name}.parquet"
-        write_predictions(path, data.frames, replace(elements, score=np.ones(len(elements), np.float32)))
-        scores = twin_accuracy(tmp_path / "pairs" / "test", path)
+    paths = {name: tmp_path / f"{name}.parquet" for name in cases}
+    for name, (elements, _) in cases.items():
+        write_predictions(paths[name], data.frames, replace(elements, score=np.ones(len(elements), np.float32)))
+    paired = twin_accuracy(tmp_path / "pairs" / "test", paths)
+    for name, (_, expected) in cases.items():
+        scores = paired[name]
         assert {c: v["acc"] for c, v in scores.items()} == {"insertion": expected, "deletion": expected}, name
         assert all(v["pairs"] > 0 for v in scores.values())

@@ -184,14 +184,9 @@ def run_demo(
     summary.training, summary.control = train_side_by_side(out / "pairs" / "train", out, runs, training, progress)
     for split in ("val", "test"):
         if sizes[split]:
-            reports = _score_split(out, split, many_logs=sizes[split] > 1, progress=progress)
+            reports, twins = _score_split(out, split, many_logs=sizes[split] > 1, progress=progress)
             summary.reports |= reports
-            for name in reports:
-                slug = PREDICTIONS[name.split("/")[1]]
-                summary.twins[name] = twin_accuracy(
-                    out / "pairs" / split, out / "predictions" / f"{split}_{slug}.parquet"
-                )
-                write_json_atomic(summary.twins[name], out / "reports" / split / slug / "twins.json")
+            summary.twins |= twins
             summary.pictures += _pictures(
                 out / "pairs" / split, out / "predictions" / f"{split}_model.parquet", out / "pictures" / split
             )
@@ -201,7 +196,8 @@ def run_demo(
 def _generate_logs(folder: Path, sizes: dict[str, int], seed: int, images: bool, workers: int, progress: bool) -> None:
     """The demo's logs: drive i of all uses seed `seed * 100003 + i`. The train logs' worlds match their maps; each
     val and test drive's world differs from its map (`WorldConfig.real_changes`), and it comes with its unchanged
-    twin (`WorldConfig.twin`), so both held-out splits are drawn alike and balanced against every prior-only cue."""
+    twin (`WorldConfig.twin`): both held-out splits are drawn alike, and a model that does not read the images ties
+    on every pair (`exelmap.world.twins`)."""
     jobs, drive = [], 0
     for split, count in sizes.items():
         world = WorldConfig(render=images, real_changes=0 if split == "train" else 1)
@@ -215,10 +211,7 @@ def _generate_logs(folder: Path, sizes: dict[str, int], seed: int, images: bool,
                 generate_log(*job)
                 bar.update()
             return
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(
-            workers, mp_context=context, initializer=die_with_parent, initargs=(os.getpid(),)
-        ) as pool:
+        with _spawn_pool(workers) as pool:
             for future in as_completed([pool.submit(generate_log, *job) for job in jobs]):
                 future.result()
                 bar.update()
@@ -258,9 +251,12 @@ def _make_pairs(
     return done
 
 
-def _score_split(out: Path, split: str, many_logs: bool, progress: bool) -> dict[str, Report]:
-    """Predictions of the model, its controls and pass-through on one split, each evaluated: `"split/who"` → report.
-    The image-swap control needs another log (`many_logs`)."""
+def _score_split(
+    out: Path, split: str, many_logs: bool, progress: bool
+) -> tuple[dict[str, Report], dict[str, dict[str, dict]]]:
+    """Predictions of the model, its controls and pass-through on one split, each evaluated and scored on the twin
+    pairs (`twins.json` beside its report): `"split/who"` → report, and → paired accuracies. The image-swap control
+    needs another drive (`many_logs`)."""
     pairs = out / "pairs" / split
     preds = {who: out / "predictions" / f"{split}_{slug}.parquet" for who, slug in PREDICTIONS.items()}
     model, control = out / RUNS["model"] / "model.pt", out / RUNS["no-image model"] / "model.pt"
@@ -272,10 +268,14 @@ def _score_split(out: Path, split: str, many_logs: bool, progress: bool) -> dict
     else:
         del preds[swapped]
     write_passthrough(pairs, preds["passthrough"])
-    return {
+    reports = {
         f"{split}/{who}": evaluate(pairs, path, out / "reports" / split / PREDICTIONS[who], progress=progress)
         for who, path in preds.items()
     }
+    twins = twin_accuracy(pairs, preds)
+    for who, paired in twins.items():
+        write_json_atomic(paired, out / "reports" / split / PREDICTIONS[who] / "twins.json")
+    return reports, {f"{split}/{who}": paired for who, paired in twins.items()}
 
 
 RUNS = {"model": "run", "no-image model": "run_no_images"}
@@ -300,10 +300,7 @@ def train_side_by_side(
 ) -> list[TrainResult]:
     """Train each model config into `out / run` in its own process with one thread (two runs on two cores take as
     long as one); the first shows its progress. Returns the results in the order of `runs`."""
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(
-        len(runs), mp_context=context, initializer=die_with_parent, initargs=(os.getpid(),)
-    ) as pool:
+    with _spawn_pool(len(runs)) as pool:
         futures = [
             pool.submit(
                 train,
@@ -319,6 +316,12 @@ def train_side_by_side(
             for i, (run, config) in enumerate(runs.items())
         ]
         return [f.result() for f in futures]
+
+
+def _spawn_pool(workers: int) -> ProcessPoolExecutor:
+    """A pool of `workers` spawned processes that die with this one."""
+    context = multiprocessing.get_context("spawn")
+    return ProcessPoolExecutor(workers, mp_context=context, initializer=die_with_parent, initargs=(os.getpid(),))
 
 
 def _pictures(pairs: Path, predictions: Path, out: Path, count: int = 3) -> list[Path]:

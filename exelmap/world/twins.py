@@ -40,37 +40,48 @@ def frame_scores(elements: FrameElements, change: Change, epsilon: float) -> NDA
     return out
 
 
+def twin_rows(frames: list[tuple[str, int]]) -> NDArray[np.int64]:
+    """`(F,)` per `(log_id, timestamp_ns)` frame, the row of the same frame in the other log of its pair (a log
+    with real changes and its unchanged twin, `twin_log_id`), or -1 where the pair is not among the frames."""
+    row = {key: f for f, key in enumerate(frames)}
+    logs = {log for log, _ in frames}
+    changed_of = {twin_log_id(log): log for log in logs}
+    other = {log: twin_log_id(log) if twin_log_id(log) in logs else changed_of.get(log) for log in logs}
+    return np.array([row.get((other[log], t), -1) for log, t in frames], dtype=np.int64)
+
+
 def twin_accuracy(
-    pairs: Path, predictions: Path, epsilon: float = 0.3
-) -> dict[str, dict[str, float | int | list[float]]]:
-    """Paired accuracy of `predictions` on the matched logs of `pairs` (see module docstring), per change noun:
-    `{"acc": share of pairs won, "pairs": how many, "acc_ci95": [lo, hi]}`, the interval by bootstrap over drives
-    (seeded). Changes without any pair are left out."""
+    pairs: Path, predictions: dict[str, Path], epsilon: float = 0.3
+) -> dict[str, dict[str, dict[str, float | int | list[float] | None]]]:
+    """Paired accuracy of each predictions file on the matched logs of `pairs` (see module docstring), by name and
+    change noun: `{"acc": share of pairs won, "pairs": how many, "acc_ci95": [lo, hi]}`, the interval over
+    `BOOTSTRAP_DRAWS` resamples of the drives (seed 0; None with one drive). Changes without a pair are left out."""
     data = load_pairs(pairs)
-    predicted = read_predictions(predictions, data.frames, data.num_points).elements
-    row = {key: f for f, key in enumerate(data.frames)}
-    out: dict[str, dict[str, float | int | list[float]]] = {}
-    for change in PAIRED:
-        score = frame_scores(predicted, change, epsilon)
-        truth = frame_has(data.target, data.target.flagged(change))
-        wins: dict[str, list[float]] = {}
-        for f in np.nonzero(truth)[0].tolist():
-            log_id, timestamp = data.frames[f]
-            g = row.get((twin_log_id(log_id), timestamp))
-            if g is not None:
-                d = score[f] - score[g]
-                wins.setdefault(log_id, []).append(0.5 if abs(d) <= TIE else float(d > 0))
-        if not wins:
-            continue
-        per_drive = list(wins.values())
-        rng = np.random.default_rng(0)
-        draws = [
-            np.mean(np.concatenate([per_drive[i] for i in rng.integers(0, len(per_drive), len(per_drive))]))
-            for _ in range(BOOTSTRAP_DRAWS)
-        ]
-        out[change.noun] = {
-            "acc": float(np.mean(np.concatenate(per_drive))),
-            "pairs": int(sum(len(w) for w in per_drive)),
-            "acc_ci95": [float(np.percentile(draws, 2.5)), float(np.percentile(draws, 97.5))],
-        }
+    partner = twin_rows(data.frames)
+    rows = {c: np.nonzero(frame_has(data.target, data.target.flagged(c)) & (partner >= 0))[0] for c in PAIRED}
+    out: dict[str, dict[str, dict[str, float | int | list[float] | None]]] = {}
+    for name, path in predictions.items():
+        predicted = read_predictions(path, data.frames, data.num_points).elements
+        out[name] = {}
+        for change, f in rows.items():
+            if len(f):
+                score = frame_scores(predicted, change, epsilon)
+                d = score[f] - score[partner[f]]
+                wins = np.where(np.abs(d) <= TIE, 0.5, (d > 0).astype(np.float64))
+                out[name][change.noun] = {
+                    "acc": float(wins.mean()),
+                    "pairs": len(f),
+                    "acc_ci95": _bootstrap(wins, data.log_of_frame[f]),
+                }
     return out
+
+
+def _bootstrap(wins: NDArray[np.float64], drive: NDArray[np.int64]) -> list[float] | None:
+    """95 % percentile interval of the mean win with the drives resampled (as `bootstrap_macc` resamples logs)."""
+    _, index = np.unique(drive, return_inverse=True)
+    n = int(index.max()) + 1
+    if n < 2:
+        return None
+    sums, counts = np.bincount(index, weights=wins, minlength=n), np.bincount(index, minlength=n)
+    draws = np.random.default_rng(0).multinomial(n, np.full(n, 1.0 / n), size=BOOTSTRAP_DRAWS)  # (D, drives)
+    return [float(v) for v in np.percentile((draws @ sums) / (draws @ counts), [2.5, 97.5])]

@@ -5,19 +5,22 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import shapely
+from av2.map.lane_segment import LaneMarkType
 from av2.map.map_api import ArgoverseStaticMap
 from PIL import Image
 from typer.testing import CliRunner
 
 from exelmap.cli import app
-from exelmap.data.change import Change
+from exelmap.data.change import LEFT_SIDE, Change
 from exelmap.data.dataset import PairsDataset, PreparedDataset, load_pairs
-from exelmap.data.elements import PED_CROSSING
+from exelmap.data.elements import LANE, PED_CROSSING, MapElements
+from exelmap.data.marks import BOUNDARY_TYPES, boundary_type, retyped_mark
 from exelmap.data.predictions import FrameElements, probabilities, write_predictions
 from exelmap.data.prepare import prepare
 from exelmap.errors import DataError, UsageError
@@ -25,10 +28,12 @@ from exelmap.eval.baselines import write_passthrough
 from exelmap.eval.evaluate import evaluate
 from exelmap.eval.events import event_rows, truth_events
 from exelmap.synth.edits import read_edits, wgs84_to_city
-from exelmap.synth.pairs import synthesize
+from exelmap.synth.marking import shared_copies
+from exelmap.synth.pairs import SynthConfig, synthesize
 from exelmap.update.av2_map import top_level_spans
 from exelmap.update.fusion import FusedChange, FusionConfig, fuse_log
-from exelmap.update.update import stale_map_text, update
+from exelmap.update.update import marking_retypes, stale_map_text, update
+from exelmap.viz.show import show_update
 from tests.helpers import AV2_LOG_IDS
 
 
@@ -217,6 +222,126 @@ def test_real_fixture_logs_with_synthetic_changes_round_trip(prepared: Path, tmp
         (r["log_id"], r["type"]) for r in truth
     )
     check_round_trip(pairs, out, tmp_path)
+
+
+def segment_types(log_dir: Path, tmp: Path) -> dict[int, tuple[int, int]]:
+    """Each AV2 lane segment of a log folder → its (left, right) boundary type as prepare converts it."""
+    summary = prepare(log_dir, tmp, progress=False)
+    assert not summary.failed, summary.failed[0].reason
+    elements = PreparedDataset(tmp).map_elements(summary.results[0].log_id)
+    return {
+        lane_id: (int(elements.left_type[k]), int(elements.right_type[k]))
+        for k in np.nonzero(elements.kind == LANE)[0]
+        for lane_id in elements.source_ids[k]
+    }
+
+
+def test_marking_changes_fuse_and_are_written_to_the_map(prepared: Path, tmp_path: Path) -> None:
+    """Real fixture logs with flipped lane boundaries: perfect predictions give exactly the labelled marking changes
+    (element and sides) seen in enough frames, the stale map prepares into the pairs' stale types, and the updated
+    map into the current map's types on every AV2 lane segment (a line's copy seen in one frame is retyped with
+    it), with every byte outside the `lane_segments` layer kept."""
+    pairs = tmp_path / "pairs"
+    synthesize(prepared, pairs, SynthConfig(deletions_per_log=0, flips_per_log=2), progress=False)
+    out = tmp_path / "update"
+    summary = update(pairs, oracle(pairs, tmp_path / "o.parquet"), out, progress=False)
+    assert not summary.failed
+    dataset = PairsDataset(pairs)
+    truth = [r for r in dataset.changes().to_pylist() if r["type"] == "marking"]
+    accepted = [c for c in summary.changes if c.accepted]
+    seen = [r for r in truth if r["frames_visible"] >= FusionConfig().min_frames]  # one frame is too few to accept
+    assert len(seen) >= 4 and {c.change for c in accepted} == {Change.MARKING}
+    assert sorted((c.log_id, c.element_id, c.changed_sides) for c in accepted) == sorted(
+        (r["log_id"], r["element_id"], r["changed_sides"]) for r in seen
+    )
+    for log_id in sorted({r["log_id"] for r in truth}):
+        log_dir = dataset.data().log_dir(log_id)
+        name, stale, _ = stale_map_text(dataset, log_id)
+        (updated,) = (out / "maps" / log_id).glob("log_map_archive_*.json")
+        new = updated.read_text()
+        s, n = top_level_spans(stale, "stale"), top_level_spans(new, "new")
+        assert stale[: s["lane_segments"][0]] == new[: n["lane_segments"][0]]
+        assert stale[s["lane_segments"][1] :] == new[n["lane_segments"][1] :]
+        stale_map = dataset.map_elements(log_id)
+        want_stale = {
+            i: (int(stale_map.left_type[k]), int(stale_map.right_type[k]))
+            for k in np.nonzero(stale_map.kind == LANE)[0]
+            for i in stale_map.source_ids[k]
+        }
+        got_stale = segment_types(with_map(log_dir, stale, name, tmp_path / "s" / log_id), tmp_path / f"ds-s-{log_id}")
+        got_new = segment_types(with_map(log_dir, new, name, tmp_path / "n" / log_id), tmp_path / f"ds-n-{log_id}")
+        current = segment_types(log_dir, tmp_path / f"ds-c-{log_id}")
+        assert got_stale == want_stale and got_stale != current
+        # A line too briefly seen (every copy in fewer than min_frames frames) keeps its stale type.
+        row = {int(e): k for k, e in enumerate(stale_map.element_id)}
+        copies = shared_copies(stale_map)
+        unseen = {r["element_id"] for r in truth if r["log_id"] == log_id}
+        for r in seen:
+            if r["log_id"] == log_id:
+                for side in (0, 1):
+                    unseen -= {int(stale_map.element_id[e]) for e, _ in copies.get((row[r["element_id"]], side), [])}
+        kept = {i for e in unseen for i in stale_map.source_ids[row[e]]}
+        assert got_new == {i: want_stale[i] if i in kept else t for i, t in current.items()}
+    doc = json.loads((out / "changes.geojson").read_text())
+    assert {f["properties"]["change"] for f in doc["features"]} == {"marking"}
+    assert all("→" in f["properties"]["retyped"] for f in doc["features"])
+    assert "marking (" in (out / "update.md").read_text()
+    # The picture draws the retyped boundaries orange (#ff8c00), and nothing in the deletion red.
+    picture = show_update(out, accepted[0].log_id, tmp_path / "pictures")
+    img = np.asarray(Image.open(picture).convert("RGB")).astype(int)
+    orange = (img[..., 0] > 200) & (np.abs(img[..., 1] - 140) < 30) & (img[..., 2] < 60)
+    red = (img[..., 0] > 180) & (img[..., 1] < 80) & (img[..., 2] < 80)
+    assert orange.sum() > 20 and red.sum() == 0
+    # Event-level evaluation (j) counts them.
+    report = evaluate(pairs, tmp_path / "o.parquet", tmp_path / "r", progress=False, update_dir=out)
+    (j,) = [r for r in report.rows if r.strategy == "j" and r.change == "marking" and r.object == "lane"]
+    assert (j.metrics["tp"], j.metrics["fp"], j.metrics["fn"]) == (len(seen), 0, len(truth) - len(seen))
+
+
+def test_marking_votes_and_new_types_known_answer() -> None:
+    """A lane whose left boundary the stale map calls solid, seen in 3 frames: two flag a marking change and
+    predict it dashed, one does not. Its sides and new types come from the flagging frames; a prediction that
+    keeps the types gives a change without a side, which is never written."""
+    lane = crossing(10, 0, length=10, width=3.5)
+    prior = replace(_frames([[lane]] * 3, [[(0, 0)]] * 3), kind=np.zeros(3, np.int8), left_type=np.ones(3, np.int8))
+    pred = replace(prior, left_type=np.array([2, 2, 1], np.int8))
+    pred = replace(pred, p_change=probabilities(3, p_marking=np.array([0.9, 0.8, 0.1], np.float32)))
+    stale = MapElements(
+        element_id=np.array([42]),
+        kind=np.zeros(1, np.int8),
+        left_type=np.ones(1, np.int8),
+        right_type=np.zeros(1, np.int8),
+        is_intersection=np.zeros(1, bool),
+        lane_type=np.array(["VEHICLE"], object),
+        source_ids=[[42]],
+        successors=[[]],
+        offsets=np.array([0, 10]),
+        left=lane[1],
+        right=lane[2],
+    )
+    poses = np.repeat(np.eye(4)[None], 3, axis=0)
+    (change,) = fuse_log("log", np.arange(3), poses, prior, np.full(3, 42), pred, stale, (25.0, 25.0), FusionConfig())
+    assert change.change == Change.MARKING and change.accepted and change.frames_seen == 2
+    assert change.changed_sides == LEFT_SIDE and change.new_types == (2, 0) and abs(change.confidence - 0.6) < 1e-6
+    kept = replace(pred, left_type=np.ones(3, np.int8))
+    (change,) = fuse_log("log", np.arange(3), poses, prior, np.full(3, 42), kept, stale, (25.0, 25.0), FusionConfig())
+    assert change.accepted and change.changed_sides == 0
+    assert marking_retypes(stale, [change]) == []
+
+
+def test_retyped_mark_gives_the_new_type_on_every_mark_and_side() -> None:
+    for mark in LaneMarkType:
+        for side in ("left", "right"):
+            for new_type in BOUNDARY_TYPES:
+                got = retyped_mark(mark, side, new_type)
+                assert boundary_type(got, side) == new_type
+                if new_type == boundary_type(mark, side):
+                    assert got == mark
+                elif new_type and mark.value.endswith("YELLOW"):
+                    assert got.value.endswith("YELLOW")  # the colour stays
+    assert retyped_mark(LaneMarkType.DOUBLE_SOLID_YELLOW, "left", 2) == LaneMarkType.DOUBLE_DASH_YELLOW
+    with pytest.raises(ValueError, match="boundary type"):
+        retyped_mark(LaneMarkType.SOLID_WHITE, "left", 3)
 
 
 def _frames(points_per_frame: list[list[np.ndarray]], flags: list[list[tuple[float, float]]]) -> FrameElements:

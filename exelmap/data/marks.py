@@ -26,6 +26,7 @@ NONE: Final = 0
 SOLID: Final = 1
 DASHED: Final = 2
 BOUNDARY_TYPES: Final[tuple[int, ...]] = (NONE, SOLID, DASHED)  # every valid boundary type, for range checks
+BOUNDARY_TYPE_NAMES: Final[tuple[str, ...]] = ("none", "solid", "dashed")  # by type, as edits and reports spell them
 # Bump when the mapping below changes: it is part of prepare's config hash, so converted shards are redone.
 MARK_MAPPING_VERSION: Final = "1"
 
@@ -58,3 +59,24 @@ def boundary_type(mark: LaneMarkType, side: Literal["left", "right"]) -> int:
         # The line nearest the lane: the right line of its left boundary, the left line of its right boundary.
         return right_line if side == "left" else left_line
     return _BOTH_SIDES[mark]
+
+
+def retyped_mark(mark: LaneMarkType, side: Literal["left", "right"], new_type: int) -> LaneMarkType:
+    """The av2 mark of a lane's `side` boundary repainted so that the lane sees `new_type` (`boundary_type`).
+
+    A mark the lane already sees as `new_type` is kept. Otherwise the colour and the number of lines stay: a single
+    line becomes the single line of the new type, a double or mixed mark the double line of it; `NONE` removes the
+    paint. An unpainted boundary (NONE, UNKNOWN) gets a white line, and so does a blue one made dashed (av2 has no
+    dashed blue mark).
+    """
+    if new_type not in BOUNDARY_TYPES:
+        raise ValueError(f"boundary type must be one of {BOUNDARY_TYPES}, got {new_type}")
+    if boundary_type(mark, side) == new_type:
+        return mark
+    if new_type == NONE:
+        return LaneMarkType.NONE
+    name = mark.value
+    colour = "YELLOW" if name.endswith("YELLOW") else "WHITE"  # blue is only ever solid: a repainted one is white
+    double = name.startswith(("DOUBLE_", "DASH_SOLID_", "SOLID_DASH_"))
+    stem = ("DOUBLE_SOLID", "DOUBLE_DASH") if double else ("SOLID", "DASHED")
+    return LaneMarkType(f"{stem[new_type - SOLID]}_{colour}")

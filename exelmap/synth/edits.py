@@ -46,7 +46,7 @@ from exelmap.data.checks import positions, read_json
 from exelmap.data.dataset import LogView, PreparedDataset
 from exelmap.data.elements import LANE, PED_CROSSING, MapElements
 from exelmap.data.fov import crop_to_fov
-from exelmap.data.marks import DASHED, NONE, SOLID
+from exelmap.data.marks import BOUNDARY_TYPE_NAMES
 from exelmap.data.prepare import PrepareConfig
 from exelmap.data.schema import write_json_atomic
 from exelmap.errors import DataError
@@ -55,7 +55,7 @@ from exelmap.synth.marking import SIDES
 
 INSERT_CROSSING = "insert_crossing"
 RETYPE_BOUNDARY = "retype_boundary"
-BOUNDARY_TYPE_NAMES = {"none": NONE, "solid": SOLID, "dashed": DASHED}
+TYPE_OF_NAME = {name: t for t, name in enumerate(BOUNDARY_TYPE_NAMES)}
 BOUNDARY_MATCH_M = 1.0
 DETECTED_INSERTION = "inserted"  # a crossing `exelmap update` detected (changes.geojson), kept by a reviewer
 WIDTH_RANGE_M = (1.0, 10.0)
@@ -187,14 +187,14 @@ def _boundary_edit(
         raise DataError(f"{lane_id} is a crossing, not a lane", path=where, field="lane_segment_id")
     if side not in SIDES:
         raise DataError(f"is {json.dumps(side)[:40]}, expected 'left' or 'right'", path=where, field="side")
-    if name not in BOUNDARY_TYPE_NAMES:
+    if name not in TYPE_OF_NAME:
         raise DataError(
             f"is {json.dumps(name)[:40]}, expected one of {', '.join(BOUNDARY_TYPE_NAMES)}",
             path=where,
             field="boundary_type",
         )
     current = int((elements.left_type if side == "left" else elements.right_type)[index])
-    if BOUNDARY_TYPE_NAMES[name] == current:
+    if TYPE_OF_NAME[name] == current:
         raise DataError(f"the map's {side} boundary of {lane_id} is {name} already", path=where, field="boundary_type")
     a, b = elements.offsets[index], elements.offsets[index + 1]
     line = shapely.LineString((elements.left if side == "left" else elements.right)[a:b, :2])
@@ -214,7 +214,7 @@ def _boundary_edit(
             )
     if not visible_in_frames(elements.take([index]), log.city_SE3_ego, log.dataset.config):
         raise DataError(f"lane segment {lane_id} is not visible from any frame of the log", path=where)
-    return BoundaryEdit(log.log_id, int(elements.element_id[index]), side, BOUNDARY_TYPE_NAMES[name], where)
+    return BoundaryEdit(log.log_id, int(elements.element_id[index]), side, TYPE_OF_NAME[name], where)
 
 
 def _parse_file(path: Path, dataset: PreparedDataset, views: dict[str, LogView]) -> list[_Parsed | BoundaryEdit]:

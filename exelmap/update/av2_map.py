@@ -1,25 +1,34 @@
-"""Writing AV2 map files: the stale map of a pairs log, and that map with fused crossing changes applied.
+"""Writing AV2 map files: the stale map of a pairs log, and that map with fused changes applied.
 
-Only the `pedestrian_crossings` object of the JSON is rewritten; every other byte is copied from the input, so a
-diff of the two files shows exactly the changes. Inserted crossings get new ids above every id of the map and the
-AV2 layout (`id`, `edge1`, `edge2`, two `{x, y, z}` points each; edge1 is the element's left boundary, edge2 its
-right one, both in the same direction). Lane changes are reported (`changes.geojson`, `update.json`) but not
-written: an exelmap lane is a resegmented piece of several AV2 lane segments, with no single segment to remove.
+Only the layers a change touches (`pedestrian_crossings`, `lane_segments`) are rewritten, each as `json.dumps`
+writes it, which is how AV2's own files are written; every other byte is copied from the input, so a diff of the
+two files shows exactly the changes. Inserted crossings get new ids above every id of the map and the AV2 layout
+(`id`, `edge1`, `edge2`, two `{x, y, z}` points each; edge1 is the element's left boundary, edge2 its right one,
+both in the same direction). A retyped boundary sets `left_lane_mark_type` / `right_lane_mark_type` of every AV2
+lane segment of the element (`exelmap.data.marks.retyped_mark`). Lane insertions and deletions are reported
+(`changes.geojson`, `update.json`) but not written: an exelmap lane is a resegmented piece of several AV2 lane
+segments, with no single segment to add or remove.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from av2.map.lane_segment import LaneMarkType
 from numpy.typing import NDArray
 
 from exelmap.data.av2_map import find_map_file
+from exelmap.data.marks import retyped_mark
 from exelmap.errors import DataError
 
 CROSSINGS = "pedestrian_crossings"
+LANES = "lane_segments"
+MARK_FIELDS = {"left": "left_lane_mark_type", "right": "right_lane_mark_type"}
+Retype = tuple[int, Literal["left", "right"], int]  # (AV2 lane segment id, side, new boundary type)
 
 
 def top_level_spans(text: str, where: str | Path) -> dict[str, tuple[int, int]]:
@@ -53,13 +62,16 @@ def _skip(text: str, i: int) -> int:
     return i
 
 
-def replace_crossings(text: str, crossings: dict[str, Any], where: str | Path) -> str:
-    """`text` with its `pedestrian_crossings` value replaced by `crossings`, every other byte kept."""
+def replace_layers(text: str, layers: dict[str, Any], where: str | Path) -> str:
+    """`text` with the values of the top-level keys in `layers` replaced, every other byte kept."""
     spans = top_level_spans(text, where)
-    if CROSSINGS not in spans:
-        raise DataError("no pedestrian_crossings layer", path=where, field=CROSSINGS)
-    start, end = spans[CROSSINGS]
-    return text[:start] + json.dumps(crossings) + text[end:]
+    for layer in layers:
+        if layer not in spans:
+            raise DataError(f"no {layer} layer", path=where, field=layer)
+    for layer in sorted(layers, key=lambda k: -spans[k][0]):  # from the end, so earlier spans stay valid
+        start, end = spans[layer]
+        text = text[:start] + json.dumps(layers[layer]) + text[end:]
+    return text
 
 
 def crossing_record(crossing_id: int, points: NDArray[np.float64]) -> dict[str, Any]:
@@ -87,18 +99,38 @@ def read_map_text(log_dir: Path) -> tuple[Path, str, dict[str, Any]]:
         raise DataError(f"cannot read the map: {e}", path=path) from None
 
 
-def apply_crossing_changes(
+def apply_map_changes(
     text: str,
     doc: dict[str, Any],
-    remove: list[int],
-    add: list[tuple[int, NDArray[np.float64]]],
     where: str | Path,
+    remove: Sequence[int] = (),
+    add: Sequence[tuple[int, NDArray[np.float64]]] = (),
+    retype: Sequence[Retype] = (),
 ) -> str:
-    """The map text with crossings `remove`d (ids) and `add`ed (`(id, (3, P, 3) points)`), the rest unchanged."""
-    crossings = dict(doc.get(CROSSINGS) or {})
-    for crossing_id in remove:
-        if crossings.pop(str(crossing_id), None) is None:
-            raise DataError(f"no crossing {crossing_id} to remove", path=where, field=CROSSINGS)
-    for crossing_id, points in add:
-        crossings[str(crossing_id)] = crossing_record(crossing_id, points)
-    return replace_crossings(text, crossings, where)
+    """The map text with crossings `remove`d (ids) and `add`ed (`(id, (3, P, 3) points)`) and lane segment
+    boundaries `retype`d, the rest unchanged."""
+    layers: dict[str, Any] = {}
+    if remove or add:
+        crossings = dict(doc.get(CROSSINGS) or {})
+        for crossing_id in remove:
+            if crossings.pop(str(crossing_id), None) is None:
+                raise DataError(f"no crossing {crossing_id} to remove", path=where, field=CROSSINGS)
+        for crossing_id, points in add:
+            crossings[str(crossing_id)] = crossing_record(crossing_id, points)
+        layers[CROSSINGS] = crossings
+    if retype:
+        lanes = dict(doc.get(LANES) or {})
+        for lane_id, side, new_type in retype:
+            segment = lanes.get(str(lane_id))
+            if segment is None:
+                raise DataError(f"no lane segment {lane_id} to retype", path=where, field=LANES)
+            name = MARK_FIELDS[side]
+            try:
+                mark = LaneMarkType(segment.get(name))
+            except ValueError:
+                raise DataError(
+                    f"lane segment {lane_id}: unknown mark {segment.get(name)!r}", path=where, field=name
+                ) from None
+            lanes[str(lane_id)] = {**segment, name: retyped_mark(mark, side, new_type).value}
+        layers[LANES] = lanes
+    return replace_layers(text, layers, where) if layers else text

@@ -12,16 +12,17 @@ and seen in how many frames. Rules (`docs/format.md`, "update"):
   A crossing hypothesis joins its detections into one crossing (each frame may see another part of it: each edge
   runs between the extreme points of the pieces' edges); a lane one keeps its largest detection (the least cut by
   the field of view).
-- **Deletions** (stale elements the world no longer has). Each stale element is matched, in every frame whose
-  prior holds it, to the predicted element of its class that overlaps it most (ego frame, overlap ≥
-  `assoc_overlap`).
+- **Deletions** (stale elements the world no longer has) and **marking changes** (stale lanes the world paints
+  with another boundary type). Each stale element is matched, in every frame whose prior holds it, to the predicted
+  element of its class that overlaps it most (ego frame, overlap ≥ `assoc_overlap`). A marking change's sides and
+  new types are, per side, the type most of the flagging frames' matched predictions give it.
 - **Evidence** comes only from the frames in whose field of view the element lies: the frames whose prior holds
-  it (deletions), or whose ±fov box holds the hypothesis' centroid (insertions). A crossing that has left the view
-  is no evidence either way.
+  it (deletions, marking changes), or whose ±fov box holds the hypothesis' centroid (insertions). An element that
+  has left the view is no evidence either way.
 - **Votes.** In each of those frames: for an insertion, the highest `p_insert` among the frame's detections that
-  overlap the hypothesis (0 when nothing there: the model did not see it); for a deletion, `p_delete` of the matched
-  prediction (0 when none matched: nothing claims it is gone). Unflagged predictions and unmatched prior elements
-  thus argue for "unchanged".
+  overlap the hypothesis (0 when nothing there: the model did not see it); for a deletion (marking change),
+  `p_delete` (`p_marking`) of the matched prediction (0 when none matched: nothing claims it changed).
+  Unflagged predictions and unmatched prior elements thus argue for "unchanged".
 - **Confidence** = the mean vote over the frames of evidence; a hypothesis is **accepted** when at least
   `min_frames` frames flag it and its confidence reaches `min_confidence`.
 """
@@ -37,8 +38,9 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
-from exelmap.data.change import Change
-from exelmap.data.elements import PED_CROSSING, MapElements
+from exelmap.data.change import LEFT_SIDE, RIGHT_SIDE, Change
+from exelmap.data.elements import LANE, PED_CROSSING, MapElements
+from exelmap.data.marks import BOUNDARY_TYPES
 from exelmap.data.predictions import FLAG_THRESHOLD, FrameElements, outlines
 from exelmap.errors import UsageError
 
@@ -81,7 +83,7 @@ class FusedChange:
 
     Args:
         log_id: the log.
-        change: `Change.INSERTED` or `Change.DELETED`.
+        change: `Change.INSERTED`, `Change.DELETED` or `Change.MARKING` (a lane).
         kind: 0 lane, 1 ped_crossing.
         element_id: the stale element (deletions), or -1 until the updated map gives it an id (insertions).
         points: `(3, P, 3)` centerline, left and right boundary, city frame (the stale element's, or the largest
@@ -90,6 +92,9 @@ class FusedChange:
         votes: per frame of evidence, `(timestamp_ns, vote)`.
         frames_seen: frames that flag the change.
         accepted: whether the change passes `min_frames` and `min_confidence`.
+        changed_sides: for a marking change, the boundaries whose type the flagging predictions changed
+            (`LEFT_SIDE` | `RIGHT_SIDE` bits; 0 when they kept both: the change cannot be written to the map).
+        new_types: for a marking change, the element's `(left, right)` boundary types in the current world.
     """
 
     log_id: str
@@ -101,6 +106,8 @@ class FusedChange:
     votes: list[tuple[int, float]] = field(default_factory=list)
     frames_seen: int = 0
     accepted: bool = False
+    changed_sides: int = 0
+    new_types: tuple[int, int] | None = None
 
     @property
     def frames_visible(self) -> int:
@@ -129,6 +136,8 @@ class FusedChange:
             "accepted": self.accepted,
             "points": np.round(self.points, 4).tolist(),
             "votes": [[int(t), round(float(v), 6)] for t, v in self.votes],
+            "changed_sides": self.changed_sides,
+            "new_types": None if self.new_types is None else list(self.new_types),
         }
 
     @staticmethod
@@ -143,6 +152,8 @@ class FusedChange:
             votes=[(int(t), float(v)) for t, v in r["votes"]],
             frames_seen=int(r["frames_seen"]),
             accepted=bool(r["accepted"]),
+            changed_sides=int(r["changed_sides"]),
+            new_types=None if r["new_types"] is None else (int(r["new_types"][0]), int(r["new_types"][1])),
         )
 
 
@@ -182,7 +193,7 @@ def fuse_log(
     detections = pred.score >= config.min_score
     return [
         *_insertions(log_id, timestamps, city_SE3_ego, pred, detections, fov, config),
-        *_deletions(log_id, timestamps, prior, prior_ids, pred, detections, stale, config),
+        *_stale_changes(log_id, timestamps, prior, prior_ids, pred, detections, stale, config),
     ]
 
 
@@ -243,7 +254,7 @@ def _insertions(
     return fused
 
 
-def _deletions(
+def _stale_changes(
     log_id: str,
     timestamps: NDArray[np.int64],
     prior: FrameElements,
@@ -253,13 +264,46 @@ def _deletions(
     stale: MapElements,
     config: FusionConfig,
 ) -> list[FusedChange]:
-    """Votes of every stale element that at least one frame flags deleted."""
+    """Votes of every stale element that at least one frame flags deleted, or (a lane) with a boundary retyped."""
+    matched = _best_matches(prior, pred, detections, config)  # per prior piece, its prediction or -1
     prior_frame = prior.frame_index()
+    row_of = {int(e): k for k, e in enumerate(stale.element_id.tolist())}
+    fused = []
+    for change in (Change.DELETED, Change.MARKING):
+        piece_vote = np.zeros(len(prior))
+        ok = (matched >= 0) & ((prior.kind == LANE) if change == Change.MARKING else True)
+        piece_vote[ok] = pred.p_change[matched[ok], change.column]
+        for element_id in np.unique(prior_ids[piece_vote >= FLAG_THRESHOLD]).tolist():
+            pieces = np.nonzero(prior_ids == element_id)[0]
+            frames = np.unique(prior_frame[pieces])
+            vote = np.zeros(prior.num_frames)
+            np.maximum.at(vote, prior_frame[pieces], piece_vote[pieces])
+            k = row_of[int(element_id)]
+            center, left, right = stale.take(np.array([k])).fixed_polylines(prior.points.shape[2])
+            points = np.stack([center[0], left[0], right[0]])
+            fc = FusedChange(log_id, change, int(stale.kind[k]), int(element_id), points)
+            fc.votes = [(int(timestamps[f]), float(vote[f])) for f in frames]
+            fc.frames_seen = int(np.sum(vote[frames] >= FLAG_THRESHOLD))
+            if change == Change.MARKING:
+                flagged = pieces[piece_vote[pieces] >= FLAG_THRESHOLD]
+                fc.changed_sides, fc.new_types = _retyped_sides(
+                    (int(stale.left_type[k]), int(stale.right_type[k])), pred, matched[flagged]
+                )
+            _decide(fc, config)
+            fused.append(fc)
+    return fused
+
+
+def _best_matches(
+    prior: FrameElements, pred: FrameElements, detections: NDArray[np.bool_], config: FusionConfig
+) -> NDArray[np.int64]:
+    """`(len(prior),)`: per prior piece, the detection of its frame and class that overlaps it most (ego frame,
+    overlap >= `assoc_overlap`), or -1."""
     prior_polygons = outlines(prior.points)
     pred_polygons = np.full(len(pred), None, dtype=object)
     pred_polygons[detections] = outlines(pred.points[detections])  # only detections: make_valid is costly
     # All (prior piece, prediction) pairs of the same frame and class, with their overlap.
-    pairs_prior, pairs_pred = [], []
+    pairs_prior, pairs_pred = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
     for f in range(prior.num_frames):
         p = np.arange(prior.frame_offsets[f], prior.frame_offsets[f + 1])
         q = np.arange(pred.frame_offsets[f], pred.frame_offsets[f + 1])
@@ -268,33 +312,32 @@ def _deletions(
         same = prior.kind[pp] == pred.kind[qq]
         pairs_prior.append(pp[same])
         pairs_pred.append(qq[same])
-    pairs_prior, pairs_pred = np.concatenate(pairs_prior), np.concatenate(pairs_pred)
-    amount = overlap(prior_polygons[pairs_prior], pred_polygons[pairs_pred]) if len(pairs_prior) else np.zeros(0)
-    # Each prior piece's best match (overlap >= assoc_overlap) gives its vote: that prediction's p_delete.
-    piece_vote = np.zeros(len(prior))
+    a, b = np.concatenate(pairs_prior), np.concatenate(pairs_pred)
+    amount = overlap(prior_polygons[a], pred_polygons[b]) if len(a) else np.zeros(0)
     keep = amount >= config.assoc_overlap
-    a, b, v = pairs_prior[keep], pairs_pred[keep], amount[keep]
+    a, b, v = a[keep], b[keep], amount[keep]
     order = np.lexsort((-v, a))  # per prior piece, its largest overlap first
     a, b = a[order], b[order]
     first = np.concatenate([np.ones(min(len(a), 1), bool), a[1:] != a[:-1]])
-    piece_vote[a[first]] = pred.p_change[:, Change.DELETED.column][b[first]]
-    fused = []
-    row_of = {int(e): k for k, e in enumerate(stale.element_id.tolist())}
-    for element_id in np.unique(prior_ids[piece_vote >= FLAG_THRESHOLD]).tolist():
-        pieces = np.nonzero(prior_ids == element_id)[0]
-        frames = np.unique(prior_frame[pieces])
-        vote = np.zeros(prior.num_frames)
-        np.maximum.at(vote, prior_frame[pieces], piece_vote[pieces])
-        k = row_of[int(element_id)]
-        center, left, right = stale.take(np.array([k])).fixed_polylines(prior.points.shape[2])
-        change = FusedChange(
-            log_id, Change.DELETED, int(stale.kind[k]), int(element_id), np.stack([center[0], left[0], right[0]])
-        )
-        change.votes = [(int(timestamps[f]), float(vote[f])) for f in frames]
-        change.frames_seen = int(np.sum(vote[frames] >= FLAG_THRESHOLD))
-        _decide(change, config)
-        fused.append(change)
-    return fused
+    matched = np.full(len(prior), -1, np.int64)
+    matched[a[first]] = b[first]
+    return matched
+
+
+def _retyped_sides(
+    stale_types: tuple[int, int], pred: FrameElements, flagging: NDArray[np.int64]
+) -> tuple[int, tuple[int, int]]:
+    """Which boundaries a marking change concerns (`LEFT_SIDE` | `RIGHT_SIDE` bits) and the element's new
+    `(left, right)` types: per side, the type most of the `flagging` predictions give it (ties: the stale type), a
+    side changed where that differs from the stale type. 0 when the flagging predictions keep both types."""
+    sides, new = 0, list(stale_types)
+    for bit, side, predicted in ((LEFT_SIDE, 0, pred.left_type), (RIGHT_SIDE, 1, pred.right_type)):
+        votes = np.bincount(predicted[flagging].astype(np.int64), minlength=len(BOUNDARY_TYPES))
+        votes[stale_types[side]] += 0.5  # a tie keeps the stale type
+        winner = int(np.argmax(votes))
+        if winner != stale_types[side]:
+            sides, new[side] = sides | bit, winner
+    return sides, (new[0], new[1])
 
 
 def _crossing_from_pieces(pieces: NDArray[np.float64], largest: int) -> NDArray[np.float64]:

@@ -23,20 +23,23 @@ import pyarrow as pa
 
 from exelmap import __version__
 from exelmap.data import schema
-from exelmap.data.change import Change
+from exelmap.data.change import DETECTED, LEFT_SIDE, RIGHT_SIDE, Change
 from exelmap.data.checks import read_json
 from exelmap.data.dataset import PairsDataset, load_pairs
-from exelmap.data.elements import KIND_NAMES, PED_CROSSING
+from exelmap.data.elements import KIND_NAMES, PED_CROSSING, MapElements
+from exelmap.data.marks import BOUNDARY_TYPE_NAMES
 from exelmap.data.outputs import check_log_id, check_output_folder, remove_own_temporaries, writer_lock
 from exelmap.data.predictions import FrameElements, frame_elements_from_lists, read_predictions
 from exelmap.errors import DataError, UsageError
 from exelmap.parallel import LogResult, RunSummary, check_executor, map_logs
 from exelmap.synth.edits import city_to_wgs84
-from exelmap.update.av2_map import apply_crossing_changes, max_id, read_map_text
+from exelmap.synth.marking import SIDES, shared_copies
+from exelmap.update.av2_map import Retype, apply_map_changes, max_id, read_map_text
 from exelmap.update.fusion import FusedChange, FusionConfig, fuse_log
 
 KIND = "exelmap.update"
 OUTPUT_NAMES = ("changes.geojson", "update.json", "update.md", "maps", "logs")
+RECORD_VERSION = "2"  # of `logs/<log_id>.json` and the fusion rules: a record of another version is fused again
 
 
 @dataclass
@@ -56,8 +59,9 @@ def stale_map_text(
     """`(file name, text, parsed)` of the log's stale AV2 map.
 
     The raw map of the log is the one it was prepared from. For synthetic changes it is the current map: the
-    stale map lacks the crossings the pairs label inserted and holds those labelled deleted (`changes.parquet`,
-    sources `random` and `manual`). For TbV (source `tbv`) it is the stale map itself.
+    stale map lacks the crossings the pairs label inserted, holds those labelled deleted, and has the stale
+    boundary types where the pairs label a marking change (`changes.parquet`, sources `random` and `manual`). For
+    TbV (source `tbv`) it is the stale map itself.
 
     Args:
         changes: the rows of `changes.parquet` (read from `pairs` when not given).
@@ -67,7 +71,8 @@ def stale_map_text(
     changes = [r for r in rows if r["log_id"] == log_id and r["source"] != "tbv"]
     remove = [r["element_id"] for r in changes if r["type"] == Change.INSERTED.noun]
     added = [r["element_id"] for r in changes if r["type"] == Change.DELETED.noun]
-    if not remove and not added:
+    retyped = [(r["element_id"], r["changed_sides"]) for r in changes if r["type"] == Change.MARKING.noun]
+    if not remove and not added and not retyped:
         return path.name, text, doc
     stale = schema.map_elements_from_table(pairs.map_table(log_id))
     rows = {int(e): k for k, e in enumerate(stale.element_id.tolist())}
@@ -75,8 +80,33 @@ def stale_map_text(
     for element_id in added:
         center, left, right = stale.take(np.array([rows[element_id]])).fixed_polylines(2)
         add.append((element_id, np.stack([center[0], left[0], right[0]])))
-    text = apply_crossing_changes(text, doc, remove, add, path)
+    retype = [
+        (lane_id, side, int(types[rows[e]]))
+        for e, sides in retyped
+        for bit, side, types in ((LEFT_SIDE, "left", stale.left_type), (RIGHT_SIDE, "right", stale.right_type))
+        if sides & bit
+        for lane_id in stale.source_ids[rows[e]]
+    ]
+    text = apply_map_changes(text, doc, path, remove, add, retype)
     return path.name, text, json.loads(text)
+
+
+def marking_retypes(stale: MapElements, accepted: list[FusedChange]) -> list[Retype]:
+    """The AV2 lane segment boundaries the accepted marking changes retype: every source segment of the element,
+    on each changed side, and every copy of that painted line in the neighbouring lanes
+    (`exelmap.synth.marking.shared_copies`), so the written map never calls one copy solid and another dashed."""
+    marking = [c for c in accepted if c.change == Change.MARKING and c.changed_sides and c.new_types is not None]
+    if not marking:
+        return []
+    rows = {int(e): k for k, e in enumerate(stale.element_id.tolist())}
+    copies = shared_copies(stale)
+    new_type: dict[tuple[int, int], int] = {}
+    for c in marking:
+        for side, bit in enumerate((LEFT_SIDE, RIGHT_SIDE)):
+            if c.changed_sides & bit:
+                for boundary in copies.get((rows[c.element_id], side), [(rows[c.element_id], side)]):
+                    new_type[boundary] = c.new_types[side]
+    return [(lane_id, SIDES[side], t) for (e, side), t in sorted(new_type.items()) for lane_id in stale.source_ids[e]]
 
 
 def update_log(
@@ -127,14 +157,17 @@ def update_log(
                 c.element_id, next_id = next_id, next_id + 1
         remove = [c.element_id for c in accepted if c.change == Change.DELETED and c.kind == PED_CROSSING]
         add = [(c.element_id, c.points) for c in accepted if c.change == Change.INSERTED and c.kind == PED_CROSSING]
-        updated = apply_crossing_changes(text, doc, remove, add, name)
+        retype = marking_retypes(stale, accepted)
+        updated = apply_map_changes(text, doc, name, remove, add, retype)
         city = table["city"][0].as_py()
         counts = {
             "frames": table.num_rows,
             "hypotheses": len(fused),
             "insertions": sum(c.change == Change.INSERTED for c in accepted),
             "deletions": sum(c.change == Change.DELETED for c in accepted),
+            "markings": sum(c.change == Change.MARKING for c in accepted),
             "crossings_written": len(remove) + len(add),
+            "boundaries_written": len(retype),
         }
         rows = [{**c.to_record(), "city": city} for c in fused]
         schema.write_text_atomic(updated, out / "maps" / log_id / name)
@@ -149,7 +182,8 @@ def _fingerprint(pairs: PairsDataset, log_id: str, pred: FrameElements, config: 
     h = hashlib.sha256()
     h.update(json.dumps([pairs.manifest["logs"][log_id]["shards"], pairs.manifest.get("shards")]).encode())
     h.update(config.hash().encode())
-    for name in ("frame_offsets", "kind", "points", "score", "p_change"):
+    h.update(RECORD_VERSION.encode())
+    for name in ("frame_offsets", "kind", "points", "left_type", "right_type", "score", "p_change"):
         h.update(np.ascontiguousarray(getattr(pred, name)).tobytes())
     return h.hexdigest()[:16]
 
@@ -271,6 +305,7 @@ def change_feature(change: FusedChange, city: str | None) -> dict[str, Any]:
     lonlat = city_to_wgs84(xy, city)
     coords = [[round(x, 9), round(y, 9)] for x, y in np.concatenate([lonlat, lonlat[:1]]).tolist()]
     seen = change.seen_timestamps()
+    record = change.to_record()
     return {
         "type": "Feature",
         "properties": {
@@ -283,9 +318,22 @@ def change_feature(change: FusedChange, city: str | None) -> dict[str, Any]:
             "frames_visible": change.frames_visible,
             "first_timestamp_ns": seen[0] if seen else None,
             "last_timestamp_ns": seen[-1] if seen else None,
+            "retyped": retyped_text(record) if change.change == Change.MARKING else None,
         },
         "geometry": {"type": "Polygon", "coordinates": [coords]},
     }
+
+
+def retyped_text(record: dict[str, Any]) -> str:
+    """A marking change's sides and new types in words ("left → dashed"), from its `update.json` record."""
+    sides = [
+        (i, side)
+        for i, (bit, side) in enumerate(((LEFT_SIDE, "left"), (RIGHT_SIDE, "right")))
+        if record["changed_sides"] & bit
+    ]
+    if not sides or record["new_types"] is None:
+        return "side unknown, not written"
+    return ", ".join(f"{side} → {BOUNDARY_TYPE_NAMES[record['new_types'][i]]}" for i, side in sides)
 
 
 def _geojson(changes: list[FusedChange], cities: dict[str, str | None]) -> dict[str, Any]:
@@ -313,6 +361,7 @@ def _report(summary: UpdateSummary, dataset: PairsDataset, predictions: Path, co
             "hypotheses": len(summary.changes),
             "insertions": sum(c.accepted and c.change == Change.INSERTED for c in summary.changes),
             "deletions": sum(c.accepted and c.change == Change.DELETED for c in summary.changes),
+            "markings": sum(c.accepted and c.change == Change.MARKING for c in summary.changes),
         },
         "logs": logs,
     }
@@ -324,9 +373,9 @@ def format_update(report: dict[str, Any]) -> str:
     lines = [
         "# exelmap update",
         "",
-        f"{c['logs']} logs ({c['logs_failed']} failed): {c['insertions']} insertions and {c['deletions']} deletions "
-        f"accepted of {c['hypotheses']} hypotheses (rules: at least {report['config']['min_frames']} frames flag it, "
-        f"mean vote ≥ {report['config']['min_confidence']}).",
+        f"{c['logs']} logs ({c['logs_failed']} failed): {c['insertions']} insertions, {c['deletions']} deletions and "
+        f"{c['markings']} marking changes accepted of {c['hypotheses']} hypotheses (rules: at least "
+        f"{report['config']['min_frames']} frames flag it, mean vote ≥ {report['config']['min_confidence']}).",
     ]
     for log_id, entry in report["logs"].items():
         lines += ["", f"## {log_id}", ""]
@@ -343,8 +392,9 @@ def format_update(report: dict[str, Any]) -> str:
         for r in sorted(entry["changes"], key=lambda r: (not r["accepted"], -r["confidence"])):
             span = "–" if r["first_timestamp_ns"] is None else f"{r['first_timestamp_ns']} – {r['last_timestamp_ns']}"
             element = r["element_id"] if r["element_id"] >= 0 else "new"
+            what = r["change"] + (f" ({retyped_text(r)})" if r["change"] == "marking" else "")
             lines.append(
-                f"| {r['change']} | {KIND_NAMES[r['kind']]} | {element} | {r['confidence']:.2f} | "
+                f"| {what} | {KIND_NAMES[r['kind']]} | {element} | {r['confidence']:.2f} | "
                 f"{r['frames_seen']} / {r['frames_visible']} | {span} | {'yes' if r['accepted'] else 'no'} |"
             )
     return "\n".join(lines)
@@ -352,12 +402,12 @@ def format_update(report: dict[str, Any]) -> str:
 
 def format_summary(summary: UpdateSummary) -> str:
     """A one-screen summary of an `update` run."""
-    accepted = [c for c in summary.changes if c.accepted]
-    ins = sum(c.change == Change.INSERTED for c in accepted)
+    accepted = [c.change for c in summary.changes if c.accepted]
+    counts = ", ".join(f"{accepted.count(c)} {c.noun}s" for c in DETECTED)
     lines = [
         f"logs     {len(summary.results)} ({len(summary.failed)} failed, "
         f"{sum(r.status == 'skipped' for r in summary.results)} already fused)",
-        f"changes  {ins} insertions, {len(accepted) - ins} deletions accepted of {len(summary.changes)} hypotheses",
+        f"changes  {counts} accepted of {len(summary.changes)} hypotheses",
         f"output   {summary.out}/changes.geojson, update.md, maps/",
         f"time     {summary.seconds:.2f} s",
     ]

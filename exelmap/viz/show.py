@@ -361,8 +361,9 @@ def overview(src: _Source, log_id: str, path: Path) -> Path:
 
 def show_update(update_dir: Path, log_id: str, out: Path) -> Path:
     """The log overview of an `exelmap update`: the stale map, the trajectory and every fused change hypothesis,
-    green inserted / red deleted, shaded by confidence (accepted ones solid-edged, rejected ones dotted), each with
-    its frames flagging it / frames that see it. Returns the PNG's path (`<log_id>_update.png`)."""
+    green inserted / red deleted / the retyped boundaries orange, shaded by confidence (accepted ones solid-edged,
+    rejected ones dotted), each with its frames flagging it / frames that see it. Returns the PNG's path
+    (`<log_id>_update.png`)."""
     report = read_update_report(Path(update_dir))
     if log_id not in report["logs"]:
         known = ", ".join(sorted(report["logs"])[:5])
@@ -374,16 +375,29 @@ def show_update(update_dir: Path, log_id: str, out: Path) -> Path:
     for r in changes:
         points = np.asarray(r["points"], dtype=np.float64)
         ring = np.concatenate([points[1], points[2][::-1], points[1][:1]])
-        colour = GREEN if r["change"] == "inserted" else RED
-        ax.fill(
-            ring[:, 0],
-            ring[:, 1],
-            facecolor=colour,
-            alpha=0.15 + 0.75 * float(r["confidence"]),
-            edgecolor=colour,
-            lw=2.0 if r["accepted"] else 1.0,
-            ls="-" if r["accepted"] else ":",
-        )
+        change = Change[r["change"].upper()]
+        colour = CHANGE_COLOURS[change]
+        if change == Change.MARKING:  # the retyped boundaries (both where the side is unknown)
+            for bit, line in ((LEFT_SIDE, points[1]), (RIGHT_SIDE, points[2])):
+                if r["changed_sides"] & bit or not r["changed_sides"]:
+                    ax.plot(
+                        line[:, 0],
+                        line[:, 1],
+                        color=colour,
+                        alpha=0.25 + 0.75 * float(r["confidence"]),
+                        lw=2.4 if r["accepted"] else 1.2,
+                        ls="-" if r["accepted"] else ":",
+                    )
+        else:
+            ax.fill(
+                ring[:, 0],
+                ring[:, 1],
+                facecolor=colour,
+                alpha=0.15 + 0.75 * float(r["confidence"]),
+                edgecolor=colour,
+                lw=2.0 if r["accepted"] else 1.0,
+                ls="-" if r["accepted"] else ":",
+            )
         ax.annotate(
             f"{r['frames_seen']}/{r['frames_visible']}",
             ring[:, :2].mean(axis=0),
@@ -394,7 +408,8 @@ def show_update(update_dir: Path, log_id: str, out: Path) -> Path:
         )
     accepted = sum(r["accepted"] for r in changes)
     ax.set_title(
-        f"log {log_id}: {accepted} of {len(changes)} fused changes accepted\n(green inserted, red deleted; "
+        f"log {log_id}: {accepted} of {len(changes)} fused changes accepted\n(green inserted, red deleted, orange "
+        "boundary retyped;\n"
         "shade = confidence; label = frames flagging it / frames seeing it; rejected ones dotted)",
         fontsize=8,
     )

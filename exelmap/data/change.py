@@ -64,6 +64,8 @@ _PROB_FIELDS = {Change.INSERTED: "p_insert", Change.DELETED: "p_delete", Change.
 DETECTED: tuple[Change, ...] = tuple(c for c in Change if c != Change.UNCHANGED)  # the changes a detector looks for
 PROB_FIELDS: tuple[str, ...] = tuple(c.prob_field for c in DETECTED)  # the predictions' probability columns
 LEFT_SIDE, RIGHT_SIDE = 1, 2  # bits of `changed_sides`: which boundaries of an element a MARKING change concerns
+SIDES: tuple[str, str] = ("left", "right")  # an element's boundaries, as edits and reports name them
+SIDE_BITS: tuple[int, int] = (LEFT_SIDE, RIGHT_SIDE)  # by side index (0 left, 1 right)
 CHANGE_VALUES: tuple[int, ...] = tuple(int(c) for c in Change)  # every valid stored label, for range checks
 ALL = "all"  # the type-agnostic row of the reports: any detected change
 CHANGE_TYPES: tuple[str, ...] = (ALL, *(c.noun for c in DETECTED))  # the report rows' `change`, in order

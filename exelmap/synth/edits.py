@@ -42,6 +42,7 @@ import shapely
 from av2.geometry.utm import CITY_ORIGIN_LATLONG_DICT, CityName, convert_city_coords_to_wgs84, convert_gps_to_utm
 from numpy.typing import NDArray
 
+from exelmap.data.change import SIDES
 from exelmap.data.checks import positions, read_json
 from exelmap.data.dataset import LogView, PreparedDataset
 from exelmap.data.elements import LANE, PED_CROSSING, MapElements
@@ -51,7 +52,6 @@ from exelmap.data.prepare import PrepareConfig
 from exelmap.data.schema import write_json_atomic
 from exelmap.errors import DataError
 from exelmap.synth.changes import polygon_crossing, polygon_iou
-from exelmap.synth.marking import SIDES
 
 INSERT_CROSSING = "insert_crossing"
 RETYPE_BOUNDARY = "retype_boundary"

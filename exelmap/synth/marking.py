@@ -21,12 +21,12 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
+from exelmap.data.change import SIDES
 from exelmap.data.elements import LANE, MapElements
 from exelmap.data.marks import DASHED, SOLID
 
 SHARED_TOLERANCE_M = 0.05
 SHARED_MIN_LENGTH_M = 1.0
-SIDES: tuple[str, ...] = ("left", "right")
 FLIPPED = {SOLID: DASHED, DASHED: SOLID}
 
 Boundary = tuple[int, int]  # (element index, side index 0 left / 1 right)

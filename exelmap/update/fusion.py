@@ -38,7 +38,7 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
-from exelmap.data.change import LEFT_SIDE, RIGHT_SIDE, Change
+from exelmap.data.change import SIDE_BITS, Change
 from exelmap.data.elements import LANE, PED_CROSSING, MapElements
 from exelmap.data.marks import BOUNDARY_TYPES
 from exelmap.data.predictions import FLAG_THRESHOLD, FrameElements, outlines
@@ -331,7 +331,7 @@ def _retyped_sides(
     `(left, right)` types: per side, the type most of the `flagging` predictions give it (ties: the stale type), a
     side changed where that differs from the stale type. 0 when the flagging predictions keep both types."""
     sides, new = 0, list(stale_types)
-    for bit, side, predicted in ((LEFT_SIDE, 0, pred.left_type), (RIGHT_SIDE, 1, pred.right_type)):
+    for side, (bit, predicted) in enumerate(zip(SIDE_BITS, (pred.left_type, pred.right_type), strict=True)):
         votes = np.bincount(predicted[flagging].astype(np.int64), minlength=len(BOUNDARY_TYPES))
         votes[stale_types[side]] += 0.5  # a tie keeps the stale type
         winner = int(np.argmax(votes))

@@ -23,7 +23,7 @@ import pyarrow as pa
 
 from exelmap import __version__
 from exelmap.data import schema
-from exelmap.data.change import DETECTED, LEFT_SIDE, RIGHT_SIDE, Change
+from exelmap.data.change import DETECTED, SIDE_BITS, SIDES, Change
 from exelmap.data.checks import read_json
 from exelmap.data.dataset import PairsDataset, load_pairs
 from exelmap.data.elements import KIND_NAMES, PED_CROSSING, MapElements
@@ -33,7 +33,7 @@ from exelmap.data.predictions import FrameElements, frame_elements_from_lists, r
 from exelmap.errors import DataError, UsageError
 from exelmap.parallel import LogResult, RunSummary, check_executor, map_logs
 from exelmap.synth.edits import city_to_wgs84
-from exelmap.synth.marking import SIDES, shared_copies
+from exelmap.synth.marking import shared_copies
 from exelmap.update.av2_map import Retype, apply_map_changes, max_id, read_map_text
 from exelmap.update.fusion import FusedChange, FusionConfig, fuse_log
 
@@ -83,7 +83,7 @@ def stale_map_text(
     retype = [
         (lane_id, side, int(types[rows[e]]))
         for e, sides in retyped
-        for bit, side, types in ((LEFT_SIDE, "left", stale.left_type), (RIGHT_SIDE, "right", stale.right_type))
+        for bit, side, types in zip(SIDE_BITS, SIDES, (stale.left_type, stale.right_type), strict=True)
         if sides & bit
         for lane_id in stale.source_ids[rows[e]]
     ]
@@ -102,7 +102,7 @@ def marking_retypes(stale: MapElements, accepted: list[FusedChange]) -> list[Ret
     copies = shared_copies(stale)
     new_type: dict[tuple[int, int], int] = {}
     for c in marking:
-        for side, bit in enumerate((LEFT_SIDE, RIGHT_SIDE)):
+        for side, bit in enumerate(SIDE_BITS):
             if c.changed_sides & bit:
                 for boundary in copies.get((rows[c.element_id], side), [(rows[c.element_id], side)]):
                     new_type[boundary] = c.new_types[side]
@@ -305,7 +305,6 @@ def change_feature(change: FusedChange, city: str | None) -> dict[str, Any]:
     lonlat = city_to_wgs84(xy, city)
     coords = [[round(x, 9), round(y, 9)] for x, y in np.concatenate([lonlat, lonlat[:1]]).tolist()]
     seen = change.seen_timestamps()
-    record = change.to_record()
     return {
         "type": "Feature",
         "properties": {
@@ -318,7 +317,7 @@ def change_feature(change: FusedChange, city: str | None) -> dict[str, Any]:
             "frames_visible": change.frames_visible,
             "first_timestamp_ns": seen[0] if seen else None,
             "last_timestamp_ns": seen[-1] if seen else None,
-            "retyped": retyped_text(record) if change.change == Change.MARKING else None,
+            "retyped": retyped_text(change.to_record()) if change.change == Change.MARKING else None,
         },
         "geometry": {"type": "Polygon", "coordinates": [coords]},
     }
@@ -326,14 +325,10 @@ def change_feature(change: FusedChange, city: str | None) -> dict[str, Any]:
 
 def retyped_text(record: dict[str, Any]) -> str:
     """A marking change's sides and new types in words ("left → dashed"), from its `update.json` record."""
-    sides = [
-        (i, side)
-        for i, (bit, side) in enumerate(((LEFT_SIDE, "left"), (RIGHT_SIDE, "right")))
-        if record["changed_sides"] & bit
-    ]
+    sides = [i for i, bit in enumerate(SIDE_BITS) if record["changed_sides"] & bit]
     if not sides or record["new_types"] is None:
         return "side unknown, not written"
-    return ", ".join(f"{side} → {BOUNDARY_TYPE_NAMES[record['new_types'][i]]}" for i, side in sides)
+    return ", ".join(f"{SIDES[i]} → {BOUNDARY_TYPE_NAMES[record['new_types'][i]]}" for i in sides)
 
 
 def _geojson(changes: list[FusedChange], cities: dict[str, str | None]) -> dict[str, Any]:

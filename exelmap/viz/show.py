@@ -24,7 +24,7 @@ from matplotlib.patches import Patch
 from PIL import Image
 from tqdm import tqdm
 
-from exelmap.data.change import LEFT_SIDE, RIGHT_SIDE, Change
+from exelmap.data.change import LEFT_SIDE, RIGHT_SIDE, SIDE_BITS, Change
 from exelmap.data.dataset import PairsDataset, PreparedDataset
 from exelmap.data.elements import PED_CROSSING
 from exelmap.data.marks import DASHED, NONE, SOLID
@@ -378,7 +378,7 @@ def show_update(update_dir: Path, log_id: str, out: Path) -> Path:
         change = Change[r["change"].upper()]
         colour = CHANGE_COLOURS[change]
         if change == Change.MARKING:  # the retyped boundaries (both where the side is unknown)
-            for bit, line in ((LEFT_SIDE, points[1]), (RIGHT_SIDE, points[2])):
+            for bit, line in zip(SIDE_BITS, points[1:], strict=True):
                 if r["changed_sides"] & bit or not r["changed_sides"]:
                     ax.plot(
                         line[:, 0],

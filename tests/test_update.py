@@ -327,6 +327,21 @@ def test_marking_votes_and_new_types_known_answer() -> None:
     (change,) = fuse_log("log", np.arange(3), poses, prior, np.full(3, 42), kept, stale, (25.0, 25.0), FusionConfig())
     assert change.accepted and change.changed_sides == 0
     assert marking_retypes(stale, [change]) == []
+    # A tie between the flagging frames keeps the stale type, whichever it is.
+    for stale_type, other in ((2, 1), (1, 2)):
+        tied = replace(pred, left_type=np.array([other, stale_type, 0], np.int8))
+        (change,) = fuse_log(
+            "log",
+            np.arange(3),
+            poses,
+            prior,
+            np.full(3, 42),
+            tied,
+            replace(stale, left_type=np.int8([stale_type])),
+            (25.0, 25.0),
+            FusionConfig(),
+        )
+        assert change.changed_sides == 0 and change.new_types == (stale_type, 0)
 
 
 def test_retyped_mark_gives_the_new_type_on_every_mark_and_side() -> None:

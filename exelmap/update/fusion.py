@@ -332,7 +332,7 @@ def _retyped_sides(
     side changed where that differs from the stale type. 0 when the flagging predictions keep both types."""
     sides, new = 0, list(stale_types)
     for side, (bit, predicted) in enumerate(zip(SIDE_BITS, (pred.left_type, pred.right_type), strict=True)):
-        votes = np.bincount(predicted[flagging].astype(np.int64), minlength=len(BOUNDARY_TYPES))
+        votes = np.bincount(predicted[flagging].astype(np.int64), minlength=len(BOUNDARY_TYPES)).astype(np.float64)
         votes[stale_types[side]] += 0.5  # a tie keeps the stale type
         winner = int(np.argmax(votes))
         if winner != stale_types[side]:

@@ -1,7 +1,7 @@
 """`exelmap update`: frame-level predictions → per-log fused changes, a GeoJSON change report, an updated AV2 map.
 
     UPDATE_DIR/changes.geojson              accepted changes, WGS84 (RFC 7946), one Feature each
-    UPDATE_DIR/maps/<log_id>/<map file>     the stale AV2 map with the accepted crossing changes applied
+    UPDATE_DIR/maps/<log_id>/<map file>     the stale AV2 map with the accepted changes applied
     UPDATE_DIR/logs/<log_id>.json           every hypothesis of the log with its votes (resumable, atomic per log)
     UPDATE_DIR/update.json, update.md       per log: the changes, and the frames that argued for and against each
 

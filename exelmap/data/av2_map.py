@@ -187,7 +187,11 @@ def _id_list(entry: dict, key: str, where: str, required: bool) -> list[int]:
     return [_int(v, f"{where}.{key}[{i}]") for i, v in enumerate(values)]
 
 
-def _enum(enum_type: type, entry: dict, key: str, where: str) -> Any:
+MARK_FIELDS: dict[str, str] = {"left": "left_lane_mark_type", "right": "right_lane_mark_type"}  # a lane's marks
+
+
+def enum_field(enum_type: type, entry: dict, key: str, where: str) -> Any:
+    """`entry[key]` as a member of `enum_type`; `DataError` naming `where.key` for a missing or unknown value."""
     value = _get(entry, key, where)
     try:
         return enum_type(value)
@@ -237,11 +241,11 @@ def _parse_lane_segment(entry: Any, where: str) -> LaneSegment:
     return LaneSegment(
         id=_int(_get(entry, "id", where), f"{where}.id"),
         is_intersection=is_intersection,
-        lane_type=_enum(LaneType, entry, "lane_type", where),
+        lane_type=enum_field(LaneType, entry, "lane_type", where),
         right_lane_boundary=_polyline(entry, "right_lane_boundary", where),
         left_lane_boundary=_polyline(entry, "left_lane_boundary", where),
-        right_mark_type=_enum(LaneMarkType, entry, "right_lane_mark_type", where),
-        left_mark_type=_enum(LaneMarkType, entry, "left_lane_mark_type", where),
+        right_mark_type=enum_field(LaneMarkType, entry, MARK_FIELDS["right"], where),
+        left_mark_type=enum_field(LaneMarkType, entry, MARK_FIELDS["left"], where),
         predecessors=_id_list(entry, "predecessors", where, required=False),
         successors=_id_list(entry, "successors", where, required=True),
         right_neighbor_id=_optional_int(entry, "right_neighbor_id", where),

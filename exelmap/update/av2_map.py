@@ -21,13 +21,12 @@ import numpy as np
 from av2.map.lane_segment import LaneMarkType
 from numpy.typing import NDArray
 
-from exelmap.data.av2_map import find_map_file
+from exelmap.data.av2_map import MARK_FIELDS, enum_field, find_map_file
 from exelmap.data.marks import retyped_mark
 from exelmap.errors import DataError
 
 CROSSINGS = "pedestrian_crossings"
 LANES = "lane_segments"
-MARK_FIELDS = {"left": "left_lane_mark_type", "right": "right_lane_mark_type"}
 Retype = tuple[int, Literal["left", "right"], int]  # (AV2 lane segment id, side, new boundary type)
 
 
@@ -124,13 +123,10 @@ def apply_map_changes(
             segment = lanes.get(str(lane_id))
             if segment is None:
                 raise DataError(f"no lane segment {lane_id} to retype", path=where, field=LANES)
-            name = MARK_FIELDS[side]
             try:
-                mark = LaneMarkType(segment.get(name))
-            except ValueError:
-                raise DataError(
-                    f"lane segment {lane_id}: unknown mark {segment.get(name)!r}", path=where, field=name
-                ) from None
-            lanes[str(lane_id)] = {**segment, name: retyped_mark(mark, side, new_type).value}
+                mark = enum_field(LaneMarkType, segment, MARK_FIELDS[side], f"{LANES}.{lane_id}")
+            except DataError as e:
+                raise e.with_context(path=where) from None
+            lanes[str(lane_id)] = {**segment, MARK_FIELDS[side]: retyped_mark(mark, side, new_type).value}
         layers[LANES] = lanes
     return replace_layers(text, layers, where) if layers else text

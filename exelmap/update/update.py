@@ -80,13 +80,9 @@ def stale_map_text(
     for element_id in added:
         center, left, right = stale.take(np.array([rows[element_id]])).fixed_polylines(2)
         add.append((element_id, np.stack([center[0], left[0], right[0]])))
-    retype = [
-        (lane_id, side, int(types[rows[e]]))
-        for e, sides in retyped
-        for bit, side, types in zip(SIDE_BITS, SIDES, (stale.left_type, stale.right_type), strict=True)
-        if sides & bit
-        for lane_id in stale.source_ids[rows[e]]
-    ]
+    types = np.stack([stale.left_type, stale.right_type], axis=1)  # (E, 2): the stale map's types
+    changed = [(rows[e], side) for e, sides in retyped for side, bit in enumerate(SIDE_BITS) if sides & bit]
+    retype = segment_retypes(stale, {(k, side): int(types[k, side]) for k, side in changed})
     text = apply_map_changes(text, doc, path, remove, add, retype)
     return path.name, text, json.loads(text)
 
@@ -106,6 +102,11 @@ def marking_retypes(stale: MapElements, accepted: list[FusedChange]) -> list[Ret
             if c.changed_sides & bit:
                 for boundary in copies.get((rows[c.element_id], side), [(rows[c.element_id], side)]):
                     new_type[boundary] = c.new_types[side]
+    return segment_retypes(stale, new_type)
+
+
+def segment_retypes(stale: MapElements, new_type: dict[tuple[int, int], int]) -> list[Retype]:
+    """`(element row, side index)` → boundary type, as the retypes of every AV2 lane segment of those elements."""
     return [(lane_id, SIDES[side], t) for (e, side), t in sorted(new_type.items()) for lane_id in stale.source_ids[e]]
 
 

@@ -273,6 +273,62 @@ def test_selected_queries_start_at_the_top_cells_and_learn() -> None:
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.decoder.cell_content.parameters())
 
 
+def test_the_one_to_many_group_trains_the_selected_queries_on_every_element() -> None:
+    """`aux_repeat`: in training, the selected queries are decoded again, `aux_repeat` times over, at the top cells
+    with no prior cell left out, apart from the main queries (which they leave exactly as they were), and matched
+    to every target repeated; not made at inference."""
+    torch.manual_seed(0)
+    base = replace(TINY, prior_mode="queries", num_queries=40, selected_queries=10, dropout=0.0)
+    cfg = replace(base, aux_repeat=3)
+    with pytest.raises(ValueError, match="aux_repeat"):
+        replace(TINY, aux_repeat=2).validate()
+    model = build_model(cfg)
+    plain = build_model(base)
+    plain.load_state_dict(model.state_dict())  # the group adds no parameters
+    x = inputs(cfg, b=2, m=4)
+    outputs, reference = model(x), plain(x)
+    assert len(outputs) == cfg.decoder_layers
+    for out, ref in zip(outputs, reference, strict=True):
+        assert out["aux_logits"].shape == (2, 30, cfg.num_classes)
+        assert out["aux_points"].shape == (2, 30, 3, cfg.num_points, 3)
+        assert out["aux_types"].shape == (2, 30, 2, cfg.num_boundary_types)
+        assert not {"aux_change", "aux_topology", "aux_valid"} & set(out)
+        assert all(torch.equal(out[k], ref[k]) for k in ref)  # the main queries never see the group
+    # The group's first references (the regression heads start at zero): the class's 5 selected shapes, 3 times
+    # over, at its top 15 cells, and a prior crossing over some of them takes none out (it does for the main ones).
+    chosen = {k: [r * 25 + c for r in range(10 + 3 * k, 13 + 3 * k) for c in range(10, 15)] for k in (0, 1)}
+    peak = torch.full((cfg.bev_h * cfg.bev_w, 2), -10.0)
+    for k, index in chosen.items():
+        peak[index, k] = 20.0 - torch.arange(15.0)
+    hook = model.decoder.cell_cls.register_forward_hook(lambda module, args, out: out * 0 + peak)
+    centers = bev_cell_centers(cfg)
+    x = inputs(cfg, b=1, m=1)
+    square = torch.tensor([[1.0, -5.0], [3.0, -5.0], [3.0, -3.0], [1.0, -3.0]])  # cells 13 * 25 + 9 ... 11
+    x.prior_points[:] = 0
+    x.prior_points[:, 0, 1, :, :2] = torch.linspace(0, 1, 10)[:, None] * (square[1] - square[0]) + square[0]
+    x.prior_points[:, 0, 2, :, :2] = torch.linspace(0, 1, 10)[:, None] * (square[2] - square[3]) + square[3]
+    x.prior_kind[:] = 1
+    with torch.no_grad():
+        first = model(x)[0]
+    start = first["aux_points"][0, :, 0, :, :2].mean(1)
+    assert torch.allclose(start, centers[chosen[0] + chosen[1]], atol=1e-4)
+    main = first["points"][0, -5:, 0, :, :2].mean(1)
+    covered = centers[[13 * 25 + c for c in (9, 10, 11)]]
+    assert torch.all((main[:, None] - covered[None]).abs().amax(-1).min(-1).values > 1.0)
+    assert (start[15:, None] - covered[None, 1:]).abs().amax(-1).min(0).values.max() < 1e-4  # chosen ones kept
+    hook.remove()
+    ts = targets_with_cells(cfg)
+    loss, terms = total_loss(outputs, ts, cfg)
+    plain_loss, plain_terms = total_loss(reference, ts, base)
+    assert "aux" in terms and "aux" not in plain_terms and terms["aux"] > 0
+    assert torch.allclose(loss - plain_loss, loss.new_tensor(terms["aux"] * cfg.decoder_layers), rtol=1e-4)
+    loss.backward()
+    assert model.decoder.query.weight.grad[-10:].abs().sum() > 0
+    model.eval()
+    with torch.no_grad():
+        assert not any(k.startswith("aux_") for out in model(x) for k in out)
+
+
 def targets_with_cells(cfg: ModelConfig) -> list[Target]:
     out = []
     for t in targets():

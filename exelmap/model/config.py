@@ -46,6 +46,12 @@ class ModelConfig:
             the BEV cells a per-cell class head scores highest, split evenly over the classes: two-stage query
             selection (Deformable DETR, DINO), trained with a focal loss on the cells the current map's elements
             cover (`w_bev`). 0: all queries are learned embeddings (LaneSegNet).
+        aux_repeat: with `selected_queries`, training also decodes an auxiliary one-to-many group (H-DETR's hybrid
+            matching, MapTRv2's one-to-many): the selected queries `aux_repeat` times over at the top cells of each
+            class, with no cell left out for the prior, decoded apart from the main queries and matched to the
+            current map's elements each repeated `aux_repeat` times (class, geometry and type losses, `w_aux`).
+            It trains the path by which selected queries find elements that the prior lacks (insertions) on every
+            element of every frame, not only on the few inserted ones. Not made at inference. 0: off.
         lane_ref_points: reference points per boundary for lane attention.
         lane_points_per_ref: sampling points per reference point and head (LaneSegNet: 16 refs × 2 = 32).
         num_points: points per polyline.
@@ -65,7 +71,8 @@ class ModelConfig:
         change_hidden: hidden width of the change heads (one per detected change, `exelmap.data.change.DETECTED`).
         dropout: dropout in attention blocks and change heads.
         loss weights: `w_cls` (focal class), `w_reg` (L1 on 90 values), `w_type` (each boundary type),
-            `w_topo` (topology), `w_change` (each change head), `w_bev` (BEV cells, with `selected_queries`);
+            `w_topo` (topology), `w_change` (each change head), `w_bev` (BEV cells, with `selected_queries`),
+            `w_aux` (the one-to-many group's losses, with `aux_repeat`);
             `focal_alpha`, `focal_gamma`; `insert_pos_weight`, `delete_pos_weight`, `marking_pos_weight`: weight of
             a changed query's term in each change head's cross-entropy (1: calibrated probabilities).
         match_cls, match_reg: Hungarian matching cost weights (focal class cost, L1 geometry cost).
@@ -90,6 +97,7 @@ class ModelConfig:
     decoder_layers: int = 6
     num_queries: int = 200
     selected_queries: int = 0
+    aux_repeat: int = 0
     lane_ref_points: int = 8
     lane_points_per_ref: int = 2
     num_points: int = 10
@@ -110,6 +118,7 @@ class ModelConfig:
     w_topo: float = 5.0
     w_change: float = 1.5
     w_bev: float = 1.0
+    w_aux: float = 1.0
     insert_pos_weight: float = 1.0
     delete_pos_weight: float = 1.0
     marking_pos_weight: float = 1.0
@@ -139,6 +148,8 @@ class ModelConfig:
             raise ValueError(f"dim {self.dim} must be divisible by heads {self.heads} and prior_heads")
         if self.selected_queries < 0 or self.selected_queries % self.num_classes:
             raise ValueError(f"selected_queries must be a multiple of num_classes, got {self.selected_queries}")
+        if self.aux_repeat < 0 or (self.aux_repeat and not self.selected_queries):
+            raise ValueError(f"aux_repeat must be >= 0 and needs selected_queries, got {self.aux_repeat}")
         free = self.num_queries - self.selected_queries
         if free < 0:
             raise ValueError("selected_queries must be <= num_queries")

@@ -157,26 +157,62 @@ class MapDecoder(nn.Module):
         x, pos = embed.split(cfg.dim, -1)
         center = self.init_ref(pos).sigmoid().view(b, -1, cfg.num_points, 3)  # normalised centerline
         offset = torch.zeros_like(center)
-        cells = None
+        cells = aux = None
+        cross = prior if cfg.prior_mode == "cross_attention" and cfg.double_cross_attention else None
         if cfg.selected_queries:
             cells = self.cell_cls(bev)
+            s = cfg.selected_queries
+            if self.training and cfg.aux_repeat:
+                # The one-to-many group: the selected queries, `aux_repeat` times, at the top cells of each class
+                # with no cell left out for the prior; decoded on their own (they see neither the main queries
+                # nor, with prior_mode "queries", the prior), and not made at inference.
+                r = cfg.aux_repeat
+                per_class = [t.repeat(1, r, 1) for t in x[:, -s:].chunk(cfg.num_classes, 1)]
+                shapes = [t.repeat(1, r, 1, 1) for t in center[:, -s:].chunk(cfg.num_classes, 1)]
+                aux_pos = torch.cat([t.repeat(1, r, 1) for t in pos[:, -s:].chunk(cfg.num_classes, 1)], 1)
+                aux_x, aux_center = self._selected_queries(
+                    bev, cells, None, torch.cat(per_class, 1), torch.cat(shapes, 1)
+                )
+                aux = self._decode(aux_x, aux_pos, aux_center, torch.zeros_like(aux_center), bev_map, cross, None, True)
             covered = None
             if cfg.prior_mode == "queries" and prior_points is not None and prior_points.shape[1]:
                 covered = torch.stack(
                     [cells_covered(prior_points, prior_mask & (prior_kind == k), cfg) for k in range(cfg.num_classes)],
                     -1,
                 )
-            x, center = self._selected_queries(bev, cells, covered, x, center)
+            xs, centers = self._selected_queries(bev, cells, covered, x[:, -s:], center[:, -s:])
+            x, center = torch.cat([x[:, :-s], xs], 1), torch.cat([center[:, :-s], centers], 1)
         if cfg.prior_mode == "queries" and prior is not None:
             x, pos, center, offset = self._prior_queries(prior, prior_points, prior_mask, x, pos, center, offset)
-        cross = prior if cfg.prior_mode == "cross_attention" and cfg.double_cross_attention else None
-        cell = bev.new_tensor([[1.0 / cfg.bev_w, 1.0 / cfg.bev_h]])
         padding = None  # prior slots without a prior element: not queries (no attention, never a detection)
         if cfg.prior_mode == "queries" and prior_mask is not None:
             padding = torch.zeros(b, cfg.num_queries, dtype=torch.bool, device=bev.device)
             padding[:, : cfg.max_prior_elements] = True
             padding[:, : prior_mask.shape[1]] = ~prior_mask
-        valid = torch.ones(b, cfg.num_queries, dtype=torch.bool, device=bev.device) if padding is None else ~padding
+        outputs = self._decode(x, pos, center, offset, bev_map, cross, padding, False)
+        if cells is not None:
+            outputs[0]["cells"] = cells
+        for out, aux_out in zip(outputs, aux or [], strict=False):
+            out |= {f"aux_{k}": v for k, v in aux_out.items()}
+        return outputs
+
+    def _decode(
+        self,
+        x: Tensor,
+        pos: Tensor,
+        center: Tensor,
+        offset: Tensor,
+        bev_map: Tensor,
+        cross: tuple[Tensor, Tensor] | None,
+        padding: Tensor | None,
+        detection_only: bool,
+    ) -> list[dict[str, Tensor]]:
+        """Run the layers on queries `x`, `pos` `(B, Q, D)` with reference `center` `(B, Q, P, 3)` (normalised) and
+        `offset` (metres); per layer the heads' outputs (only class, geometry and types if `detection_only`)."""
+        cfg = self.config
+        b = x.shape[0]
+        cell = x.new_tensor([[1.0 / cfg.bev_w, 1.0 / cfg.bev_h]])
+        valid = torch.ones(b, x.shape[1], dtype=torch.bool, device=x.device) if padding is None else ~padding
         outputs = []
         for layer, heads in zip(self.layers, self.heads, strict=True):
             ref = self._boundary_refs(center, offset)
@@ -185,28 +221,27 @@ class MapDecoder(nn.Module):
             center = (inverse_sigmoid(center.detach()) + reg[:, :, 0]).sigmoid()
             offset = offset + reg[:, :, 1]  # metres
             c = denormalize(center, cfg)
-            outputs.append(
-                {
-                    "logits": heads.cls(x) if padding is None else heads.cls(x).masked_fill(padding[..., None], -1e4),
-                    "points": torch.stack([c, c + offset, c - offset], 2),
-                    "types": heads.types(x).view(b, -1, 2, cfg.num_boundary_types),
-                    "topology": heads.topo_src(x) @ heads.topo_dst(x).transpose(1, 2) / cfg.dim**0.5,
-                    "change": torch.stack([heads.change[c.noun](x)[..., 0] for c in DETECTED], -1),
-                    "valid": valid,
-                }
-            )
+            out = {
+                "logits": heads.cls(x) if padding is None else heads.cls(x).masked_fill(padding[..., None], -1e4),
+                "points": torch.stack([c, c + offset, c - offset], 2),
+                "types": heads.types(x).view(b, -1, 2, cfg.num_boundary_types),
+            }
+            if not detection_only:
+                out["topology"] = heads.topo_src(x) @ heads.topo_dst(x).transpose(1, 2) / cfg.dim**0.5
+                out["change"] = torch.stack([heads.change[c.noun](x)[..., 0] for c in DETECTED], -1)
+                out["valid"] = valid
+            outputs.append(out)
             offset = offset.detach()
-        if cells is not None:
-            outputs[0]["cells"] = cells
         return outputs
 
     def _selected_queries(
         self, bev: Tensor, cells: Tensor, covered: Tensor | None, x: Tensor, center: Tensor
     ) -> tuple[Tensor, Tensor]:
-        """The last `selected_queries` queries move to the top-scoring cells of each class (see module doc); cells
-        `covered` `(B, HW, C)` by a prior element of the class (which has its own query) are not chosen."""
+        """Selected queries `x` `(B, S, D)` (S / C per class, class 0's first) and their learned reference shapes
+        `center` `(B, S, P, 3)` moved to the top-scoring cells of each class (see module doc); cells `covered`
+        `(B, HW, C)` by a prior element of the class (which has its own query) are not chosen."""
         cfg = self.config
-        s = cfg.selected_queries
+        s = x.shape[1]
         score = cells.detach()
         if covered is not None:
             score = score.masked_fill(covered, float("-inf"))
@@ -215,12 +250,9 @@ class MapDecoder(nn.Module):
         feature = torch.gather(bev, 1, index[..., None].expand(-1, -1, bev.shape[-1]))
         xy = bev_cell_centers(cfg, bev.device)[index]  # (B, S, 2) metres
         cell = normalize(torch.cat([xy, torch.zeros_like(xy[..., :1])], -1), cfg)[..., :2]
-        shape = center[:, -s:]
-        xy_moved = shape[..., :2] - shape[..., :2].mean(2, keepdim=True) + cell[:, :, None]
-        moved = torch.cat([xy_moved, shape[..., 2:]], -1)
-        x = torch.cat([x[:, :-s], x[:, -s:] + self.cell_content(feature)], 1)
-        center = torch.cat([center[:, :-s], moved.clamp(0, 1)], 1)
-        return x, center
+        xy_moved = center[..., :2] - center[..., :2].mean(2, keepdim=True) + cell[:, :, None]
+        moved = torch.cat([xy_moved, center[..., 2:]], -1)
+        return x + self.cell_content(feature), moved.clamp(0, 1)
 
     def _boundary_refs(self, center: Tensor, offset: Tensor) -> Tensor:
         """`(B, Q, 2R, 2)` BEV reference locations on the left and right boundaries."""

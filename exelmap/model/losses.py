@@ -19,7 +19,9 @@ Losses, for every decoder layer (auxiliary outputs) and summed:
   weight w > 1 moves the flag to a calibrated probability of 1 / (1 + w), for the balanced accuracies the paper
   reports. (A focal loss, as for the classes, holds every probability near its α-weighted equilibrium, about
   0.3, below 0.5.)
-- queries that are padding (`valid` false in the outputs) are never matched (`match`).
+- queries that are padding (`valid` false in the outputs) are never matched (`match`);
+- the one-to-many group (models with `aux_repeat`, the outputs' `aux_*` keys, every layer): class, geometry and
+  type losses as above against the targets each repeated `aux_repeat` times, weighted `w_aux`.
 """
 
 from __future__ import annotations
@@ -119,15 +121,19 @@ def layer_losses(out: dict[str, Tensor], targets: list[Target], config: ModelCon
                 out["types"][i, r].reshape(-1, cfg.num_boundary_types), t.types[k].reshape(-1), reduction="sum"
             )
         )
-        if t.topology is not None and len(rows) > 1:
+        if "topology" in out and t.topology is not None and len(rows) > 1:
             pred = out["topology"][i][r][:, r]
             topo.append(sigmoid_focal(pred, t.topology[k][:, k].float(), cfg.focal_alpha, cfg.focal_gamma).mean())
     norm = max(1, num_matched)
     zero = out["logits"].sum() * 0
-    return {
+    terms = {
         "cls": cfg.w_cls * sigmoid_focal(out["logits"], cls_target, cfg.focal_alpha, cfg.focal_gamma).sum() / norm,
         "reg": cfg.w_reg * (torch.stack(reg).sum() if reg else zero) / norm,
         "types": cfg.w_type * (torch.stack(types).sum() if types else zero) / norm,
+    }
+    if "topology" not in out:  # the one-to-many group: detection only
+        return terms
+    return terms | {
         "topology": cfg.w_topo * (torch.stack(topo).mean() if topo else zero + out["topology"].sum() * 0),
         **{
             c.noun: cfg.w_change * _change_bce(out["change"][..., k], change_target[..., k], cfg.pos_weight(c)) / norm
@@ -152,7 +158,26 @@ def total_loss(
         bev = bev_loss(outputs[0]["cells"], targets, config)
         total = total + bev
         logged["bev"] = float(bev.detach())
+    if "aux_logits" in outputs[0]:
+        repeated = [_repeated(t, config.aux_repeat) for t in targets]
+        aux = [
+            layer_losses({k[4:]: v for k, v in out.items() if k.startswith("aux_")}, repeated, config)
+            for out in outputs
+        ]
+        aux_total = config.w_aux * sum(sum(terms.values()) for terms in aux)
+        total = total + aux_total
+        logged["aux"] = float(aux_total.detach()) / len(aux)
     return total, logged
+
+
+def _repeated(target: Target, times: int) -> Target:
+    """`target`'s elements each `times` times over (the one-to-many group's targets; no topology or cells)."""
+    return Target(
+        target.points.repeat(times, 1, 1, 1),
+        target.kind.repeat(times),
+        target.types.repeat(times, 1),
+        target.change.repeat(times),
+    )
 
 
 def bev_loss(cells: Tensor, targets: list[Target], config: ModelConfig) -> Tensor:

@@ -6,7 +6,7 @@ camera branch (`images=False`). Both are validated on the world's held-out val l
 (the evaluate strategies, `exelmap.model.train.validate`). Prints a markdown table and writes a PNG of
 SF mAcc (a), insertion and deletion mAcc (c) and updated-map crossing AP (i) against step.
 
-    python bench/learning_bench.py [--variants queries cross_attention] [--steps 3000] [--seeds 0]
+    python bench/learning_bench.py [--variants queries cross_attention] [--steps 2000] [--seeds 0]
 
 The table and the picture hold every run in `--out`, so runs of separate invocations into one folder are shown
 together; `--plot-only` redraws them without training.
@@ -53,7 +53,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("learning_bench"))
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--set", nargs="*", default=[], help="KEY=JSON overrides for every variant")
-    parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--steps", type=int, default=DEMO_TRAINING.steps)
     parser.add_argument("--val-every", type=int, default=500)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--plot-only", action="store_true", help="draw the runs already in --out")

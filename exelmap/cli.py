@@ -571,7 +571,9 @@ def demo(
         ),
     ] = 30,
     seed: Annotated[int, typer.Option(help="Seed of the whole demo (same seed, same output).")] = 0,
-    steps: Annotated[int, typer.Option(help="Training steps of the tiny network.")] = 3000,
+    steps: Annotated[
+        int | None, typer.Option(help="Training steps of the tiny network, 2 samples each (default: 2000).")
+    ] = None,
     flips_per_log: Annotated[
         int, typer.Option(help="Boundary-type changes (solid <-> dashed) per train log; 0: none.")
     ] = 0,

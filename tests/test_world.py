@@ -151,8 +151,8 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
     without its camera branch, and the model given another log's cameras (the demo runs once, here, in the slow
     tier).
 
-    Measured with the defaults (16 logs, 3000 steps, seed 0) in docs/benchmarks.md; the margins asserted leave
-    room for other machines' arithmetic.
+    Measured with the defaults (30 drives, 2000 steps of 2 samples, seed 0) in docs/benchmarks.md; the margins
+    asserted leave room for other machines' arithmetic.
     """
     out = tmp_path / "demo"
     done = subprocess.run(
@@ -169,8 +169,8 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
     def macc(who: str, change: str) -> float:
         return pick(reports[who].rows, "a" if change == "all" else "c", change, 0.3)["macc"]
 
-    # Measured (seed 0): SF 72.1, insertion 71.3, deletion 81.7; no-image 49.5 / 50.0 / 59.0; another log's
-    # images 53.0 / 56.8 / 58.0; pass-through 50.0.
+    # Measured (seed 0): SF 75.0, insertion 75.3, deletion 79.3; no-image 51.9 / 50.0 / 55.9; another log's
+    # images 54.2 / 55.3 / 59.3; pass-through 50.0.
     assert macc("passthrough", "all") == 0.5
     assert macc("model", "all") >= macc("passthrough", "all") + 0.15
     for change in ("all", "insertion", "deletion"):
@@ -178,7 +178,7 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
         assert macc("model", change) >= macc("no_image_model", change) + 0.15, change
     assert macc("model", "all") >= macc("model_other_log_images", "all") + 0.12
     # On the matched logs a model that does not read the images ties every pair; the model wins most of them
-    # (measured, seed 0: insertion 71.3, deletion 90.8).
+    # (measured, seed 0: insertion 78.7, deletion 92.9).
     twins = twin_accuracy(
         out / "pairs" / "val", {who: out / "predictions" / f"val_{who}.parquet" for who in ("model", "no_image_model")}
     )

@@ -69,7 +69,9 @@ DEMO_MODEL_OVERRIDES: dict[str, object] = {
     "insert_pos_weight": 2.0,
     "delete_pos_weight": 2.0,
 }
-DEMO_TRAINING = TrainConfig(lr=1e-3, warmup_steps=100, augment_drop=0.2, augment_fake=0.1, augment_undo=0.5)
+DEMO_TRAINING = TrainConfig(
+    steps=2000, batch_size=2, lr=1e-3, warmup_steps=100, augment_drop=0.2, augment_fake=0.1, augment_undo=0.5
+)
 DEMO_FLIP = 0.1  # `augment_flip` of the demo's training when its pairs hold marking changes (`flips_per_log`)
 
 
@@ -129,7 +131,7 @@ def run_demo(
     out: Path,
     logs: int = 30,
     seed: int = 0,
-    train_steps: int = 3000,
+    train_steps: int | None = None,
     changes_per_log: int = 1,
     flips_per_log: int = 0,
     no_train: bool = False,
@@ -148,7 +150,7 @@ def run_demo(
         logs: generated drives in all (`split_sizes`; each val and test drive is written twice, with its
             unchanged twin).
         seed: seed of everything; drive i uses seed `seed * 100003 + i`.
-        train_steps: training steps of the `tiny` network.
+        train_steps: training steps of the `tiny` network (default `DEMO_TRAINING.steps`, of 2 samples each).
         changes_per_log: synthetic crossing changes of each kind per train log (random deletions, and
             proposals accepted as manual insertions); one of each leaves about a third of the frames unchanged.
         flips_per_log: boundary-type changes per train log (painted lines flipped solid ↔ dashed); with any,
@@ -173,11 +175,12 @@ def run_demo(
         return summary
     overrides = DEMO_MODEL_OVERRIDES if model_overrides is None else model_overrides
     model = replace(PRESETS["tiny"], **overrides)
+    steps = DEMO_TRAINING.steps if train_steps is None else train_steps
     training = replace(
         DEMO_TRAINING,
-        steps=train_steps,
+        steps=steps,
         seed=seed,
-        checkpoint_every=max(100, train_steps // 5),
+        checkpoint_every=max(100, steps // 5),
         augment_flip=DEMO_FLIP if flips_per_log else 0.0,
     )
     runs = {RUNS["model"]: model, RUNS["no-image model"]: replace(model, images=False)}

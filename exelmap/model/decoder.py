@@ -17,6 +17,8 @@ at the top cells of each class (the learned reference shape moved there) and add
 content. With `prior_mode = "queries"` the prior elements instead initialise the first decoder queries (content
 from their tokens, reference centerline and offset from their geometry), as Mind-the-Map / M3TR do; the first
 `max_prior_elements` slots without a prior element are padding (masked in self-attention, class logits −10⁴).
+With `aux_repeat`, training also decodes the one-to-many group of selected queries (`ModelConfig.aux_repeat`),
+apart from the main queries; its outputs are the `aux_*` keys (class, geometry and types only).
 """
 
 from __future__ import annotations
@@ -166,14 +168,13 @@ class MapDecoder(nn.Module):
                 # The one-to-many group: the selected queries, `aux_repeat` times, at the top cells of each class
                 # with no cell left out for the prior; decoded on their own (they see neither the main queries
                 # nor, with prior_mode "queries", the prior), and not made at inference.
-                r = cfg.aux_repeat
-                per_class = [t.repeat(1, r, 1) for t in x[:, -s:].chunk(cfg.num_classes, 1)]
-                shapes = [t.repeat(1, r, 1, 1) for t in center[:, -s:].chunk(cfg.num_classes, 1)]
-                aux_pos = torch.cat([t.repeat(1, r, 1) for t in pos[:, -s:].chunk(cfg.num_classes, 1)], 1)
-                aux_x, aux_center = self._selected_queries(
-                    bev, cells, None, torch.cat(per_class, 1), torch.cat(shapes, 1)
-                )
-                aux = self._decode(aux_x, aux_pos, aux_center, torch.zeros_like(aux_center), bev_map, cross, None, True)
+                def repeated(t: Tensor) -> Tensor:  # (B, S, ...): each class's S / C, `aux_repeat` times
+                    reps = (1, cfg.aux_repeat) + (1,) * (t.dim() - 2)
+                    return torch.cat([part.repeat(reps) for part in t[:, -s:].chunk(cfg.num_classes, 1)], 1)
+
+                aux_x, aux_center = self._selected_queries(bev, cells, None, repeated(x), repeated(center))
+                aux_offset = torch.zeros_like(aux_center)
+                aux = self._decode(aux_x, repeated(pos), aux_center, aux_offset, bev_map, cross, None, True)
             covered = None
             if cfg.prior_mode == "queries" and prior_points is not None and prior_points.shape[1]:
                 covered = torch.stack(

@@ -572,7 +572,7 @@ def demo(
     ] = 30,
     seed: Annotated[int, typer.Option(help="Seed of the whole demo (same seed, same output).")] = 0,
     steps: Annotated[
-        int | None, typer.Option(help="Training steps of the tiny network, 2 samples each (default: 2000).")
+        int | None, typer.Option(help="Training steps of the tiny network [default: the demo's own, DEMO_TRAINING].")
     ] = None,
     flips_per_log: Annotated[
         int, typer.Option(help="Boundary-type changes (solid <-> dashed) per train log; 0: none.")
@@ -589,8 +589,7 @@ def demo(
         typer.Option(
             "--set",
             help="Override a tiny model config field, KEY=VALUE "
-            "(default prior_mode=queries num_queries=40 selected_queries=10 insert_pos_weight=2.0 "
-            "delete_pos_weight=2.0; "
+            "(default prior_mode=queries num_queries=40 selected_queries=10 insert_pos_weight=2.0; "
             "--set prior_mode=cross_attention for ExelMap's own).",
         ),
     ] = None,

@@ -445,3 +445,26 @@ def _drives(folder: Path) -> dict[str, str]:
     ids = [p.name for p in folder.iterdir()]
     twins = {twin_log_id(i): i for i in ids}
     return {i: twins.get(i, i) for i in ids}
+
+
+def test_loader_workers_do_not_change_what_is_learnt(pairs: Path, tmp_path: Path) -> None:
+    """Samples loaded in a worker process (`num_workers`): the online prior changes of each epoch (drawn in the
+    worker, from `(seed, epoch, frame)`) and every weight come out as without it."""
+    from exelmap.model.train import TrainConfig, train
+
+    frames = len(FrameDataset(pairs, TINY, load_images=False))
+    steps = -(-frames // 4) + 2  # into a second epoch
+    config = TrainConfig(
+        steps=steps,
+        batch_size=4,
+        warmup_steps=1,
+        lr=1e-3,
+        checkpoint_every=steps,
+        augment_drop=0.3,
+        augment_fake=0.3,
+        augment_undo=0.5,
+    )
+    train(pairs, tmp_path / "inline", TINY, config, progress=False, threads=1)
+    train(pairs, tmp_path / "worker", TINY, replace(config, num_workers=1), progress=False, threads=1)
+    inline, worker = (torch.load(tmp_path / r / "model.pt", weights_only=True)["model"] for r in ("inline", "worker"))
+    assert all(torch.equal(inline[k], worker[k]) for k in inline)

@@ -97,8 +97,11 @@ def match(
     return rows.astype(np.int64), cols.astype(np.int64)
 
 
-def layer_losses(out: dict[str, Tensor], targets: list[Target], config: ModelConfig) -> dict[str, Tensor]:
-    """Losses of one decoder layer's outputs over the batch (see module docstring)."""
+def layer_losses(
+    out: dict[str, Tensor], targets: list[Target], config: ModelConfig, detection_only: bool = False
+) -> dict[str, Tensor]:
+    """Losses of one decoder layer's outputs over the batch (see module docstring); with `detection_only` (the
+    one-to-many group) the class, geometry and type terms alone."""
     cfg = config
     b, q, c = out["logits"].shape
     device = out["logits"].device
@@ -121,7 +124,7 @@ def layer_losses(out: dict[str, Tensor], targets: list[Target], config: ModelCon
                 out["types"][i, r].reshape(-1, cfg.num_boundary_types), t.types[k].reshape(-1), reduction="sum"
             )
         )
-        if "topology" in out and t.topology is not None and len(rows) > 1:
+        if not detection_only and t.topology is not None and len(rows) > 1:
             pred = out["topology"][i][r][:, r]
             topo.append(sigmoid_focal(pred, t.topology[k][:, k].float(), cfg.focal_alpha, cfg.focal_gamma).mean())
     norm = max(1, num_matched)
@@ -131,7 +134,7 @@ def layer_losses(out: dict[str, Tensor], targets: list[Target], config: ModelCon
         "reg": cfg.w_reg * (torch.stack(reg).sum() if reg else zero) / norm,
         "types": cfg.w_type * (torch.stack(types).sum() if types else zero) / norm,
     }
-    if "topology" not in out:  # the one-to-many group: detection only
+    if detection_only:
         return terms
     return terms | {
         "topology": cfg.w_topo * (torch.stack(topo).mean() if topo else zero + out["topology"].sum() * 0),
@@ -161,7 +164,7 @@ def total_loss(
     if "aux_logits" in outputs[0]:
         repeated = [_repeated(t, config.aux_repeat) for t in targets]
         aux = [
-            layer_losses({k[4:]: v for k, v in out.items() if k.startswith("aux_")}, repeated, config)
+            layer_losses({k[4:]: v for k, v in out.items() if k.startswith("aux_")}, repeated, config, True)
             for out in outputs
         ]
         aux_total = config.w_aux * sum(sum(terms.values()) for terms in aux)

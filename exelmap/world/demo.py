@@ -67,10 +67,15 @@ DEMO_MODEL_OVERRIDES: dict[str, object] = {
     "num_queries": 40,
     "selected_queries": 10,
     "insert_pos_weight": 2.0,
-    "delete_pos_weight": 2.0,
 }
 DEMO_TRAINING = TrainConfig(
-    steps=2000, batch_size=2, lr=1e-3, warmup_steps=100, augment_drop=0.2, augment_fake=0.1, augment_undo=0.5
+    steps=2000,
+    batch_size=2,
+    lr=1e-3,
+    warmup_steps=100,
+    augment_drop=0.2,
+    augment_fake=0.1,
+    augment_undo=0.5,
 )
 DEMO_FLIP = 0.1  # `augment_flip` of the demo's training when its pairs hold marking changes (`flips_per_log`)
 
@@ -185,14 +190,17 @@ def run_demo(
     )
     runs = {RUNS["model"]: model, RUNS["no-image model"]: replace(model, images=False)}
     summary.training, summary.control = train_side_by_side(out / "pairs" / "train", out, runs, training, progress)
-    for split in ("val", "test"):
-        if sizes[split]:
-            reports, twins = _score_split(out, split, many_logs=sizes[split] > 1, progress=progress)
-            summary.reports |= reports
-            summary.twins |= twins
-            summary.pictures += _pictures(
-                out / "pairs" / split, out / "predictions" / f"{split}_model.parquet", out / "pictures" / split
-            )
+    splits = {
+        split: _predictions(out, split, many_logs=count > 1)
+        for split, count in sizes.items()
+        if count and split != "train"
+    }
+    _predict_all(out, splits, progress)
+    for split, preds in splits.items():
+        reports, twins = _score_split(out, split, preds, progress)
+        summary.reports |= reports
+        summary.twins |= twins
+        summary.pictures += _pictures(out / "pairs" / split, preds["model"], out / "pictures" / split)
     return summary
 
 
@@ -254,23 +262,49 @@ def _make_pairs(
     return done
 
 
-def _score_split(
-    out: Path, split: str, many_logs: bool, progress: bool
-) -> tuple[dict[str, Report], dict[str, dict[str, dict]]]:
-    """Predictions of the model, its controls and pass-through on one split, each evaluated and scored on the twin
-    pairs (`twins.json` beside its report): `"split/who"` → report, and → paired accuracies. The image-swap control
-    needs another drive (`many_logs`)."""
-    pairs = out / "pairs" / split
-    preds = {who: out / "predictions" / f"{split}_{slug}.parquet" for who, slug in PREDICTIONS.items()}
-    model, control = out / RUNS["model"] / "model.pt", out / RUNS["no-image model"] / "model.pt"
-    predict(model, pairs, preds["model"], batch_size=4, progress=progress)
-    predict(control, pairs, preds["no-image model"], batch_size=4, progress=progress)
+def _predictions(out: Path, split: str, many_logs: bool) -> dict[str, Path]:
+    """The predictions files of one split, by who made them (`PREDICTIONS`); the image-swap control needs another
+    drive (`many_logs`)."""
     swapped = "model, other log's images"
-    if many_logs:
-        predict(model, pairs, preds[swapped], batch_size=4, progress=progress, images_from="other_log")
-    else:
-        del preds[swapped]
-    write_passthrough(pairs, preds["passthrough"])
+    return {
+        who: out / "predictions" / f"{split}_{slug}.parquet"
+        for who, slug in PREDICTIONS.items()
+        if many_logs or who != swapped
+    }
+
+
+def _predict_all(out: Path, splits: dict[str, dict[str, Path]], progress: bool) -> None:
+    """Every split's predictions by the model, its controls and pass-through; the networks' in two spawned
+    processes of one thread each (both cores), largest first."""
+    model, control = out / RUNS["model"] / "model.pt", out / RUNS["no-image model"] / "model.pt"
+    jobs = []
+    for split, preds in splits.items():
+        pairs = out / "pairs" / split
+        write_passthrough(pairs, preds["passthrough"])
+        for who, path in preds.items():
+            if who != "passthrough":
+                images_from = "other_log" if who == "model, other log's images" else "frame"
+                jobs.append((control if who == "no-image model" else model, pairs, path, images_from))
+    jobs.sort(key=lambda job: (job[0] == control, job[1].name != "test"))  # the image model's and test's first
+    with (
+        _spawn_pool(2) as pool,
+        tqdm(total=len(jobs), desc="predict", unit="set", disable=not progress) as bar,
+    ):
+        futures = [
+            pool.submit(predict, checkpoint, pairs, path, batch_size=4, progress=False, threads=1, images_from=where)
+            for checkpoint, pairs, path, where in jobs
+        ]
+        for future in as_completed(futures):
+            future.result()
+            bar.update()
+
+
+def _score_split(
+    out: Path, split: str, preds: dict[str, Path], progress: bool
+) -> tuple[dict[str, Report], dict[str, dict[str, dict]]]:
+    """The predictions of one split (`_predictions`) evaluated, and scored on the twin pairs (`twins.json` beside
+    each report): `"split/who"` → report, and → paired accuracies."""
+    pairs = out / "pairs" / split
     reports = {
         f"{split}/{who}": evaluate(pairs, path, out / "reports" / split / PREDICTIONS[who], progress=progress)
         for who, path in preds.items()

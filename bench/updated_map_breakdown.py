@@ -1,0 +1,66 @@
+"""Where the updated map's crossing AP (i) is lost: every current crossing of the pairs, by what the predictions did.
+
+For each ground-truth crossing of the current map (the target without its deleted elements), its nearest predicted
+crossing (the devkit's crossing distance, within the loosest AP threshold) says whether it was kept (a true positive
+of (i) unless its nearest prediction is flagged deleted), falsely flagged deleted, or not found; rows are split by
+the crossing's distance ahead or behind (|x| of its centre, ego frame). Inserted crossings count as found only when a
+prediction lies within that threshold. Beside it the crossing AP (i) of the predictions and of the prior.
+
+    python bench/updated_map_breakdown.py PAIRS PREDICTIONS
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from exelmap.data.change import Change
+from exelmap.data.dataset import load_pairs
+from exelmap.data.elements import PED_CROSSING
+from exelmap.data.predictions import read_predictions
+from exelmap.eval.ap import THRESHOLDS
+from exelmap.eval.strategies import DetectionAP
+
+BANDS = (0.0, 10.0, 15.0, 20.0, 26.0)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("pairs", type=Path)
+    parser.add_argument("predictions", type=Path)
+    args = parser.parse_args()
+    data = load_pairs(args.pairs)
+    pred = read_predictions(args.predictions, data.frames, data.num_points).elements
+    target = data.target
+    current = ~target.flagged(Change.DELETED)
+    for name, p in (("prior", data.prior), ("predictions", pred)):
+        ap = DetectionAP(target, p)(current, ~p.flagged(Change.DELETED))["ped_crossing"]
+        print(f"(i) AP crossing, {name}: {100 * ap['ap']:.1f} ({ap['predictions']} elements kept)")
+    gt_idx, pred_idx, _, _, pairs = DetectionAP(target, pred).index[PED_CROSSING]
+    nearest = np.full(len(gt_idx), -1)
+    best = np.full(len(gt_idx), np.inf)
+    loosest = max(THRESHOLDS[PED_CROSSING])
+    for g, q, d in zip(pairs.gt, pairs.pred, pairs.distance, strict=True):
+        if d < min(best[g], loosest):
+            best[g], nearest[g] = d, pred_idx[q]
+    deleted = pred.flagged(Change.DELETED)
+    inserted = target.flagged(Change.INSERTED)[gt_idx]
+    ahead = np.abs(target.points[gt_idx, 0].mean(axis=1)[:, 0])
+    band = np.digitize(ahead, BANDS[1:-1])
+    print("\n| current crossings | |x| m | count | kept | falsely flagged deleted | not found |")
+    print("|---|---|---|---|---|---|")
+    for label, rows in (("unchanged", ~inserted), ("inserted", inserted)):
+        for b in range(len(BANDS) - 1):
+            sel = rows & current[gt_idx] & (band == b)
+            found = sel & (nearest >= 0)
+            false_deleted = found & deleted[np.maximum(nearest, 0)]
+            print(
+                f"| {label} | {BANDS[b]:.0f}–{BANDS[b + 1]:.0f} | {sel.sum()} | {(found & ~false_deleted).sum()} | "
+                f"{false_deleted.sum()} | {(sel & (nearest < 0)).sum()} |"
+            )
+
+
+if __name__ == "__main__":
+    main()

@@ -169,8 +169,8 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
     def macc(who: str, change: str) -> float:
         return pick(reports[who].rows, "a" if change == "all" else "c", change, 0.3)["macc"]
 
-    # Measured (seed 0): SF 75.0, insertion 75.3, deletion 79.3; no-image 51.9 / 50.0 / 55.9; another log's
-    # images 54.2 / 55.3 / 59.3; pass-through 50.0.
+    # Measured (seed 0): SF 74.4, insertion 74.3, deletion 81.1; no-image 40.0 / 50.0 / 45.8; another log's
+    # images 53.6 / 57.6 / 58.7; pass-through 50.0.
     assert macc("passthrough", "all") == 0.5
     assert macc("model", "all") >= macc("passthrough", "all") + 0.15
     for change in ("all", "insertion", "deletion"):
@@ -178,7 +178,7 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
         assert macc("model", change) >= macc("no_image_model", change) + 0.15, change
     assert macc("model", "all") >= macc("model_other_log_images", "all") + 0.12
     # On the matched logs a model that does not read the images ties every pair; the model wins most of them
-    # (measured, seed 0: insertion 78.7, deletion 92.9).
+    # (measured, seed 0: insertion 75.0, deletion 90.8).
     twins = twin_accuracy(
         out / "pairs" / "val", {who: out / "predictions" / f"val_{who}.parquet" for who in ("model", "no_image_model")}
     )

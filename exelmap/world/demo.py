@@ -69,13 +69,7 @@ DEMO_MODEL_OVERRIDES: dict[str, object] = {
     "insert_pos_weight": 2.0,
 }
 DEMO_TRAINING = TrainConfig(
-    steps=2000,
-    batch_size=2,
-    lr=1e-3,
-    warmup_steps=100,
-    augment_drop=0.2,
-    augment_fake=0.1,
-    augment_undo=0.5,
+    steps=2000, batch_size=2, lr=1e-3, warmup_steps=100, augment_drop=0.2, augment_fake=0.1, augment_undo=0.5
 )
 DEMO_FLIP = 0.1  # `augment_flip` of the demo's training when its pairs hold marking changes (`flips_per_log`)
 
@@ -265,11 +259,10 @@ def _make_pairs(
 def _predictions(out: Path, split: str, many_logs: bool) -> dict[str, Path]:
     """The predictions files of one split, by who made them (`PREDICTIONS`); the image-swap control needs another
     drive (`many_logs`)."""
-    swapped = "model, other log's images"
     return {
         who: out / "predictions" / f"{split}_{slug}.parquet"
         for who, slug in PREDICTIONS.items()
-        if many_logs or who != swapped
+        if many_logs or who != SWAPPED
     }
 
 
@@ -283,7 +276,7 @@ def _predict_all(out: Path, splits: dict[str, dict[str, Path]], progress: bool) 
         write_passthrough(pairs, preds["passthrough"])
         for who, path in preds.items():
             if who != "passthrough":
-                images_from = "other_log" if who == "model, other log's images" else "frame"
+                images_from = "other_log" if who == SWAPPED else "frame"
                 jobs.append((control if who == "no-image model" else model, pairs, path, images_from))
     jobs.sort(key=lambda job: (job[0] == control, job[1].name != "test"))  # the image model's and test's first
     with (
@@ -317,10 +310,12 @@ def _score_split(
 
 RUNS = {"model": "run", "no-image model": "run_no_images"}
 """Run folder of the demo's model and of its no-image control."""
+SWAPPED = "model, other log's images"
+"""The image-swap control: the model given the cameras of another log."""
 PREDICTIONS = {
     "model": "model",
     "no-image model": "no_image_model",
-    "model, other log's images": "model_other_log_images",
+    SWAPPED: "model_other_log_images",
     "passthrough": "passthrough",
 }
 """The predictions each evaluation set is scored on (and their file and report names): the model, its two

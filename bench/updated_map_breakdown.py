@@ -35,16 +35,18 @@ def main() -> None:
     pred = read_predictions(args.predictions, data.frames, data.num_points).elements
     target = data.target
     current = ~target.flagged(Change.DELETED)
-    for name, p in (("prior", data.prior), ("predictions", pred)):
-        ap = DetectionAP(target, p)(current, ~p.flagged(Change.DELETED))["ped_crossing"]
+    detection_ap = {"prior": DetectionAP(target, data.prior), "predictions": DetectionAP(target, pred)}
+    for name, ap_of in detection_ap.items():
+        ap = ap_of(current, ~ap_of.pred.flagged(Change.DELETED))["ped_crossing"]
         print(f"(i) AP crossing, {name}: {100 * ap['ap']:.1f} ({ap['predictions']} elements kept)")
-    gt_idx, pred_idx, _, _, pairs = DetectionAP(target, pred).index[PED_CROSSING]
+    gt_idx, pred_idx, _, _, pairs = detection_ap["predictions"].index[PED_CROSSING]
+    # Each gt crossing's nearest predicted crossing within the loosest threshold (-1: none).
+    close = pairs.distance < max(THRESHOLDS[PED_CROSSING])
+    gt, near = pairs.gt[close], pred_idx[pairs.pred[close]]
+    order = np.lexsort((pairs.distance[close], gt))
+    first = np.unique(gt[order], return_index=True)[1]
     nearest = np.full(len(gt_idx), -1)
-    best = np.full(len(gt_idx), np.inf)
-    loosest = max(THRESHOLDS[PED_CROSSING])
-    for g, q, d in zip(pairs.gt, pairs.pred, pairs.distance, strict=True):
-        if d < min(best[g], loosest):
-            best[g], nearest[g] = d, pred_idx[q]
+    nearest[gt[order][first]] = near[order][first]
     deleted = pred.flagged(Change.DELETED)
     inserted = target.flagged(Change.INSERTED)[gt_idx]
     ahead = np.abs(target.points[gt_idx, 0].mean(axis=1)[:, 0])

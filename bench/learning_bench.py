@@ -4,9 +4,11 @@ On a demo world (`exelmap demo --no-train`, made here unless `--world` names one
 is trained with the demo's training settings, and beside it, in a second process, the same variant without its
 camera branch (`images=False`). Both are validated on the world's held-out val logs every `--val-every` steps
 (the evaluate strategies, `exelmap.model.train.validate`). Prints a markdown table and writes a PNG of
-SF mAcc (a), insertion and deletion mAcc (c) and updated-map crossing AP (i) against step.
+SF mAcc (a), insertion and deletion mAcc (c) and updated-map crossing AP (i) against step, with the pass-through
+prior's scores on the same val logs (`pass-through_<world>`, step 0 in the table, a dotted line in the picture).
 
     python bench/learning_bench.py [--variants queries cross_attention] [--steps 2000] [--seeds 0]
+        [--world DEMO] [--train-world MORE_DRIVES]
 
 The table and the picture hold every run in `--out`, so runs of separate invocations into one folder are shown
 together; `--plot-only` redraws them without training.
@@ -27,6 +29,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from common import cpu_name
 
+from exelmap.eval.baselines import write_passthrough
+from exelmap.eval.evaluate import validation_scores
 from exelmap.model.config import PRESETS
 from exelmap.world.demo import DEMO_MODEL_OVERRIDES, DEMO_TRAINING, run_demo, train_side_by_side
 
@@ -47,9 +51,28 @@ def validation_curve(run: Path) -> list[dict[str, float]]:
     return [r for r in rows if any(k.startswith("val/") for k in r)]
 
 
+def record_passthrough(world: Path, out: Path) -> None:
+    """The stale map's scores on the world's val logs, as a one-row run `pass-through_<world>` of `out`: the bar
+    that the updated map's AP (i) is read against (it differs between worlds)."""
+    run = out / f"pass-through_{world.name}"
+    run.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        pred = Path(tmp) / "passthrough.parquet"
+        write_passthrough(world / "pairs" / "val", pred)
+        scores = validation_scores(world / "pairs" / "val", pred, Path(tmp) / "report")
+    row = {"step": 0, **{f"val/{k}": v for k, v in scores.items()}}
+    (run / "metrics.jsonl").write_text(json.dumps(row) + "\n")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--world", type=Path, help="a demo folder made with --no-train (default: made here)")
+    parser.add_argument(
+        "--train-world",
+        type=Path,
+        help="a demo folder whose train pairs are trained on instead of the world's, e.g. more drives of another "
+        "seed: run_demo(DIR, seed=7, sizes={'train': 30, 'val': 0, 'test': 0}, no_train=True)",
+    )
     parser.add_argument("--out", type=Path, default=Path("learning_bench"))
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--set", nargs="*", default=[], help="KEY=JSON overrides for every variant")
@@ -64,6 +87,8 @@ def main() -> None:
         if world is None and not args.plot_only:
             world = Path(tmp) / "world"
             run_demo(world, no_train=True, progress=False)
+        if not args.plot_only:
+            record_passthrough(world, args.out)
         for variant in [] if args.plot_only else args.variants:
             for seed in args.seeds:
                 model = replace(PRESETS["tiny"], **{**VARIANTS[variant], **extra})
@@ -71,7 +96,8 @@ def main() -> None:
                     DEMO_TRAINING, steps=args.steps, seed=seed, val_every=args.val_every, checkpoint_every=args.steps
                 )
                 runs = {f"{variant}_seed{seed}": model, f"{variant}_no_images_seed{seed}": replace(model, images=False)}
-                train_side_by_side(world / "pairs" / "train", args.out, runs, training, True, world / "pairs" / "val")
+                train_pairs = (args.train_world or world) / "pairs" / "train"
+                train_side_by_side(train_pairs, args.out, runs, training, True, world / "pairs" / "val")
     curves = {run.name: validation_curve(run) for run in sorted(p.parent for p in args.out.glob("*/metrics.jsonl"))}
     print(f"\n{date.today()}, {cpu_name()}, the runs in {args.out}, overrides {extra or 'none'}\n")
     print("| run | step | " + " | ".join(METRICS.values()) + " |")
@@ -83,6 +109,9 @@ def main() -> None:
     fig, axes = plt.subplots(1, len(METRICS), figsize=(4 * len(METRICS), 3.4), constrained_layout=True)
     for ax, (key, title) in zip(axes, METRICS.items(), strict=True):
         for name, rows in curves.items():
+            if name.startswith("pass-through"):
+                ax.axhline(100 * (rows[0].get(key) or 0.0), color="grey", linestyle=":", label=name)
+                continue
             style = "--" if "no_images" in name else "-"
             ax.plot([r["step"] for r in rows], [100 * (r.get(key) or 0.0) for r in rows], style, label=name)
         ax.set_title(title)

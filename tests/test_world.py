@@ -225,3 +225,30 @@ def test_held_out_splits_pair_every_changed_frame_with_the_same_prior_unchanged(
         scores = paired[name]
         assert {c: v["acc"] for c, v in scores.items()} == {"insertion": expected, "deletion": expected}, name
         assert all(v["pairs"] > 0 for v in scores.values())
+
+
+def test_demo_sizes_make_a_train_only_world_and_bad_sizes_are_refused(tmp_path: Path) -> None:
+    """`run_demo(sizes=...)` gives each split the drives asked for (here a world to train on only); sizes that do
+    not name the three splits with whole counts, or leave nothing to train on or to hold out, are refused before
+    anything is written."""
+    from exelmap.errors import UsageError
+    from exelmap.world.demo import run_demo
+
+    sizes = {"train": 1, "val": 0, "test": 0}
+    run_demo(tmp_path / "w", seed=7, sizes=sizes, no_train=True, images=False, progress=False)
+    assert [p.name for p in (tmp_path / "w" / "pairs").iterdir()] == ["train"]
+    assert len(PairsDataset(tmp_path / "w" / "pairs" / "train").log_ids()) == 1
+    bad_sizes = (
+        {"train": 1, "val": 0},
+        {"train": 1, "val": 0, "test": 0, "extra": 1},
+        {"train": 1.0, "val": 0, "test": 0},
+        {"train": True, "val": 0, "test": 0},
+        {"train": -1, "val": 1, "test": 0},
+    )
+    for sizes in bad_sizes:
+        with pytest.raises(UsageError, match="sizes must give"):
+            run_demo(tmp_path / "bad", sizes=sizes, no_train=True, images=False)  # type: ignore[arg-type]
+    for sizes in ({"train": 0, "val": 1, "test": 0}, {"train": 1, "val": 0, "test": 0}):
+        with pytest.raises(UsageError, match="needs ≥ 1 train drive"):
+            run_demo(tmp_path / "bad", sizes=sizes)
+    assert not (tmp_path / "bad").exists()

@@ -30,8 +30,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from exelmap.data.logs import SPLITS
 from exelmap.data.prepare import PrepareConfig, PrepareSummary, prepare
 from exelmap.data.schema import write_json_atomic
+from exelmap.errors import UsageError
 from exelmap.eval.baselines import write_passthrough
 from exelmap.eval.evaluate import Report, evaluate, pick, validation_scores
 from exelmap.model.config import PRESETS, ModelConfig
@@ -82,6 +84,16 @@ def split_sizes(logs: int) -> dict[str, int]:
         return {"train": 1, "val": logs - 1, "test": 0}
     train, val = max(1, round(logs / 3)), max(1, round(logs * 2 / 15))
     return {"train": train, "val": val, "test": logs - train - val}
+
+
+def _checked_sizes(sizes: dict[str, int], no_train: bool) -> dict[str, int]:
+    """`run_demo`'s `sizes`, refused unless it names the three splits with whole counts ≥ 0 (≥ 1 train drive to
+    train on)."""
+    if set(sizes) != set(SPLITS) or any(type(n) is not int or n < 0 for n in sizes.values()):
+        raise UsageError(f"demo sizes must give each of {', '.join(SPLITS)} a whole number of drives ≥ 0: {sizes}")
+    if not no_train and (sizes["train"] < 1 or sizes["val"] + sizes["test"] < 1):
+        raise UsageError(f"training the demo needs ≥ 1 train drive and ≥ 1 held-out drive: {sizes}")
+    return {split: sizes[split] for split in SPLITS}
 
 
 def format_comparison(reports: dict[str, Report], twins: dict[str, dict[str, dict]] | None = None) -> str:
@@ -138,6 +150,7 @@ def run_demo(
     workers: int = 1,
     progress: bool = True,
     model_overrides: dict[str, object] | None = None,
+    sizes: dict[str, int] | None = None,
 ) -> DemoSummary:
     """Run the demo (see module docstring) into `out`.
 
@@ -159,10 +172,13 @@ def run_demo(
         workers: processes for generating the logs, prepare and synth.
         progress: show progress bars.
         model_overrides: fields of the `tiny` model config to change (default `DEMO_MODEL_OVERRIDES`).
+        sizes: drives per split (`{"train": ..., "val": ..., "test": ...}`) instead of `split_sizes(logs)`, e.g.
+            a world of more training drives only, whose `pairs/train` another world's model trains on (with
+            another `seed`, so that no drive repeats a held-out one: `bench/learning_bench.py --train-world`).
     """
     out = Path(out)
     summary = DemoSummary(out=out)
-    sizes = split_sizes(logs)
+    sizes = split_sizes(logs) if sizes is None else _checked_sizes(sizes, no_train or not images)
     _generate_logs(out / "logs", sizes, seed, images, workers, progress)
     for split, count in sizes.items():
         if count:

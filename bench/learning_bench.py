@@ -64,6 +64,10 @@ def record_passthrough(world: Path, out: Path) -> None:
     (run / "metrics.jsonl").write_text(json.dumps(row) + "\n")
 
 
+def world_seed(pairs: Path) -> int:
+    return json.loads((pairs / "manifest.json").read_text())["config"]["seed"]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--world", type=Path, help="a demo folder made with --no-train (default: made here)")
@@ -82,6 +86,12 @@ def main() -> None:
     parser.add_argument("--plot-only", action="store_true", help="draw the runs already in --out")
     args = parser.parse_args()
     extra = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+    if (
+        args.train_world
+        and args.world
+        and world_seed(args.train_world / "pairs" / "train") == world_seed(args.world / "pairs" / "val")
+    ):
+        parser.error("--train-world has the seed of --world: its drives would repeat the held-out ones")
     with tempfile.TemporaryDirectory() as tmp:
         world = args.world
         if world is None and not args.plot_only:

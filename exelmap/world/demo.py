@@ -87,8 +87,8 @@ def split_sizes(logs: int) -> dict[str, int]:
 
 
 def _checked_sizes(sizes: dict[str, int], no_train: bool) -> dict[str, int]:
-    """`run_demo`'s `sizes`, refused unless it names the three splits with whole counts ≥ 0 (≥ 1 train drive to
-    train on)."""
+    """`run_demo`'s `sizes`, refused unless it names the three splits with whole counts ≥ 0 and, to train, holds
+    ≥ 1 train drive and ≥ 1 held-out one."""
     if set(sizes) != set(SPLITS) or any(type(n) is not int or n < 0 for n in sizes.values()):
         raise UsageError(f"demo sizes must give each of {', '.join(SPLITS)} a whole number of drives ≥ 0: {sizes}")
     if not no_train and (sizes["train"] < 1 or sizes["val"] + sizes["test"] < 1):

@@ -64,8 +64,10 @@ def record_passthrough(world: Path, out: Path) -> None:
     (run / "metrics.jsonl").write_text(json.dumps(row) + "\n")
 
 
-def world_seed(pairs: Path) -> int:
-    return json.loads((pairs / "manifest.json").read_text())["config"]["seed"]
+def world_seed(pairs: Path) -> int | None:
+    """The seed a pairs folder was made with (its manifest), None where there is no such folder."""
+    manifest = pairs / "manifest.json"
+    return json.loads(manifest.read_text())["config"]["seed"] if manifest.is_file() else None
 
 
 def main() -> None:
@@ -86,17 +88,16 @@ def main() -> None:
     parser.add_argument("--plot-only", action="store_true", help="draw the runs already in --out")
     args = parser.parse_args()
     extra = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
-    if (
-        args.train_world
-        and args.world
-        and world_seed(args.train_world / "pairs" / "train") == world_seed(args.world / "pairs" / "val")
-    ):
-        parser.error("--train-world has the seed of --world: its drives would repeat the held-out ones")
+    train_seed = None if args.train_world is None else world_seed(args.train_world / "pairs" / "train")
+    if args.train_world is not None and train_seed is None:
+        parser.error(f"--train-world {args.train_world}: no pairs/train/manifest.json (a demo folder)")
     with tempfile.TemporaryDirectory() as tmp:
         world = args.world
         if world is None and not args.plot_only:
             world = Path(tmp) / "world"
             run_demo(world, no_train=True, progress=False)
+        if world is not None and train_seed is not None and train_seed == world_seed(world / "pairs" / "val"):
+            parser.error("--train-world has the seed of the world: its drives would repeat the held-out ones")
         if not args.plot_only:
             record_passthrough(world, args.out)
         for variant in [] if args.plot_only else args.variants:

@@ -4,7 +4,8 @@ For each ground-truth crossing of the current map (the target without its delete
 crossing (the devkit's crossing distance, within the loosest AP threshold) says whether it was kept (a true positive
 of (i) unless its nearest prediction is flagged deleted), falsely flagged deleted, or not found; rows are split by
 the crossing's distance ahead or behind (|x| of its centre, ego frame). Inserted crossings count as found only when a
-prediction lies within that threshold. Beside it the crossing AP (i) of the predictions and of the prior.
+prediction lies within that threshold. Beside it the crossing AP (i) of the predictions and of the prior, with the
+recall each reaches at each threshold: the devkit's 11-point AP credits no tenth of recall above it.
 
     python bench/updated_map_breakdown.py PAIRS PREDICTIONS
 """
@@ -20,7 +21,7 @@ from exelmap.data.change import Change
 from exelmap.data.dataset import load_pairs
 from exelmap.data.elements import PED_CROSSING
 from exelmap.data.predictions import read_predictions
-from exelmap.eval.ap import THRESHOLDS
+from exelmap.eval.ap import THRESHOLDS, recall_reached
 from exelmap.eval.strategies import DetectionAP
 
 BANDS = (0.0, 10.0, 15.0, 20.0, 26.0)
@@ -37,8 +38,17 @@ def main() -> None:
     current = ~target.flagged(Change.DELETED)
     detection_ap = {"prior": DetectionAP(target, data.prior), "predictions": DetectionAP(target, pred)}
     for name, ap_of in detection_ap.items():
-        ap = ap_of(current, ~ap_of.pred.flagged(Change.DELETED))["ped_crossing"]
-        print(f"(i) AP crossing, {name}: {100 * ap['ap']:.1f} ({ap['predictions']} elements kept)")
+        kept = ~ap_of.pred.flagged(Change.DELETED)
+        ap = ap_of(current, kept)["ped_crossing"]
+        gt_idx, pred_idx, _, pred_frames, pairs = ap_of.index[PED_CROSSING]
+        score = ap_of.pred.score[pred_idx]
+        reached = recall_reached(
+            pairs, current[gt_idx], pred_frames, kept[pred_idx], score, THRESHOLDS[PED_CROSSING], target.num_frames
+        )
+        print(
+            f"(i) AP crossing, {name}: {100 * ap['ap']:.1f} ({ap['predictions']} elements kept), recall reached at "
+            + " / ".join(f"{t} m {100 * r:.1f}" for t, r in zip(THRESHOLDS[PED_CROSSING], reached, strict=True))
+        )
     gt_idx, pred_idx, _, _, pairs = detection_ap["predictions"].index[PED_CROSSING]
     # Each gt crossing's nearest predicted crossing within the loosest threshold (-1: none).
     close = pairs.distance < max(THRESHOLDS[PED_CROSSING])

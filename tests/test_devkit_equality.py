@@ -10,7 +10,7 @@ import pytest
 
 from exelmap.data.elements import LANE, PED_CROSSING
 from exelmap.data.predictions import FrameElements, probabilities
-from exelmap.eval.ap import THRESHOLDS, average_precision
+from exelmap.eval.ap import THRESHOLDS, average_precision, recall_reached
 from exelmap.eval.distance import chamfer, frechet, lane_distance, pair_distances
 from exelmap.eval.export import devkit_dicts
 from tests.devkit import load_devkit
@@ -37,22 +37,22 @@ def elements(frames: list[list[tuple[int, np.ndarray, float]]]) -> FrameElements
     )
 
 
-def ours(gt: FrameElements, pred: FrameElements) -> dict[int, np.ndarray]:
+def ours(gt: FrameElements, pred: FrameElements, recall: bool = False) -> dict[int, np.ndarray]:
+    """Per class, our AP per threshold (or, with `recall`, the recall each threshold's curve reaches)."""
     out = {}
     for kind in (LANE, PED_CROSSING):
         gi, pi = np.nonzero(gt.kind == kind)[0], np.nonzero(pred.kind == kind)[0]
         gf, pf = gt.frame_index()[gi], pred.frame_index()[pi]
         pairs = pair_distances(gt.points[gi], gf, pred.points[pi], pf, kind == LANE, max(THRESHOLDS[kind]), chunk=50)
-        out[kind] = average_precision(
-            pairs,
-            gf,
-            np.ones(len(gi), bool),
-            pf,
-            np.ones(len(pi), bool),
-            pred.score[pi],
-            THRESHOLDS[kind],
-            gt.num_frames,
-        )
+        select_gt, select_pred = np.ones(len(gi), bool), np.ones(len(pi), bool)
+        if recall:
+            out[kind] = recall_reached(
+                pairs, select_gt, pf, select_pred, pred.score[pi], THRESHOLDS[kind], gt.num_frames
+            )
+        else:
+            out[kind] = average_precision(
+                pairs, gf, select_gt, pf, select_pred, pred.score[pi], THRESHOLDS[kind], gt.num_frames
+            )
     return out
 
 
@@ -144,6 +144,36 @@ def test_randomised_cases_match_the_devkit(devkit, seed: int) -> None:
     a, b = ours(gt, pred), theirs(devkit, gt, pred)
     for kind in (LANE, PED_CROSSING):
         np.testing.assert_allclose(a[kind], b[kind], atol=1e-6, err_msg=f"kind {kind}")
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_recall_reached_bounds_the_eleven_point_ap(seed: int) -> None:
+    """No grid point above the recall reached is credited, and each one up to it is, at no less than the curve's
+    final precision."""
+    gt, pred = random_case(seed)
+    ap, reached = ours(gt, pred), ours(gt, pred, recall=True)
+    grid = np.arange(0, 1 + 1e-3, 0.1)
+    for kind in (LANE, PED_CROSSING):
+        num_gts, num_preds = np.sum(gt.kind == kind), np.sum(pred.kind == kind)
+        if not num_gts:
+            assert np.isnan(reached[kind]).all()
+            continue
+        points = (grid[None] <= reached[kind][:, None]).sum(1)
+        final_precision = reached[kind] * num_gts / max(num_preds, 1)
+        assert np.all(ap[kind] <= points / 11 + 1e-6), (kind, ap[kind], reached[kind])
+        assert np.all(ap[kind] >= points / 11 * final_precision - 1e-6), (kind, ap[kind], reached[kind])
+
+
+def test_recall_reached_counts_the_devkit_matches() -> None:
+    """Seven of ten lanes found, one prediction twice: recall 0.7 (float32, just under the grid's 0.7), AP 7/11."""
+    rng = np.random.default_rng(5)
+    lanes = [lane(rng, far=20) for _ in range(10)]
+    preds = [(LANE, g, 0.9) for g in lanes[:7]] + [(LANE, lanes[0] + [0.0, 0.0, 0.05], 0.5)]
+    gt, pred = single([(LANE, g, 1) for g in lanes], preds)
+    reached = ours(gt, pred, recall=True)[LANE]
+    assert reached.dtype == np.float32 and np.all(reached == np.float32(0.7))
+    assert np.allclose(ours(gt, pred)[LANE], 7 / 11)
+    assert np.isnan(ours(*single([], [(LANE, lanes[0], 0.5)]), recall=True)[LANE]).all()
 
 
 def test_distances_match_the_devkit(devkit) -> None:

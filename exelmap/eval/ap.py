@@ -47,6 +47,38 @@ def nearest_gt(
     return dist_min, dist_idx
 
 
+def _true_positives(
+    pairs: PairDistances,
+    gt_select: NDArray[np.bool_],
+    pred_frames: NDArray[np.int64],
+    pred_select: NDArray[np.bool_],
+    confidence: NDArray[np.float32],
+    thresholds: tuple[float, ...],
+    num_frames: int,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """`(tp (T, S), conf (S,))`: for each threshold, which of the S selected predictions (frame-major, original
+    order: the devkit's hstack order) are true positives, and their float32 confidences."""
+    dist_min, dist_idx = nearest_gt(pairs, gt_select, pred_select)
+    selected = np.nonzero(pred_select)[0]
+    conf = np.asarray(confidence, dtype=np.float32)[selected]
+    frames_of = pred_frames[selected]
+    bounds = np.searchsorted(frames_of, np.arange(num_frames + 1))
+    # The devkit's per-frame visiting order, with its tie-breaking.
+    rank = np.empty(len(selected), dtype=np.int64)
+    for f in np.nonzero(np.diff(bounds))[0]:
+        a, b = bounds[f], bounds[f + 1]
+        rank[a + np.argsort(-conf[a:b])] = np.arange(a, b)
+    by_rank = np.argsort(rank)
+    tp = np.zeros((len(thresholds), len(selected)), dtype=np.float32)
+    for t, threshold in enumerate(thresholds):
+        candidate = dist_min[selected] < threshold
+        # A candidate is a true positive when it is the first (in visiting order) to claim its nearest gt.
+        claims = by_rank[candidate[by_rank]]
+        _, first = np.unique(dist_idx[selected][claims], return_index=True)
+        tp[t, claims[first]] = 1
+    return tp, conf
+
+
 def average_precision(
     pairs: PairDistances,
     gt_frames: NDArray[np.int64],
@@ -70,35 +102,38 @@ def average_precision(
     Returns:
         `(T,)` float32 AP per threshold.
     """
-    dist_min, dist_idx = nearest_gt(pairs, gt_select, pred_select)
-    selected = np.nonzero(pred_select)[0]  # frame-major, original order: the devkit's hstack order
-    conf = np.asarray(confidence, dtype=np.float32)[selected]
-    frames_of = pred_frames[selected]
-    bounds = np.searchsorted(frames_of, np.arange(num_frames + 1))
-    # The devkit's per-frame visiting order, with its tie-breaking.
-    rank = np.empty(len(selected), dtype=np.int64)
-    for f in np.nonzero(np.diff(bounds))[0]:
-        a, b = bounds[f], bounds[f + 1]
-        rank[a + np.argsort(-conf[a:b])] = np.arange(a, b)
+    tp_all, conf = _true_positives(pairs, gt_select, pred_frames, pred_select, confidence, thresholds, num_frames)
     num_gts = int(np.count_nonzero(gt_select))
     eps = np.finfo(np.float32).eps
     global_order = np.argsort(-conf)
     aps = []
-    for threshold in thresholds:
-        candidate = dist_min[selected] < threshold
-        tp = np.zeros(len(selected), dtype=np.float32)
-        # A candidate is a true positive when it is the first (in visiting order) to claim its nearest gt.
-        by_rank = np.argsort(rank)
-        claims = by_rank[candidate[by_rank]]
-        _, first = np.unique(dist_idx[selected][claims], return_index=True)
-        tp[claims[first]] = 1
-        fp = (1 - tp).astype(np.float32)
-        if len(selected) == num_gts == 0:
+    for tp in tp_all:
+        if len(conf) == num_gts == 0:
             aps.append(np.float32(1))
             continue
+        fp = (1 - tp).astype(np.float32)
         tps = np.cumsum(tp[global_order], axis=0)
         fps = np.cumsum(fp[global_order], axis=0)
         recalls = tps / np.maximum(num_gts, eps)
         precisions = tps / np.maximum((tps + fps), eps)
         aps.append(_pr_curve(recalls, precisions))
     return np.asarray(aps, dtype=np.float32)
+
+
+def recall_reached(
+    pairs: PairDistances,
+    gt_select: NDArray[np.bool_],
+    pred_frames: NDArray[np.int64],
+    pred_select: NDArray[np.bool_],
+    confidence: NDArray[np.float32],
+    thresholds: tuple[float, ...],
+    num_frames: int,
+) -> NDArray[np.float32]:
+    """`(T,)` the recall at the end of each threshold's precision-recall curve, in float32 as the devkit has it
+    (NaN without selected gts): the 11-point AP credits no recall point above it, so a recall just under a tenth
+    (0.79) loses that whole point."""
+    tp, _ = _true_positives(pairs, gt_select, pred_frames, pred_select, confidence, thresholds, num_frames)
+    num_gts = int(np.count_nonzero(gt_select))
+    if not num_gts:
+        return np.full(len(thresholds), np.nan, dtype=np.float32)
+    return tp.sum(axis=1) / np.float32(num_gts)

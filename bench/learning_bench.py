@@ -8,7 +8,7 @@ SF mAcc (a), insertion and deletion mAcc (c) and updated-map crossing AP (i) aga
 prior's scores on the same val logs (`pass-through_<world>`, step 0 in the table, a dotted line in the picture).
 
     python bench/learning_bench.py [--variants queries cross_attention] [--steps 2000] [--seeds 0]
-        [--world DEMO] [--train-world MORE_DRIVES]
+        [--world DEMO] [--train-world MORE_DRIVES] [--set 'image_size=[192, 256]']
 
 The table and the picture hold every run in `--out`, so runs of separate invocations into one folder are shown
 together; `--plot-only` redraws them without training.

@@ -51,7 +51,7 @@ def ours(gt: FrameElements, pred: FrameElements, recall: bool = False) -> dict[i
             )
         else:
             out[kind] = average_precision(
-                pairs, gf, select_gt, pf, select_pred, pred.score[pi], THRESHOLDS[kind], gt.num_frames
+                pairs, select_gt, pf, select_pred, pred.score[pi], THRESHOLDS[kind], gt.num_frames
             )
     return out
 

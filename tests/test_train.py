@@ -27,6 +27,7 @@ from exelmap.model.config import PRESETS
 from exelmap.model.data import FrameDataset, collate
 from exelmap.model.losses import match, total_loss
 from exelmap.model.network import build_model
+from exelmap.model.train import predict_elements
 from exelmap.synth.pairs import SynthConfig, synthesize
 from exelmap.synth.propose import propose
 from exelmap.world.town import WorldConfig, generate_log
@@ -341,6 +342,36 @@ def test_predict_and_evaluate_a_trained_model(pairs: Path, tmp_path: Path) -> No
     assert result.exit_code == 0, result.output
     report = json.loads((tmp_path / "report" / "report.json").read_text())
     assert report["counts"]["frames_without_predictions"] == 0 and report["counts"]["predicted_elements"] == 64 * 30
+
+
+def test_prior_elements_beyond_the_cap_are_passed_through_not_lost(pairs: Path) -> None:
+    cap = 3
+    cfg = replace(TINY, max_prior_elements=cap)
+    ds = FrameDataset(pairs, cfg, load_images=False)
+    sizes = np.diff(ds.prior.frame_offsets)
+    assert (sizes > cap).any() and any("passed through" in note for note in ds.notes())
+    torch.manual_seed(0)
+    model = build_model(replace(cfg, images=False))
+    items = [int(i) for i in np.argsort(-sizes, kind="stable")[:4]]  # the fullest frames
+    subset = torch.utils.data.Subset(ds, items)
+    subset.left_out_prior = lambda batch: ds.left_out_prior([items[i] for i in batch])  # type: ignore[attr-defined]
+    [(keys, elements)] = list(predict_elements(model, subset, batch_size=4))  # type: ignore[arg-type]
+    assert keys == [ds.keys[i] for i in items]
+    for k, i in enumerate(items):
+        frame = slice(elements.frame_offsets[k], elements.frame_offsets[k + 1])
+        unseen = slice(frame.start + cfg.num_queries, frame.stop)  # after the network's queries
+        prior = ds.prior.points[ds.prior.frame_offsets[i] : ds.prior.frame_offsets[i + 1]]
+        assert unseen.stop - unseen.start == len(prior) - cap
+        # The passed-through ones are all but the prior's `cap` nearest, whole, unflagged and at full score.
+        dist = np.linalg.norm(prior[:, 0, :, :2], axis=-1).min(-1)
+        far = np.setdiff1d(np.arange(len(prior)), np.argsort(dist, kind="stable")[:cap])
+        assert dist[far].min() >= dist[np.setdiff1d(np.arange(len(prior)), far)].max()
+        assert np.array_equal(elements.points[unseen], prior[far])
+        assert (elements.score[unseen] == 1).all() and (elements.p_change[unseen] == 0).all()
+        seen = ds[i].prior_points.numpy()
+        assert len(seen) == cap and not any(np.allclose(seen[j], prior[m]) for j in range(cap) for m in far)
+    with pytest.raises(ValueError, match="augments"):
+        FrameDataset(pairs, cfg, load_images=False, augment=(0.4, 0.0, 0.0, 0.0)).left_out_prior([0])
 
 
 def test_bad_runs_and_checkpoints_give_one_clear_line(pairs: Path, tmp_path: Path) -> None:

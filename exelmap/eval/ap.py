@@ -81,7 +81,6 @@ def _true_positives(
 
 def average_precision(
     pairs: PairDistances,
-    gt_frames: NDArray[np.int64],
     gt_select: NDArray[np.bool_],
     pred_frames: NDArray[np.int64],
     pred_select: NDArray[np.bool_],
@@ -93,7 +92,7 @@ def average_precision(
 
     Args:
         pairs: distances of the class's (gt, prediction) pairs.
-        gt_frames: `(G,)` frame of each gt (sorted); `gt_select` `(G,)` which gts take part.
+        gt_select: `(G,)` which gts take part (the gts' frames are in `pairs`).
         pred_frames: `(P,)` frame of each prediction (sorted); `pred_select` `(P,)` which take part.
         confidence: `(P,)` float32 prediction confidences.
         thresholds: distance thresholds.

@@ -181,10 +181,9 @@ class DetectionAP:
         """Per class name: `ap` (mean over the class's thresholds) and the numbers of `gt` and `predictions` taking
         part (with neither, the devkit's rule gives AP 1)."""
         out = {}
-        for kind, (gt_idx, pred_idx, gt_frames, pred_frames, pairs) in self.index.items():
+        for kind, (gt_idx, pred_idx, _, pred_frames, pairs) in self.index.items():
             ap = average_precision(
                 pairs,
-                gt_frames,
                 gt_select[gt_idx],
                 pred_frames,
                 pred_select[pred_idx],

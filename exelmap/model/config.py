@@ -67,7 +67,8 @@ class ModelConfig:
         prior_layers: layers of the stale-map Transformer encoder.
         prior_heads: heads of the stale-map encoder and of the prior cross-attentions.
         prior_frequencies: sine/cosine frequencies per coordinate (half sines, half cosines).
-        max_prior_elements: prior elements kept per frame (the nearest beyond this are dropped).
+        max_prior_elements: prior elements the network sees per frame, the nearest to the ego; prediction passes the
+            others through unjudged (`exelmap.model.train.predict_elements`).
         change_hidden: hidden width of the change heads (one per detected change, `exelmap.data.change.DETECTED`).
         dropout: dropout in attention blocks and change heads.
         loss weights: `w_cls` (focal class), `w_reg` (L1 on 90 values), `w_type` (each boundary type),

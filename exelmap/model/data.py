@@ -47,6 +47,15 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
+def nearest_prior(points: NDArray[np.float64], cap: int) -> NDArray[np.int64]:
+    """Indices, in their order, of the `cap` elements of `points` `(M, 3, P, 3)` (ego frame) whose centerline
+    comes nearest to the ego: the prior elements the network sees (all of them when there are no more)."""
+    if len(points) <= cap:
+        return np.arange(len(points))
+    dist = np.linalg.norm(points[:, 0, :, :2], axis=-1).min(-1)
+    return np.sort(np.argsort(dist, kind="stable")[:cap])
+
+
 @dataclass
 class Sample:
     """One frame for the network (tensors unbatched)."""
@@ -200,11 +209,26 @@ class FrameDataset(Dataset):
         if over.any():
             lines.append(
                 f"{int(over.sum())} of {len(sizes)} frames have more than max_prior_elements = "
-                f"{self.config.max_prior_elements} prior elements (up to {int(sizes.max())}): the nearest are kept, "
-                f"{int((sizes[over] - self.config.max_prior_elements).sum())} elements left out; raise "
-                "max_prior_elements (--set) to keep them"
+                f"{self.config.max_prior_elements} prior elements (up to {int(sizes.max())}): the network sees the "
+                f"nearest; {int((sizes[over] - self.config.max_prior_elements).sum())} farther ones are passed "
+                "through unjudged (no change flagged); raise max_prior_elements (--set) to judge them"
             )
         return lines
+
+    def left_out_prior(self, items: list[int]) -> FrameElements:
+        """The stale prior elements of dataset items `items` that the `max_prior_elements` cap keeps from the
+        network (the farthest from the ego), one frame per item: a prediction passes them through, so that no
+        element of the map is lost unseen. Without online prior changes only (prediction, validation)."""
+        if any(c > 0 for c in self.augment):
+            raise ValueError("left_out_prior is for prediction: the dataset augments its priors")
+        index, counts = [], []
+        for i in items:
+            a, b = self.prior.frame_offsets[self.frame(i)], self.prior.frame_offsets[self.frame(i) + 1]
+            out = np.ones(b - a, dtype=bool)
+            out[nearest_prior(self.prior.points[a:b], self.config.max_prior_elements)] = False
+            index.append(a + np.nonzero(out)[0])
+            counts.append(int(out.sum()))
+        return self.prior.take(np.concatenate([np.zeros(0, np.int64), *index]), np.asarray(counts, np.int64))
 
     def _check_images(self, skip_missing: bool) -> None:
         keep = []
@@ -292,9 +316,8 @@ class FrameDataset(Dataset):
         cfg = self.config
         maps = self.maps(f)
         prior_points, prior_types, prior_kind = maps.prior_points, maps.prior_types, maps.prior_kind
-        if len(prior_points) > cfg.max_prior_elements:  # keep the nearest to the ego
-            dist = np.linalg.norm(prior_points[:, 0, :, :2], axis=-1).min(-1)
-            near = np.sort(np.argsort(dist, kind="stable")[: cfg.max_prior_elements])
+        if len(prior_points) > cfg.max_prior_elements:
+            near = nearest_prior(prior_points, cfg.max_prior_elements)
             prior_points, prior_types, prior_kind = prior_points[near], prior_types[near], prior_kind[near]
         painted = maps.target_change != Change.DELETED  # the current map: what the cameras see
         ids = maps.target_ids

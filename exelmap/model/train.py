@@ -37,6 +37,7 @@ from exelmap import __version__
 from exelmap.data.outputs import check_output_folder, remove_own_temporaries, writer_lock
 from exelmap.data.predictions import FrameElements, check_predictions_out, write_predictions
 from exelmap.errors import DataError, UsageError
+from exelmap.eval.baselines import merge_frames, passthrough
 from exelmap.model.config import ModelConfig
 from exelmap.model.data import FrameDataset, collate
 from exelmap.model.losses import total_loss
@@ -532,16 +533,20 @@ def _target_to(t: Any, device: torch.device) -> Any:
 def predict_elements(
     model: ExelMap, dataset: FrameDataset, batch_size: int = 1, progress: bool = False
 ) -> Iterator[tuple[list[tuple[str, int]], FrameElements]]:
-    """Run the model over a dataset: per batch, the frame keys and the predicted elements."""
+    """Run the model over a dataset: per batch, the frame keys and the predicted elements, each frame's followed
+    by the prior elements the network did not see (beyond `max_prior_elements`), passed through unchanged."""
     device = next(model.parameters()).device
     model.eval()
     loader = DataLoader(dataset, batch_size=batch_size, collate_fn=collate)
     autocast = device.type == "cuda"
+    done = 0
     with torch.no_grad():
         for inputs, _, keys in tqdm(loader, desc="predict", unit="batch", disable=not progress):
             with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=autocast):
                 outputs = model(inputs.to(device))
-            yield keys, outputs_to_elements(full_precision(outputs[-1]))
+            unseen = passthrough(dataset.left_out_prior(list(range(done, done + len(keys)))))
+            done += len(keys)
+            yield keys, merge_frames(outputs_to_elements(full_precision(outputs[-1])), unseen)
 
 
 def predict(

@@ -8,7 +8,7 @@ SF mAcc (a), insertion and deletion mAcc (c) and updated-map crossing AP (i) aga
 prior's scores on the same val logs (`pass-through_<world>`, step 0 in the table, a dotted line in the picture).
 
     python bench/learning_bench.py [--variants queries cross_attention] [--steps 2000] [--seeds 0]
-        [--world DEMO] [--train-world MORE_DRIVES] [--set 'image_size=[192, 256]']
+        [--world DEMO] [--train-world MORE_DRIVES] [--set 'image_size=[192, 256]'] [--train-set ema_decay=0.999]
 
 The table and the picture hold every run in `--out`, so runs of separate invocations into one folder are shown
 together; `--plot-only` redraws them without training.
@@ -81,13 +81,15 @@ def main() -> None:
     )
     parser.add_argument("--out", type=Path, default=Path("learning_bench"))
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    parser.add_argument("--set", nargs="*", default=[], help="KEY=JSON overrides for every variant")
+    parser.add_argument("--set", nargs="*", default=[], help="KEY=JSON model config overrides for every variant")
+    parser.add_argument("--train-set", nargs="*", default=[], help="KEY=JSON training config overrides")
     parser.add_argument("--steps", type=int, default=DEMO_TRAINING.steps)
     parser.add_argument("--val-every", type=int, default=500)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--plot-only", action="store_true", help="draw the runs already in --out")
     args = parser.parse_args()
     extra = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+    train_extra = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.train_set)}
     train_seed = None if args.train_world is None else world_seed(args.train_world / "pairs" / "train")
     if args.train_world is not None and train_seed is None:
         parser.error(f"--train-world {args.train_world}: no pairs/train/manifest.json (a demo folder)")
@@ -104,13 +106,19 @@ def main() -> None:
             for seed in args.seeds:
                 model = replace(PRESETS["tiny"], **{**VARIANTS[variant], **extra})
                 training = replace(
-                    DEMO_TRAINING, steps=args.steps, seed=seed, val_every=args.val_every, checkpoint_every=args.steps
+                    DEMO_TRAINING,
+                    steps=args.steps,
+                    seed=seed,
+                    val_every=args.val_every,
+                    checkpoint_every=args.steps,
+                    **train_extra,
                 )
                 runs = {f"{variant}_seed{seed}": model, f"{variant}_no_images_seed{seed}": replace(model, images=False)}
                 train_pairs = (args.train_world or world) / "pairs" / "train"
                 train_side_by_side(train_pairs, args.out, runs, training, True, world / "pairs" / "val")
     curves = {run.name: validation_curve(run) for run in sorted(p.parent for p in args.out.glob("*/metrics.jsonl"))}
-    print(f"\n{date.today()}, {cpu_name()}, the runs in {args.out}, overrides {extra or 'none'}\n")
+    overrides = {**extra, **train_extra} or "none"
+    print(f"\n{date.today()}, {cpu_name()}, the runs in {args.out}, overrides {overrides}\n")
     print("| run | step | " + " | ".join(METRICS.values()) + " |")
     print("|---|---|" + "---|" * len(METRICS))
     for name, rows in curves.items():

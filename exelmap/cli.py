@@ -314,6 +314,13 @@ def train(
             help="Chance that each painted line of the prior is flipped solid <-> dashed (online marking change)."
         ),
     ] = 0.0,
+    ema_decay: Annotated[
+        float,
+        typer.Option(
+            help="Validate and write model.pt with an exponential moving average of the weights of this decay "
+            "(e.g. 0.999); 0: the raw weights."
+        ),
+    ] = 0.0,
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")
     ] = False,
@@ -344,6 +351,7 @@ def train(
         augment_fake=augment_fake,
         augment_undo=augment_undo,
         augment_flip=augment_flip,
+        ema_decay=ema_decay,
     )
     result = run(
         data,

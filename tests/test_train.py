@@ -22,7 +22,7 @@ from exelmap.cli import app
 from exelmap.data.change import DETECTED, Change
 from exelmap.data.dataset import PreparedDataset
 from exelmap.data.prepare import format_summary, prepare
-from exelmap.errors import DataError
+from exelmap.errors import DataError, UsageError
 from exelmap.model.config import PRESETS
 from exelmap.model.data import FrameDataset, collate
 from exelmap.model.losses import match, total_loss
@@ -237,6 +237,8 @@ def test_resume_after_sigkill_matches_an_uninterrupted_run(pairs: Path, tmp_path
         "2",
         "--lr",
         "1e-3",
+        "--ema-decay",
+        "0.9",  # the weights' average is part of what a resume must restore
         "--quiet",
     ]
     full = run_cli(*args, "--out", str(tmp_path / "full"))
@@ -265,7 +267,37 @@ def test_resume_after_sigkill_matches_an_uninterrupted_run(pairs: Path, tmp_path
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert (tmp_path / "full" / "metrics.jsonl").read_text() == metrics.read_text()
     checkpoint = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
-    assert checkpoint["step"] == 16 and set(checkpoint) >= {"optimizer", "scheduler", "rng", "config", "train_config"}
+    assert checkpoint["step"] == 16
+    assert set(checkpoint) >= {"optimizer", "scheduler", "rng", "config", "train_config", "ema"}
+    full_raw = torch.load(tmp_path / "full" / "checkpoints" / "last.pt", weights_only=True)["model"]
+    assert all(torch.equal(full_raw[k], checkpoint["model"][k]) for k in full_raw)
+
+
+def test_the_weights_average_is_validated_and_written_and_trains_nothing_else(pairs: Path, tmp_path: Path) -> None:
+    from exelmap.model.train import TrainConfig, _averaged, train
+
+    linear = torch.nn.Linear(2, 1)
+    average = _averaged(linear, 0.5)  # type: ignore[arg-type]
+    values = []
+    for value in (1.0, 3.0, 7.0):
+        with torch.no_grad():
+            linear.weight.fill_(value)
+        average.update_parameters(linear)
+        values.append(float(average.module.weight[0, 0].detach()))
+    # The first update copies; then decay min(0.5, (1 + n) / (10 + n)) after n updates.
+    d1, d2 = 2 / 11, 3 / 12
+    assert values == pytest.approx([1.0, 1 * d1 + 3 * (1 - d1), (1 * d1 + 3 * (1 - d1)) * d2 + 7 * (1 - d2)])
+    config = TrainConfig(steps=4, warmup_steps=1, lr=1e-3, checkpoint_every=4)
+    train(pairs, tmp_path / "plain", TINY, config, progress=False)
+    train(pairs, tmp_path / "ema", TINY, replace(config, ema_decay=0.9), progress=False)
+    plain = torch.load(tmp_path / "plain" / "checkpoints" / "last.pt", weights_only=True)["model"]
+    raw = torch.load(tmp_path / "ema" / "checkpoints" / "last.pt", weights_only=True)["model"]
+    written = torch.load(tmp_path / "ema" / "model.pt", weights_only=True)
+    assert all(torch.equal(plain[k], raw[k]) for k in plain)  # averaging changes no training step
+    assert written["ema_decay"] == 0.9
+    assert any(not torch.equal(written["model"][k], raw[k]) for k in raw if raw[k].is_floating_point())
+    with pytest.raises(UsageError, match="ema_decay"):
+        TrainConfig(steps=1, ema_decay=1.0).validate()
 
 
 def test_distributed_training_with_gloo(pairs: Path, tmp_path: Path) -> None:

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
+from torch.optim.swa_utils import AveragedModel
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
@@ -83,6 +84,9 @@ class TrainConfig:
         augment_undo: chance that each of the pairs' own changes is undone in a training sample.
         augment_flip: chance that each painted line (solid or dashed, every copy of it) of a training sample's
             prior is flipped to the other type (an online marking change).
+        ema_decay: with a value in (0, 1), validation and `model.pt` use an exponential moving average of the
+            weights (`torch.optim.swa_utils.AveragedModel`, buffers copied), its decay warmed up as
+            `min(ema_decay, (1 + n) / (10 + n))` after n updates; the raw weights train unchanged. 0: off.
     """
 
     epochs: int | None = None
@@ -104,6 +108,7 @@ class TrainConfig:
     augment_fake: float = 0.0
     augment_undo: float = 0.0
     augment_flip: float = 0.0
+    ema_decay: float = 0.0
 
     def validate(self) -> None:
         """Raise `UsageError` for settings that cannot train: give exactly one of epochs and steps, counts >= 1,
@@ -125,6 +130,8 @@ class TrainConfig:
         for name in ("augment_drop", "augment_fake", "augment_undo", "augment_flip"):
             if not 0 <= getattr(self, name) <= 1:
                 raise UsageError(f"{name} must be a chance within [0, 1], got {getattr(self, name)}")
+        if not 0 <= self.ema_decay < 1:
+            raise UsageError(f"ema_decay must be within [0, 1), got {self.ema_decay}")
 
 
 TRAIN_PRESETS: dict[str, TrainConfig] = {
@@ -404,8 +411,10 @@ def _save_checkpoint(
     scheduler: torch.optim.lr_scheduler.LRScheduler,
     state: _State,
     config: TrainConfig,
+    ema: AveragedModel | None,
 ) -> None:
-    """`checkpoints/last.pt` with every rank's random state (collective: every rank calls it)."""
+    """`checkpoints/last.pt` with every rank's random state and the weights' average (collective: every rank
+    calls it)."""
     rank, world = _world()
     states: list[Any] = [None] * world
     local = _rng_state()
@@ -415,6 +424,8 @@ def _save_checkpoint(
         states = [local]
     if rank == 0:
         extra = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), **asdict(state)}
+        if ema is not None:
+            extra["ema"] = ema.state_dict()
         save_model(path, model, {**extra, "rng": states, "train_config": asdict(config)})
     if world > 1:
         dist.barrier()
@@ -443,6 +454,7 @@ def _train(
         _warn_random_backbone(model_config)
     model = build_model(model_config, backbone_weights if fresh else None).to(device)
     optimizer = _optimizer(model, config)
+    ema = _averaged(model, config.ema_decay) if config.ema_decay else None
     per_epoch = max(1, len(epoch_order(len(dataset), 0, 0, rank, world)) // config.batch_size)
     total = config.steps if config.steps is not None else config.epochs * per_epoch
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, total, config))
@@ -452,6 +464,8 @@ def _train(
         optimizer.load_state_dict(checkpoint["optimizer"])
         scheduler.load_state_dict(checkpoint["scheduler"])
         state = _State(checkpoint["step"], checkpoint["epoch"], checkpoint["position"])
+        if ema is not None:
+            ema.load_state_dict(checkpoint["ema"])
         _set_rng_state(checkpoint["rng"][rank] if isinstance(checkpoint["rng"], list) else checkpoint["rng"])
     if rank == 0:
         _write_run_config(out, model_config, config, pairs)
@@ -461,6 +475,7 @@ def _train(
     bar = tqdm(total=total, initial=state.step, desc="train", unit="step", disable=not progress or rank != 0)
     last_loss = float("nan")
     validation: dict[str, float | None] = {}
+    used: ExelMap = ema.module if ema is not None else model  # validated and written as model.pt
     net.train()
     while state.step < total:
         order = epoch_order(len(dataset), config.seed, state.epoch, rank, world)
@@ -483,6 +498,8 @@ def _train(
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
             optimizer.step()
             scheduler.step()
+            if ema is not None:
+                ema.update_parameters(model)
             state.step += 1
             state.position += 1
             last_loss = float(loss.detach())
@@ -500,12 +517,12 @@ def _train(
             bar.update()
             bar.set_postfix(loss=f"{last_loss:.3f}", **{k: f"{v:.2f}" for k, v in terms.items()})
             if state.step % config.checkpoint_every == 0 or state.step == total:
-                _save_checkpoint(out / "checkpoints" / "last.pt", model, optimizer, scheduler, state, config)
+                _save_checkpoint(out / "checkpoints" / "last.pt", model, optimizer, scheduler, state, config, ema)
             due = (config.val_every and state.step % config.val_every == 0) or state.step == total
             if val_pairs is not None and rank == 0 and due:
                 folder = out / "validation" / f"step_{state.step}"
                 saved = _rng_state()  # validating draws from the generators (its DataLoader's seed): train on as if not
-                validation = validate(model, val_pairs, folder, image_root, config.skip_missing, scorer)
+                validation = validate(used, val_pairs, folder, image_root, config.skip_missing, scorer)
                 _set_rng_state(saved)
                 log.write({"step": state.step, **{f"val/{k}": v for k, v in validation.items()}})
                 net.train()
@@ -516,10 +533,20 @@ def _train(
             state.position = 0
     bar.close()
     if rank == 0:
-        save_model(out / "model.pt", model, {"step": state.step})
+        save_model(out / "model.pt", used, {"step": state.step, "ema_decay": config.ema_decay})
     if world > 1:
         dist.barrier()
     return TrainResult(run=out, steps=state.step, last_loss=last_loss, validation=validation)
+
+
+def _averaged(model: ExelMap, decay: float) -> AveragedModel:
+    """The exponential moving average of `model`'s parameters (`TrainConfig.ema_decay`)."""
+
+    def average(averaged: torch.Tensor, current: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+        d = torch.clamp((1 + n) / (10 + n), max=decay).to(averaged.dtype)
+        return averaged * d + current * (1 - d)
+
+    return AveragedModel(model, avg_fn=average)
 
 
 def _batches(order: list[int], batch_size: int) -> list[list[int]]:

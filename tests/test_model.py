@@ -15,8 +15,8 @@ from exelmap.data.cameras import RING_CAMERAS
 from exelmap.data.change import DETECTED
 from exelmap.errors import UsageError
 from exelmap.model.config import PRESETS, ModelConfig
-from exelmap.model.geometry import bev_cell_centers, bev_cell_targets, project_to_cameras
-from exelmap.model.losses import Target, layer_losses, match, sigmoid_focal, total_loss
+from exelmap.model.geometry import bev_cell_centers, bev_cell_elements, bev_cell_targets, project_to_cameras
+from exelmap.model.losses import Target, cell_geometry_loss, layer_losses, match, sigmoid_focal, total_loss
 from exelmap.model.network import ModelInputs, build_model, load_model, outputs_to_elements, save_model
 from exelmap.model.prior_encoder import PriorEncoder
 from tests.helpers import CALIBRATED_LOG
@@ -82,8 +82,11 @@ def check_outputs(outputs: list[dict], cfg: ModelConfig, b: int) -> None:
     }
     if cfg.selected_queries:
         assert tuple(outputs[0]["cells"].shape) == (b, cfg.bev_h * cfg.bev_w, cfg.num_classes)
+    if cfg.cell_geometry:
+        cells = (b, cfg.bev_h * cfg.bev_w, cfg.num_classes, 3, p, 3)
+        assert tuple(outputs[0]["cell_points"].shape) == cells
     for out in outputs:
-        assert {k: tuple(v.shape) for k, v in out.items() if k != "cells"} == shapes
+        assert {k: tuple(v.shape) for k, v in out.items() if k not in ("cells", "cell_points")} == shapes
         assert all(torch.isfinite(v.float()).all() for v in out.values())
     c, left, right = outputs[-1]["points"].unbind(2)
     assert torch.allclose(left + right, 2 * c, atol=1e-4)  # left = c + o, right = c − o
@@ -224,6 +227,16 @@ def test_bev_cell_targets_cover_the_elements() -> None:
     assert np.array_equal(cells[1] > 0, (np.abs(x - 3) <= 2 + 1) & (np.abs(y) <= 3 + 1))
     assert np.array_equal(cells[0] > 0, (x >= -21) & (x <= -10) & (y >= 9) & (y <= 14))
     assert bev_cell_targets(np.zeros((0, 3, 10, 3)), np.zeros(0, int), cfg).sum() == 0
+    # Which element covers each cell: a second crossing shifted 2 m along x overlaps the first; a cell covered by
+    # both belongs to the one whose centre is nearer.
+    shifted = crossing.copy()
+    shifted[..., 0] += 2.0
+    covering = bev_cell_elements(np.stack([crossing, lane, shifted]), np.array([1, 0, 1]), cfg).reshape(2, 25, 25)
+    assert np.array_equal(covering[0] >= 0, cells[0] > 0) and set(np.unique(covering[0])) == {-1, 1}
+    both = (np.abs(x - 3) <= 3) & (np.abs(x - 5) <= 3) & (np.abs(y) <= 4)
+    assert both.sum() > 0
+    assert np.array_equal(covering[1][both], np.where(np.abs(x - 3) < np.abs(x - 5), 0, 2)[both])
+    assert set(np.unique(covering[1][~both])) == {-1, 0, 2}
 
 
 def test_selected_queries_start_at_the_top_cells_and_learn() -> None:
@@ -332,10 +345,49 @@ def test_the_one_to_many_group_trains_the_selected_queries_on_every_element() ->
 def targets_with_cells(cfg: ModelConfig) -> list[Target]:
     out = []
     for t in targets():
-        painted = t.change != 2
-        cells = bev_cell_targets(t.points[painted].numpy(), t.kind[painted].numpy(), cfg)
-        out.append(replace(t, cells=torch.from_numpy(cells)))
+        painted = torch.nonzero(t.change != 2)[:, 0]
+        covering = torch.from_numpy(bev_cell_elements(t.points[painted].numpy(), t.kind[painted].numpy(), cfg))
+        elements = torch.where(covering >= 0, painted[covering.clamp(min=0)], -1)
+        out.append(replace(t, cells=(covering >= 0).float(), cell_elements=elements))
     return out
+
+
+def test_selected_queries_start_from_the_elements_regressed_at_their_cells() -> None:
+    torch.manual_seed(0)
+    cfg = replace(TINY, prior_mode="queries", num_queries=40, selected_queries=10, cell_geometry=True)
+    model = build_model(cfg)
+    outputs = model(inputs(cfg, b=2, m=3))
+    check_outputs(outputs, cfg, 2)
+    cell_points = outputs[0]["cell_points"]
+    # The regression heads start at zero, so the first layer's selected queries are elements regressed at cells
+    # of their class (class 0's five first): each equals the regressed element of some cell (clamped to the field
+    # of view as every reference is).
+    lo = torch.tensor([-cfg.fov_x, -cfg.fov_y, cfg.z_range[0]])
+    hi = torch.tensor([cfg.fov_x, cfg.fov_y, cfg.z_range[1]])
+    for b in range(2):
+        for j in range(10):
+            start = outputs[0]["points"][b, 30 + j].detach()
+            candidates = cell_points[b, :, j // 5].detach()
+            clamped = candidates[:, 0].clamp(lo, hi)
+            candidates = torch.stack(
+                [clamped, candidates[:, 1] - candidates[:, 0] + clamped, candidates[:, 2] - candidates[:, 0] + clamped],
+                1,
+            )
+            assert (candidates - start).abs().flatten(1).amax(1).min() < 1e-3
+    ts = targets_with_cells(cfg)
+    loss, terms = total_loss(outputs, ts, cfg)
+    assert terms["cell_reg"] > 0
+    loss.backward()
+    assert model.decoder.cell_reg[-1].weight.grad.abs().sum() > 0
+    # The cell term is the L1 of the covered cells' regressed elements against their covering elements.
+    perfect = cell_points.detach().clone()
+    for b, t in enumerate(ts):
+        k, cell = torch.nonzero(t.cell_elements >= 0, as_tuple=True)
+        perfect[b, cell, k] = t.points[t.cell_elements[k, cell]]
+    assert float(cell_geometry_loss(perfect, ts, cfg)) == 0
+    assert float(cell_geometry_loss(perfect + 1, ts, cfg)) == pytest.approx(cfg.w_reg * 3 * cfg.num_points * 3)
+    with pytest.raises(ValueError, match="cell_geometry needs selected_queries"):
+        replace(TINY, cell_geometry=True).validate()
 
 
 def test_prior_order_does_not_matter() -> None:

@@ -83,6 +83,15 @@ def test_dataset_samples_and_loader(pairs: Path) -> None:
     assert inputs.prior_mask.sum(1).tolist() == [len(ds[i].prior_points) for i in range(3)]
     maps_only = FrameDataset(pairs, TINY, load_images=False)
     assert maps_only[0].images is None and len(maps_only) == 64
+    # With selected queries: the cells the current map covers, and which of its elements covers each.
+    selecting = replace(TINY, prior_mode="queries", num_queries=40, selected_queries=10, cell_geometry=True)
+    for sample in FrameDataset(pairs, selecting, load_images=False):
+        t = sample.target
+        covered = t.cell_elements >= 0
+        assert torch.equal(covered, t.cells > 0) and covered.any()
+        k, cell = torch.nonzero(covered, as_tuple=True)
+        element = t.cell_elements[k, cell]
+        assert torch.equal(t.kind[element], k) and not (t.change[element] == Change.DELETED).any()
 
 
 def test_online_prior_changes_keep_prior_and_target_consistent(pairs: Path) -> None:

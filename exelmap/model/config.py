@@ -52,6 +52,11 @@ class ModelConfig:
             current map's elements each repeated `aux_repeat` times (class, geometry and type losses, `w_aux`).
             It trains the path by which selected queries find elements that the prior lacks (insertions) on every
             element of every frame, not only on the few inserted ones. Not made at inference. 0: off.
+        cell_geometry: with `selected_queries`, a per-cell head also regresses, for each class, the whole element
+            (centerline and half-width offset, metres from the cell's centre) that covers the cell, trained by L1
+            against that element (`w_reg`), and the selected queries start from the regressed elements of their
+            cells (detached), as two-stage Deformable DETR's queries start from the encoder's proposal boxes.
+            False: from one learned reference shape moved to the cell.
         lane_ref_points: reference points per boundary for lane attention.
         lane_points_per_ref: sampling points per reference point and head (LaneSegNet: 16 refs × 2 = 32).
         num_points: points per polyline.
@@ -99,6 +104,7 @@ class ModelConfig:
     num_queries: int = 200
     selected_queries: int = 0
     aux_repeat: int = 0
+    cell_geometry: bool = False
     lane_ref_points: int = 8
     lane_points_per_ref: int = 2
     num_points: int = 10
@@ -151,6 +157,8 @@ class ModelConfig:
             raise ValueError(f"selected_queries must be a multiple of num_classes, got {self.selected_queries}")
         if self.aux_repeat < 0 or (self.aux_repeat and not self.selected_queries):
             raise ValueError(f"aux_repeat must be >= 0 and needs selected_queries, got {self.aux_repeat}")
+        if self.cell_geometry and not self.selected_queries:
+            raise ValueError("cell_geometry needs selected_queries")
         free = self.num_queries - self.selected_queries
         if free < 0:
             raise ValueError("selected_queries must be <= num_queries")

@@ -30,7 +30,7 @@ from exelmap.data.predictions import FrameElements, frame_elements_from_lists
 from exelmap.errors import DataError, UsageError
 from exelmap.model.augment import FlipGroup, FrameMaps, augment_frame
 from exelmap.model.config import ModelConfig
-from exelmap.model.geometry import bev_cell_targets
+from exelmap.model.geometry import bev_cell_elements
 from exelmap.model.losses import Target
 from exelmap.model.network import ModelInputs
 from exelmap.synth.changes import log_rng, polygon_crossing
@@ -328,15 +328,20 @@ class FrameDataset(Dataset):
             for s in successors.get(e, ()):
                 if s in position:
                     topology[a, position[s]] = 1
+        cells = cell_elements = None
+        if cfg.selected_queries:
+            covering = bev_cell_elements(maps.target_points[painted], maps.target_kind[painted], cfg)
+            index = np.nonzero(painted)[0]  # painted element → its index in the target
+            cells = torch.from_numpy((covering >= 0).astype(np.float32))
+            cell_elements = torch.from_numpy(np.where(covering >= 0, index[covering.clip(0)] if len(index) else 0, -1))
         target = Target(
             points=torch.from_numpy(maps.target_points.astype(np.float32)),
             kind=torch.from_numpy(maps.target_kind.astype(np.int64)),
             types=torch.from_numpy(maps.target_types),
             change=torch.from_numpy(maps.target_change),
             topology=torch.from_numpy(topology),
-            cells=None
-            if cfg.selected_queries == 0
-            else torch.from_numpy(bev_cell_targets(maps.target_points[painted], maps.target_kind[painted], cfg)),
+            cells=cells,
+            cell_elements=cell_elements,
         )
         source = int(self.image_frame[f])
         cams = self.cameras[source]

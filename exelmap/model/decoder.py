@@ -14,8 +14,10 @@ the stale map (with `double_cross_attention`); feed-forward. After each layer th
 
 With `selected_queries` (two-stage query selection), a per-cell class head scores the BEV; the last queries start
 at the top cells of each class (the learned reference shape moved there) and add the cell's feature to their
-content. With `prior_mode = "queries"` the prior elements instead initialise the first decoder queries (content
-from their tokens, reference centerline and offset from their geometry), as Mind-the-Map / M3TR do; the first
+content; with `cell_geometry` they start instead from the element that a per-cell head regresses for their
+class at their cell (its outputs are `cell_points`). With `prior_mode = "queries"` the prior elements instead
+initialise the first decoder queries (content from their tokens, reference centerline and offset from their
+geometry), as Mind-the-Map / M3TR do; the first
 `max_prior_elements` slots without a prior element are padding (masked in self-attention, class logits −10⁴).
 With `aux_repeat`, training also decodes the one-to-many group of selected queries (`ModelConfig.aux_repeat`),
 apart from the main queries; its outputs are the `aux_*` keys (class, geometry and types only).
@@ -129,6 +131,10 @@ class MapDecoder(nn.Module):
             self.cell_cls = nn.Linear(d, config.num_classes)
             self.cell_content = nn.Linear(d, d)
             nn.init.constant_(self.cell_cls.bias, -4.6)
+        if config.cell_geometry:
+            self.cell_reg = nn.Sequential(
+                nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, config.num_classes * 2 * p * 3)
+            )
 
     def forward(
         self,
@@ -150,7 +156,9 @@ class MapDecoder(nn.Module):
             One dict per layer: `logits (B, Q, C)`, `points (B, Q, 3, P, 3)` (centerline, left, right; metres),
             `types (B, Q, 2, T)`, `topology (B, Q, Q)`, `change (B, Q, len(DETECTED))`, `valid (B, Q)` (false for
             the padding slots, which are never matched to a target); with
-            `selected_queries` the first also holds the BEV cell logits `cells (B, bev_h · bev_w, C)`.
+            `selected_queries` the first also holds the BEV cell logits `cells (B, bev_h · bev_w, C)`, and with
+            `cell_geometry` the elements regressed at the cells, `cell_points (B, bev_h · bev_w, C, 3, P, 3)`
+            (centerline, left, right; metres).
         """
         cfg = self.config
         b = bev.shape[0]
@@ -159,10 +167,12 @@ class MapDecoder(nn.Module):
         x, pos = embed.split(cfg.dim, -1)
         center = self.init_ref(pos).sigmoid().view(b, -1, cfg.num_points, 3)  # normalised centerline
         offset = torch.zeros_like(center)
-        cells = aux = None
+        cells = aux = cell_points = None
         cross = prior if cfg.prior_mode == "cross_attention" and cfg.double_cross_attention else None
         if cfg.selected_queries:
             cells = self.cell_cls(bev)
+            if cfg.cell_geometry:
+                cell_points = self._cell_points(bev)
             s = cfg.selected_queries
             if self.training and cfg.aux_repeat:
                 # The one-to-many group: the selected queries, `aux_repeat` times, at the top cells of each class
@@ -172,8 +182,9 @@ class MapDecoder(nn.Module):
                     reps = (1, cfg.aux_repeat) + (1,) * (t.dim() - 2)
                     return torch.cat([part.repeat(reps) for part in t[:, -s:].chunk(cfg.num_classes, 1)], 1)
 
-                aux_x, aux_center = self._selected_queries(bev, cells, None, repeated(x), repeated(center))
-                aux_offset = torch.zeros_like(aux_center)
+                aux_x, aux_center, aux_offset = self._selected_queries(
+                    bev, cells, cell_points, None, repeated(x), repeated(center)
+                )
                 aux = self._decode(aux_x, repeated(pos), aux_center, aux_offset, bev_map, cross, None, True)
             covered = None
             if cfg.prior_mode == "queries" and prior_points is not None and prior_points.shape[1]:
@@ -181,8 +192,9 @@ class MapDecoder(nn.Module):
                     [cells_covered(prior_points, prior_mask & (prior_kind == k), cfg) for k in range(cfg.num_classes)],
                     -1,
                 )
-            xs, centers = self._selected_queries(bev, cells, covered, x[:, -s:], center[:, -s:])
+            xs, centers, offsets = self._selected_queries(bev, cells, cell_points, covered, x[:, -s:], center[:, -s:])
             x, center = torch.cat([x[:, :-s], xs], 1), torch.cat([center[:, :-s], centers], 1)
+            offset = torch.cat([offset[:, :-s], offsets], 1)
         if cfg.prior_mode == "queries" and prior is not None:
             x, pos, center, offset = self._prior_queries(prior, prior_points, prior_mask, x, pos, center, offset)
         padding = None  # prior slots without a prior element: not queries (no attention, never a detection)
@@ -193,6 +205,8 @@ class MapDecoder(nn.Module):
         outputs = self._decode(x, pos, center, offset, bev_map, cross, padding, False)
         if cells is not None:
             outputs[0]["cells"] = cells
+        if cell_points is not None:
+            outputs[0]["cell_points"] = cell_points
         for out, aux_out in zip(outputs, aux or [], strict=False):
             out |= {f"aux_{k}": v for k, v in aux_out.items()}
         return outputs
@@ -235,12 +249,30 @@ class MapDecoder(nn.Module):
             offset = offset.detach()
         return outputs
 
+    def _cell_points(self, bev: Tensor) -> Tensor:
+        """`(B, HW, C, 3, P, 3)` the element regressed at each cell for each class (centerline, left, right)."""
+        cfg = self.config
+        b, hw = bev.shape[:2]
+        reg = self.cell_reg(bev).view(b, hw, cfg.num_classes, 2, cfg.num_points, 3)
+        xy = bev_cell_centers(cfg, bev.device)
+        origin = torch.cat([xy, torch.zeros_like(xy[:, :1])], -1)[None, :, None, None]  # (1, HW, 1, 1, 3)
+        c, o = origin + reg[:, :, :, 0], reg[:, :, :, 1]
+        return torch.stack([c, c + o, c - o], 3)
+
     def _selected_queries(
-        self, bev: Tensor, cells: Tensor, covered: Tensor | None, x: Tensor, center: Tensor
-    ) -> tuple[Tensor, Tensor]:
-        """Selected queries `x` `(B, S, D)` (S / C per class, class 0's first) and their learned reference shapes
-        `center` `(B, S, P, 3)` moved to the top-scoring cells of each class (see module doc); cells `covered`
-        `(B, HW, C)` by a prior element of the class (which has its own query) are not chosen."""
+        self,
+        bev: Tensor,
+        cells: Tensor,
+        cell_points: Tensor | None,
+        covered: Tensor | None,
+        x: Tensor,
+        center: Tensor,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Selected queries `x` `(B, S, D)` (S / C per class, class 0's first) at the top-scoring cells of each
+        class, and their references: `center` `(B, S, P, 3)` (normalised) and offset (metres), either the learned
+        reference shapes `center` moved to the cells, offset 0, or with `cell_points` the elements regressed there
+        (see module doc); cells `covered` `(B, HW, C)` by a prior element of the class (which has its own query)
+        are not chosen."""
         cfg = self.config
         s = x.shape[1]
         score = cells.detach()
@@ -249,11 +281,16 @@ class MapDecoder(nn.Module):
         top = score.topk(s // cfg.num_classes, dim=1).indices  # (B, S / C, C)
         index = top.transpose(1, 2).flatten(1)  # (B, S): class 0's cells, then class 1's, ...
         feature = torch.gather(bev, 1, index[..., None].expand(-1, -1, bev.shape[-1]))
+        x = x + self.cell_content(feature)
+        if cell_points is not None:
+            k = torch.arange(cfg.num_classes, device=bev.device).repeat_interleave(s // cfg.num_classes)
+            chosen = cell_points.detach()[torch.arange(len(index), device=bev.device)[:, None], index, k]
+            return x, normalize(chosen[:, :, 0], cfg).clamp(0, 1), (chosen[:, :, 1] - chosen[:, :, 2]) / 2
         xy = bev_cell_centers(cfg, bev.device)[index]  # (B, S, 2) metres
         cell = normalize(torch.cat([xy, torch.zeros_like(xy[..., :1])], -1), cfg)[..., :2]
         xy_moved = center[..., :2] - center[..., :2].mean(2, keepdim=True) + cell[:, :, None]
         moved = torch.cat([xy_moved, center[..., 2:]], -1)
-        return x + self.cell_content(feature), moved.clamp(0, 1)
+        return x, moved.clamp(0, 1), torch.zeros_like(moved)
 
     def _boundary_refs(self, center: Tensor, offset: Tensor) -> Tensor:
         """`(B, Q, 2R, 2)` BEV reference locations on the left and right boundaries."""

@@ -53,20 +53,31 @@ def bev_cell_centers(config: ModelConfig, device: torch.device | None = None) ->
     return torch.stack([gx, gy], -1).reshape(-1, 2)
 
 
-def bev_cell_targets(
+def bev_cell_elements(
     points: NDArray[np.floating], kind: NDArray[np.integer], config: ModelConfig
-) -> NDArray[np.float32]:
-    """`(num_classes, bev_h · bev_w)` 0/1: the cells (row-major, as `bev_cell_centers`) each class's elements
-    cover, from `(T, 3, P, 3)` ego-frame elements (centerline, left, right) and their `(T,)` classes."""
-    out = np.zeros((config.num_classes, config.bev_h * config.bev_w), np.float32)
+) -> NDArray[np.int64]:
+    """`(num_classes, bev_h · bev_w)`: per class and cell (row-major, as `bev_cell_centers`), the index of the
+    element of `(T, 3, P, 3)` ego-frame elements (centerline, left, right) of `(T,)` classes that covers the cell,
+    -1 where none does; of several, the one whose centerline's mean point is nearest the cell's centre."""
+    out = np.full((config.num_classes, config.bev_h * config.bev_w), -1, np.int64)
     if len(points) == 0:
         return out
+    points = np.asarray(points, np.float64)
     centers = bev_cell_centers(config).numpy().astype(np.float64)
     hx, hy = config.fov_x / config.bev_h, config.fov_y / config.bev_w
     cells = shapely.box(centers[:, 0] - hx, centers[:, 1] - hy, centers[:, 0] + hx, centers[:, 1] + hy)
-    element, cell = shapely.STRtree(cells).query(outlines(points.astype(np.float64)), predicate="intersects")
-    out[np.asarray(kind)[element], cell] = 1
+    element, cell = shapely.STRtree(cells).query(outlines(points), predicate="intersects")
+    distance = np.linalg.norm(points[element, 0, :, :2].mean(1) - centers[cell], axis=1)
+    order = np.argsort(-distance, kind="stable")  # the nearest written last
+    out[np.asarray(kind)[element[order]], cell[order]] = element[order]
     return out
+
+
+def bev_cell_targets(
+    points: NDArray[np.floating], kind: NDArray[np.integer], config: ModelConfig
+) -> NDArray[np.float32]:
+    """`(num_classes, bev_h · bev_w)` 0/1: the cells each class's elements cover (`bev_cell_elements`)."""
+    return (bev_cell_elements(points, kind, config) >= 0).astype(np.float32)
 
 
 def cells_covered(points: Tensor, mask: Tensor, config: ModelConfig) -> Tensor:

@@ -50,6 +50,8 @@ class Target:
         topology: `(T, T)` float successor adjacency (`[i, j] = 1`: j succeeds i), or None.
         cells: `(num_classes, bev_h · bev_w)` 0/1 BEV cells covered by the current map's elements (the deleted
             ones are not painted), for models with `selected_queries`; else None.
+        cell_elements: `(num_classes, bev_h · bev_w)` long: the index into `points` of the current map's element
+            that covers each cell (`exelmap.model.geometry.bev_cell_elements`), -1 where none; with `cells`.
     """
 
     points: Tensor
@@ -58,6 +60,7 @@ class Target:
     change: Tensor
     topology: Tensor | None = None
     cells: Tensor | None = None
+    cell_elements: Tensor | None = None
 
 
 def sigmoid_focal(logits: Tensor, targets: Tensor, alpha: float, gamma: float) -> Tensor:
@@ -161,6 +164,10 @@ def total_loss(
         bev = bev_loss(outputs[0]["cells"], targets, config)
         total = total + bev
         logged["bev"] = float(bev.detach())
+    if "cell_points" in outputs[0]:
+        cell_reg = cell_geometry_loss(outputs[0]["cell_points"], targets, config)
+        total = total + cell_reg
+        logged["cell_reg"] = float(cell_reg.detach())
     if "aux_logits" in outputs[0]:
         repeated = [_repeated(t, config.aux_repeat) for t in targets]
         aux = [
@@ -190,3 +197,17 @@ def bev_loss(cells: Tensor, targets: list[Target], config: ModelConfig) -> Tenso
     truth = torch.stack([t.cells for t in targets]).transpose(1, 2).to(cells)
     focal = sigmoid_focal(cells, truth, config.focal_alpha, config.focal_gamma).sum()
     return config.w_bev * focal / truth.sum().clamp(min=1)
+
+
+def cell_geometry_loss(points: Tensor, targets: list[Target], config: ModelConfig) -> Tensor:
+    """L1 of the `(B, bev_h · bev_w, C, 3, P, 3)` elements regressed at each cell for each class against the
+    current map's element covering the cell (`Target.cell_elements`), weighed as the decoder's geometry
+    (`w_reg` per coordinate) and averaged over the covered (cell, class) pairs."""
+    if any(t.cell_elements is None for t in targets):
+        raise ValueError("targets lack BEV cells: build samples with the model config that has selected_queries")
+    total, count = points.sum() * 0, 0
+    for i, t in enumerate(targets):
+        k, cell = torch.nonzero(t.cell_elements >= 0, as_tuple=True)
+        total = total + (points[i, cell, k] - t.points[t.cell_elements[k, cell]].to(points)).abs().sum()
+        count += len(k)
+    return config.w_reg * total / max(1, count)

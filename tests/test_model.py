@@ -15,6 +15,7 @@ from exelmap.data.cameras import RING_CAMERAS
 from exelmap.data.change import DETECTED
 from exelmap.errors import UsageError
 from exelmap.model.config import PRESETS, ModelConfig
+from exelmap.model.decoder import distinct_top
 from exelmap.model.geometry import bev_cell_centers, bev_cell_elements, bev_cell_targets, project_to_cameras
 from exelmap.model.losses import Target, cell_geometry_loss, layer_losses, match, sigmoid_focal, total_loss
 from exelmap.model.network import ModelInputs, build_model, load_model, outputs_to_elements, save_model
@@ -388,6 +389,24 @@ def test_selected_queries_start_from_the_elements_regressed_at_their_cells() -> 
     assert float(cell_geometry_loss(perfect + 1, ts, cfg)) == pytest.approx(cfg.w_reg * 3 * cfg.num_points * 3)
     with pytest.raises(ValueError, match="cell_geometry needs selected_queries"):
         replace(TINY, cell_geometry=True).validate()
+    with pytest.raises(ValueError, match="cell_nms_m"):
+        replace(cfg, cell_geometry=False, cell_nms_m=2.0).validate()
+    # With suppression, the selected queries of a class start from elements whose centres lie apart.
+    model = build_model(replace(cfg, cell_nms_m=2.0))
+    with torch.no_grad():
+        start = model(inputs(cfg, b=2, m=3))[0]["points"][:, 30:, 0, :, :2].mean(2)  # (B, 10, 2)
+    for k in range(2):
+        part = start[:, 5 * k : 5 * (k + 1)]
+        apart = (part[:, :, None] - part[:, None]).norm(dim=-1) + 100 * torch.eye(5)
+        assert float(apart.min()) >= 2.0 - 1e-3
+
+
+def test_distinct_top_cells_suppress_their_neighbours() -> None:
+    score = torch.tensor([5.0, 4, 3, 2, 1, float("-inf")])[None, :, None]
+    centres = torch.tensor([[0.0, 0], [0.5, 0], [10, 0], [10.2, 0], [20, 0], [40, 0]])[None, :, None]
+    assert distinct_top(score, centres, 3, 2.0)[0, :, 0].tolist() == [0, 2, 4]
+    assert distinct_top(score, centres, 6, 2.0)[0, :, 0].tolist() == [0, 2, 4, 1, 3, 5]
+    assert distinct_top(score, centres, 3, 0.1)[0, :, 0].tolist() == [0, 1, 2]  # nothing near: the plain top
 
 
 def test_prior_order_does_not_matter() -> None:

@@ -57,6 +57,10 @@ class ModelConfig:
             against that element (`w_reg`), and the selected queries start from the regressed elements of their
             cells (detached), as two-stage Deformable DETR's queries start from the encoder's proposal boxes.
             False: from one learned reference shape moved to the cell.
+        cell_nms_m: with `cell_geometry`, the selected cells of a class are taken greedily by score, each at
+            least this many metres from those before it, measured between their regressed elements' centres
+            (non-maximum suppression, so that one element does not take several selected queries). 0: the plain
+            top cells.
         lane_ref_points: reference points per boundary for lane attention.
         lane_points_per_ref: sampling points per reference point and head (LaneSegNet: 16 refs × 2 = 32).
         num_points: points per polyline.
@@ -105,6 +109,7 @@ class ModelConfig:
     selected_queries: int = 0
     aux_repeat: int = 0
     cell_geometry: bool = False
+    cell_nms_m: float = 0.0
     lane_ref_points: int = 8
     lane_points_per_ref: int = 2
     num_points: int = 10
@@ -159,6 +164,8 @@ class ModelConfig:
             raise ValueError(f"aux_repeat must be >= 0 and needs selected_queries, got {self.aux_repeat}")
         if self.cell_geometry and not self.selected_queries:
             raise ValueError("cell_geometry needs selected_queries")
+        if self.cell_nms_m < 0 or (self.cell_nms_m and not self.cell_geometry):
+            raise ValueError(f"cell_nms_m must be >= 0 and needs cell_geometry, got {self.cell_nms_m}")
         free = self.num_queries - self.selected_queries
         if free < 0:
             raise ValueError("selected_queries must be <= num_queries")

@@ -15,7 +15,8 @@ the stale map (with `double_cross_attention`); feed-forward. After each layer th
 With `selected_queries` (two-stage query selection), a per-cell class head scores the BEV; the last queries start
 at the top cells of each class (the learned reference shape moved there) and add the cell's feature to their
 content; with `cell_geometry` they start instead from the element that a per-cell head regresses for their
-class at their cell (its outputs are `cell_points`). With `prior_mode = "queries"` the prior elements instead
+class at their cell (its outputs are `cell_points`), and with `cell_nms_m` the cells of a class are taken so that
+their elements' centres lie apart (non-maximum suppression). With `prior_mode = "queries"` the prior elements instead
 initialise the first decoder queries (content from their tokens, reference centerline and offset from their
 geometry), as Mind-the-Map / M3TR do; the first
 `max_prior_elements` slots without a prior element are padding (masked in self-attention, class logits −10⁴).
@@ -47,6 +48,27 @@ def resample_polyline(points: Tensor, n: int) -> Tensor:
     lo = t.floor().long().clamp(max=p - 2)
     frac = (t - lo)[:, None]
     return points[..., lo, :] * (1 - frac) + points[..., lo + 1, :] * frac
+
+
+def distinct_top(score: Tensor, centres: Tensor, k: int, radius: float) -> Tensor:
+    """`(B, k, C)` indices of `k` cells per class, greedily the best-scoring `score` `(B, HW, C)` whose element
+    centre `centres` `(B, HW, C, 2)` (metres) lies at least `radius` from every one taken before (non-maximum
+    suppression); once none is left so far away, the best of the rest. Cells scored -inf come last."""
+    b, hw, c = score.shape
+    flat = score.transpose(1, 2).reshape(b * c, hw).clamp(min=-1e9)  # -inf cells last, yet before taken ones
+    xy = centres.transpose(1, 2).reshape(b * c, hw, 2)
+    rows = torch.arange(b * c, device=score.device)
+    near = torch.zeros_like(flat, dtype=torch.bool)
+    taken = torch.zeros_like(near)
+    picks = []
+    for _ in range(k):
+        # Below every cell not near a taken one, above the -inf ones; taken cells never again.
+        ranked = torch.where(near, flat - 1e6, flat).masked_fill(taken, float("-inf"))
+        pick = ranked.argmax(1)
+        picks.append(pick)
+        taken[rows, pick] = True
+        near |= (xy - xy[rows, pick][:, None]).norm(dim=-1) < radius
+    return torch.stack(picks, 1).view(b, c, k).transpose(1, 2)
 
 
 class ChangeHead(nn.Sequential):
@@ -253,7 +275,8 @@ class MapDecoder(nn.Module):
         """`(B, HW, C, 3, P, 3)` the element regressed at each cell for each class (centerline, left, right)."""
         cfg = self.config
         b, hw = bev.shape[:2]
-        reg = self.cell_reg(bev).view(b, hw, cfg.num_classes, 2, cfg.num_points, 3)
+        # A readout of the BEV: its loss does not reach the features the change heads share.
+        reg = self.cell_reg(bev.detach()).view(b, hw, cfg.num_classes, 2, cfg.num_points, 3)
         xy = bev_cell_centers(cfg, bev.device)
         origin = torch.cat([xy, torch.zeros_like(xy[:, :1])], -1)[None, :, None, None]  # (1, HW, 1, 1, 3)
         c, o = origin + reg[:, :, :, 0], reg[:, :, :, 1]
@@ -278,7 +301,11 @@ class MapDecoder(nn.Module):
         score = cells.detach()
         if covered is not None:
             score = score.masked_fill(covered, float("-inf"))
-        top = score.topk(s // cfg.num_classes, dim=1).indices  # (B, S / C, C)
+        if cell_points is not None and cfg.cell_nms_m > 0:
+            centres = cell_points.detach()[:, :, :, 0, :, :2].mean(3)  # (B, HW, C, 2) regressed centres
+            top = distinct_top(score, centres, s // cfg.num_classes, cfg.cell_nms_m)
+        else:
+            top = score.topk(s // cfg.num_classes, dim=1).indices  # (B, S / C, C)
         index = top.transpose(1, 2).flatten(1)  # (B, S): class 0's cells, then class 1's, ...
         feature = torch.gather(bev, 1, index[..., None].expand(-1, -1, bev.shape[-1]))
         x = x + self.cell_content(feature)

@@ -14,9 +14,9 @@ from typer.testing import CliRunner
 from exelmap.cli import app
 from exelmap.data.change import CHANGE_TYPES, Change
 from exelmap.data.elements import LANE, PED_CROSSING
-from exelmap.data.predictions import FrameElements, probabilities, read_predictions, write_predictions
+from exelmap.data.predictions import FrameElements, passthrough, probabilities, read_predictions, write_predictions
 from exelmap.errors import DataError
-from exelmap.eval.baselines import diff_against_prior, passthrough
+from exelmap.eval.baselines import diff_against_prior
 from exelmap.eval.evaluate import evaluate, read_report
 from exelmap.eval.evaluate import pick as lookup
 from exelmap.eval.strategies import EvalConfig, ReportRow, accuracies, all_strategies

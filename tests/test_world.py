@@ -18,9 +18,8 @@ from typer.testing import CliRunner
 from exelmap.cli import app
 from exelmap.data.dataset import PairsDataset, load_pairs
 from exelmap.data.poses import read_poses
-from exelmap.data.predictions import write_predictions
+from exelmap.data.predictions import passthrough, write_predictions
 from exelmap.data.prepare import prepare
-from exelmap.eval.baselines import passthrough
 from exelmap.eval.evaluate import pick, read_report
 from exelmap.world.town import WorldConfig, generate_log, twin_log_id
 from exelmap.world.twins import twin_accuracy, twin_rows

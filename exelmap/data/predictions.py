@@ -10,7 +10,7 @@ of the pairs without a row has no predictions (reported).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -121,6 +121,20 @@ def probabilities(n: int, **p: NDArray | float) -> NDArray[np.float32]:
     for name, values in p.items():
         out[:, PROB_FIELDS.index(name)] = values
     return out
+
+
+def passthrough(prior: FrameElements) -> FrameElements:
+    """Elements as a prediction that judges nothing: score 1, no change flagged (the pass-through baseline of
+    `exelmap.eval.baselines`, and the prior elements a network did not see)."""
+    n = len(prior)
+    return replace(prior, score=np.ones(n, np.float32), p_change=probabilities(n), changed_sides=np.zeros(n, np.int8))
+
+
+def merge_frames(a: FrameElements, b: FrameElements) -> FrameElements:
+    """Per frame, the elements of `a` followed by those of `b` (same frames)."""
+    frame = np.concatenate([a.frame_index(), b.frame_index()])
+    both = FrameElements.concatenate_frames([a, b])
+    return both.take(np.argsort(frame, kind="stable"), np.bincount(frame, minlength=a.num_frames))
 
 
 def outlines(points: NDArray[np.float64]) -> NDArray[np.object_]:

@@ -1,6 +1,7 @@
 """Baselines that show what a model adds: the pass-through prior, and post-hoc diffing against the prior.
 
-- Pass-through: the stale prior is the prediction (score 1), no change flagged. It scores the prior map itself.
+- Pass-through (`exelmap.data.predictions.passthrough`): the stale prior is the prediction (score 1), no change
+  flagged. It scores the prior map itself.
 - Diff against the prior (`evaluate --diff-prior`): a prior-less prediction (a plain online mapper) is turned into a
   change map after the fact. Per frame and class, predictions with score ≥ `min_score` are matched one-to-one to the
   prior elements by the Hungarian algorithm on the lane-segment distance (crossings: Chamfer), the prior playing
@@ -20,17 +21,18 @@ from scipy.optimize import linear_sum_assignment
 
 from exelmap.data.dataset import load_pairs
 from exelmap.data.elements import LANE, PED_CROSSING
-from exelmap.data.predictions import FrameElements, check_predictions_out, probabilities, write_predictions
+from exelmap.data.predictions import (
+    FrameElements,
+    check_predictions_out,
+    merge_frames,
+    passthrough,
+    probabilities,
+    write_predictions,
+)
 from exelmap.eval.distance import FAR, pair_distances
 
 MATCH_M = {LANE: 2.0, PED_CROSSING: 1.0}
 MIN_SCORE = 0.3
-
-
-def passthrough(prior: FrameElements) -> FrameElements:
-    """The prior as the prediction: score 1, no change flagged."""
-    n = len(prior)
-    return replace(prior, score=np.ones(n, np.float32), p_change=probabilities(n), changed_sides=np.zeros(n, np.int8))
 
 
 def diff_against_prior(pred: FrameElements, prior: FrameElements, min_score: float = MIN_SCORE) -> FrameElements:
@@ -77,13 +79,6 @@ def diff_against_prior(pred: FrameElements, prior: FrameElements, min_score: flo
     n = len(extra)
     extra = replace(extra, score=np.ones(n, np.float32), p_change=probabilities(n, p_delete=1.0))
     return merge_frames(flagged, extra)
-
-
-def merge_frames(a: FrameElements, b: FrameElements) -> FrameElements:
-    """Per frame, the elements of `a` followed by those of `b` (same frames)."""
-    frame = np.concatenate([a.frame_index(), b.frame_index()])
-    both = FrameElements.concatenate_frames([a, b])
-    return both.take(np.argsort(frame, kind="stable"), np.bincount(frame, minlength=a.num_frames))
 
 
 def write_passthrough(pairs: Path, out: Path) -> int:

@@ -36,9 +36,8 @@ from tqdm import tqdm
 
 from exelmap import __version__
 from exelmap.data.outputs import check_output_folder, remove_own_temporaries, writer_lock
-from exelmap.data.predictions import FrameElements, check_predictions_out, write_predictions
+from exelmap.data.predictions import FrameElements, check_predictions_out, merge_frames, passthrough, write_predictions
 from exelmap.errors import DataError, UsageError
-from exelmap.eval.baselines import merge_frames, passthrough
 from exelmap.model.config import ModelConfig
 from exelmap.model.data import FrameDataset, collate
 from exelmap.model.losses import total_loss

@@ -223,7 +223,8 @@ class FrameDataset(Dataset):
             raise ValueError("left_out_prior is for prediction: the dataset augments its priors")
         index, counts = [], []
         for i in items:
-            a, b = self.prior.frame_offsets[self.frame(i)], self.prior.frame_offsets[self.frame(i) + 1]
+            f = self.frame(i)
+            a, b = self.prior.frame_offsets[f], self.prior.frame_offsets[f + 1]
             out = np.ones(b - a, dtype=bool)
             out[nearest_prior(self.prior.points[a:b], self.config.max_prior_elements)] = False
             index.append(a + np.nonzero(out)[0])
@@ -316,9 +317,8 @@ class FrameDataset(Dataset):
         cfg = self.config
         maps = self.maps(f)
         prior_points, prior_types, prior_kind = maps.prior_points, maps.prior_types, maps.prior_kind
-        if len(prior_points) > cfg.max_prior_elements:
-            near = nearest_prior(prior_points, cfg.max_prior_elements)
-            prior_points, prior_types, prior_kind = prior_points[near], prior_types[near], prior_kind[near]
+        near = nearest_prior(prior_points, cfg.max_prior_elements)
+        prior_points, prior_types, prior_kind = prior_points[near], prior_types[near], prior_kind[near]
         painted = maps.target_change != Change.DELETED  # the current map: what the cameras see
         ids = maps.target_ids
         successors = self.successors[f]

@@ -7,7 +7,7 @@ camera branch (`images=False`). Both are validated on the world's held-out val l
 SF mAcc (a), insertion and deletion mAcc (c) and updated-map crossing AP (i) against step, with the pass-through
 prior's scores on the same val logs (`pass-through_<world>`, step 0 in the table, a dotted line in the picture).
 
-    python bench/learning_bench.py [--variants queries cross_attention] [--steps 2000] [--seeds 0]
+    python bench/learning_bench.py [--variants queries cells cross_attention] [--steps 2000] [--seeds 0]
         [--world DEMO] [--train-world MORE_DRIVES] [--set 'image_size=[192, 256]'] [--train-set ema_decay=0.999]
 
 The table and the picture hold every run in `--out`, so runs of separate invocations into one folder are shown
@@ -36,6 +36,8 @@ from exelmap.world.demo import DEMO_MODEL_OVERRIDES, DEMO_TRAINING, run_demo, tr
 
 VARIANTS: dict[str, dict[str, object]] = {
     "queries": dict(DEMO_MODEL_OVERRIDES),
+    # the selected queries start from the element a per-cell head regresses, cells taken apart by 2 m suppression
+    "cells": {**DEMO_MODEL_OVERRIDES, "cell_geometry": True, "cell_nms_m": 2.0},
     "cross_attention": {**DEMO_MODEL_OVERRIDES, "prior_mode": "cross_attention"},  # ExelMap's own design
 }
 METRICS = {

@@ -54,9 +54,8 @@ class ModelConfig:
             element of every frame, not only on the few inserted ones. Not made at inference. 0: off.
         cell_geometry: with `selected_queries`, a per-cell head also regresses, for each class, the whole element
             (centerline and half-width offset, metres from the cell's centre) that covers the cell, trained by L1
-            against that element (`w_reg`; the loss also trains the BEV features), and the selected queries start
-            from the regressed elements of their cells (detached), as two-stage Deformable DETR's queries start
-            from the encoder's proposal boxes.
+            against that element (`w_reg`), and the selected queries start from the regressed elements of their
+            cells (detached), as two-stage Deformable DETR's queries start from the encoder's proposal boxes.
             False: from one learned reference shape moved to the cell.
         cell_nms_m: with `cell_geometry`, the selected cells of a class are taken greedily by score, each at
             least this many metres from those before it, measured between their regressed elements' centres

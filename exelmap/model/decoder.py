@@ -275,10 +275,8 @@ class MapDecoder(nn.Module):
         """`(B, HW, C, 3, P, 3)` the element regressed at each cell for each class (centerline, left, right)."""
         cfg = self.config
         b, hw = bev.shape[:2]
-        # Its loss reaches the BEV features: it is the one geometry loss on every cell of every element, where
-        # the decoder's prior queries start at their elements (on a detached BEV, inserted crossings lay further
-        # off and the crossing AP (i) was lower: docs/benchmarks.md).
-        reg = self.cell_reg(bev).view(b, hw, cfg.num_classes, 2, cfg.num_points, 3)
+        # A readout of the BEV: its loss does not reach the features the change heads share.
+        reg = self.cell_reg(bev.detach()).view(b, hw, cfg.num_classes, 2, cfg.num_points, 3)
         xy = bev_cell_centers(cfg, bev.device)
         origin = torch.cat([xy, torch.zeros_like(xy[:, :1])], -1)[None, :, None, None]  # (1, HW, 1, 1, 3)
         c, o = origin + reg[:, :, :, 0], reg[:, :, :, 1]

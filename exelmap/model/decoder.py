@@ -275,7 +275,8 @@ class MapDecoder(nn.Module):
         """`(B, HW, C, 3, P, 3)` the element regressed at each cell for each class (centerline, left, right)."""
         cfg = self.config
         b, hw = bev.shape[:2]
-        # A readout of the BEV: its loss does not reach the features the change heads share.
+        # A readout of the BEV: its loss does not reach the features the change heads share (letting it reach them
+        # was measured on two seeds and did not help: docs/benchmarks.md).
         reg = self.cell_reg(bev.detach()).view(b, hw, cfg.num_classes, 2, cfg.num_points, 3)
         xy = bev_cell_centers(cfg, bev.device)
         origin = torch.cat([xy, torch.zeros_like(xy[:, :1])], -1)[None, :, None, None]  # (1, HW, 1, 1, 3)

@@ -386,12 +386,12 @@ def test_selected_queries_start_from_the_elements_regressed_at_their_cells() -> 
         k, cell = torch.nonzero(t.cell_elements >= 0, as_tuple=True)
         perfect[b, cell, k] = t.points[t.cell_elements[k, cell]]
     assert float(cell_geometry_loss(perfect, ts, cfg)) == 0
+    assert float(cell_geometry_loss(perfect + 1, ts, cfg)) == pytest.approx(cfg.w_reg * 3 * cfg.num_points * 3)
     # The cell head is a readout: its term alone trains the head, not the BEV features (docs/benchmarks.md).
     model.zero_grad()
     cell_geometry_loss(model(inputs(cfg, b=2, m=3))[0]["cell_points"], ts, cfg).backward()
     assert model.decoder.cell_reg[-1].weight.grad.abs().sum() > 0
     assert all(p.grad is None or not p.grad.any() for p in model.bev_encoder.parameters())
-    assert float(cell_geometry_loss(perfect + 1, ts, cfg)) == pytest.approx(cfg.w_reg * 3 * cfg.num_points * 3)
     with pytest.raises(ValueError, match="cell_geometry needs selected_queries"):
         replace(TINY, cell_geometry=True).validate()
     with pytest.raises(ValueError, match="cell_nms_m"):

@@ -5,7 +5,9 @@ crossing (the devkit's crossing distance, within the loosest AP threshold) says 
 of (i) unless its nearest prediction is flagged deleted), falsely flagged deleted, or not found; rows are split by
 the crossing's distance ahead or behind (|x| of its centre, ego frame). Inserted crossings count as found only when a
 prediction lies within that threshold. Beside it the crossing AP (i) of the predictions and of the prior, with the
-recall each reaches at each threshold: the devkit's 11-point AP credits no tenth of recall above it.
+recall each reaches at each threshold: the devkit's 11-point AP credits no tenth of recall above it. Last, what each
+loss costs: the AP (i) the predictions would reach with the deletion flags of the unchanged crossings' nearest
+predictions taken off, with the inserted crossings' nearest kept predictions moved onto their truth, and with both.
 
     python bench/updated_map_breakdown.py PAIRS PREDICTIONS
 """
@@ -13,6 +15,7 @@ recall each reaches at each threshold: the devkit's 11-point AP credits no tenth
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +64,20 @@ def main() -> None:
     inserted = target.flagged(Change.INSERTED)[gt_idx]
     ahead = np.abs(target.points[gt_idx, 0].mean(axis=1)[:, 0])
     band = np.digitize(ahead, BANDS[1:-1])
+    unflagged = pred.p_change.copy()
+    unflagged[nearest[~inserted & current[gt_idx] & (nearest >= 0)], Change.DELETED.column] = 0.0
+    placed = pred.points.copy()
+    found_inserted = inserted & (nearest >= 0) & ~deleted[np.maximum(nearest, 0)]
+    placed[nearest[found_inserted]] = target.points[gt_idx[found_inserted]]
+    what_if = {
+        "no unchanged crossing flagged deleted": replace(pred, p_change=unflagged),
+        "the found inserted crossings placed exactly": replace(pred, points=placed),
+        "both": replace(pred, p_change=unflagged, points=placed),
+    }
+    print("\n| (i) AP crossing if | AP |\n|---|---|")
+    for label, elements in what_if.items():
+        ap = DetectionAP(target, elements)(current, ~elements.flagged(Change.DELETED))["ped_crossing"]["ap"]
+        print(f"| {label} | {100 * ap:.1f} |")
     print("\n| current crossings | |x| m | count | kept | falsely flagged deleted | not found |")
     print("|---|---|---|---|---|---|")
     for label, rows in (("unchanged", ~inserted), ("inserted", inserted)):

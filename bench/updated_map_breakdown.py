@@ -64,27 +64,29 @@ def main() -> None:
     inserted = target.flagged(Change.INSERTED)[gt_idx]
     ahead = np.abs(target.points[gt_idx, 0].mean(axis=1)[:, 0])
     band = np.digitize(ahead, BANDS[1:-1])
-    unflagged = pred.p_change.copy()
-    unflagged[nearest[~inserted & current[gt_idx] & (nearest >= 0)], Change.DELETED.column] = 0.0
+    near_flagged = (nearest >= 0) & deleted[np.maximum(nearest, 0)]  # the gt crossing's nearest is flagged deleted
+    kept = ~deleted
+    unflagged = kept.copy()
+    unflagged[nearest[~inserted & current[gt_idx] & (nearest >= 0)]] = True
     placed = pred.points.copy()
-    found_inserted = inserted & (nearest >= 0) & ~deleted[np.maximum(nearest, 0)]
+    found_inserted = inserted & (nearest >= 0) & ~near_flagged
     placed[nearest[found_inserted]] = target.points[gt_idx[found_inserted]]
+    placed_ap = DetectionAP(target, replace(pred, points=placed))  # the flags only select: one distance pass each
     what_if = {
-        "no unchanged crossing flagged deleted": replace(pred, p_change=unflagged),
-        "the found inserted crossings placed exactly": replace(pred, points=placed),
-        "both": replace(pred, p_change=unflagged, points=placed),
+        "no unchanged crossing flagged deleted": (detection_ap["predictions"], unflagged),
+        "the found inserted crossings placed exactly": (placed_ap, kept),
+        "both": (placed_ap, unflagged),
     }
     print("\n| (i) AP crossing if | AP |\n|---|---|")
-    for label, elements in what_if.items():
-        ap = DetectionAP(target, elements)(current, ~elements.flagged(Change.DELETED))["ped_crossing"]["ap"]
-        print(f"| {label} | {100 * ap:.1f} |")
+    for label, (ap_of, selected) in what_if.items():
+        print(f"| {label} | {100 * ap_of(current, selected)['ped_crossing']['ap']:.1f} |")
     print("\n| current crossings | |x| m | count | kept | falsely flagged deleted | not found |")
     print("|---|---|---|---|---|---|")
     for label, rows in (("unchanged", ~inserted), ("inserted", inserted)):
         for b in range(len(BANDS) - 1):
             sel = rows & current[gt_idx] & (band == b)
             found = sel & (nearest >= 0)
-            false_deleted = found & deleted[np.maximum(nearest, 0)]
+            false_deleted = sel & near_flagged
             print(
                 f"| {label} | {BANDS[b]:.0f}–{BANDS[b + 1]:.0f} | {sel.sum()} | {(found & ~false_deleted).sum()} | "
                 f"{false_deleted.sum()} | {(sel & (nearest < 0)).sum()} |"

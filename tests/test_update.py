@@ -21,18 +21,18 @@ from exelmap.data.change import LEFT_SIDE, Change
 from exelmap.data.dataset import PairsDataset, PreparedDataset, load_pairs
 from exelmap.data.elements import LANE, PED_CROSSING, MapElements
 from exelmap.data.marks import BOUNDARY_TYPES, boundary_type, retyped_mark
-from exelmap.data.predictions import FrameElements, probabilities, write_predictions
+from exelmap.data.predictions import FrameElements, probabilities, read_predictions, write_predictions
 from exelmap.data.prepare import prepare
 from exelmap.errors import DataError, UsageError
 from exelmap.eval.baselines import write_passthrough
-from exelmap.eval.evaluate import evaluate
+from exelmap.eval.evaluate import evaluate, pick
 from exelmap.eval.events import event_rows, truth_events
 from exelmap.synth.edits import read_edits, wgs84_to_city
 from exelmap.synth.marking import shared_copies
 from exelmap.synth.pairs import SynthConfig, synthesize
 from exelmap.update.av2_map import top_level_spans
 from exelmap.update.fusion import FusedChange, FusionConfig, fuse_log
-from exelmap.update.update import marking_retypes, stale_map_text, update
+from exelmap.update.update import marking_boundaries, stale_map_text, update
 from exelmap.viz.show import show_update
 from tests.helpers import AV2_LOG_IDS
 
@@ -169,6 +169,35 @@ def test_perfect_predictions_on_the_demo_world(demo: Path, tmp_path: Path) -> No
     again = update(pairs, pred, out, progress=False)
     assert {r.status for r in again.results} == {"skipped"}
     assert {r.status for r in update(pairs, pred, out, FusionConfig(min_frames=3), progress=False).results} == {"ok"}
+
+
+def test_the_updated_map_seen_from_every_frame(demo: Path, tmp_path: Path) -> None:
+    """`UPDATE_DIR/predictions.parquet`: the fused answer per frame. Of perfect predictions it is the change map
+    itself (every strategy perfect, the insertions cropped back as the ground truth crops them); of the pass-through
+    prior it is the pass-through prediction, element for element."""
+    pairs = demo / "pairs" / "train"
+    data = load_pairs(pairs)
+    out = tmp_path / "update"
+    update(pairs, oracle(pairs, tmp_path / "oracle.parquet"), out, progress=False)
+    fused = read_predictions(out / "predictions.parquet", data.frames).elements
+    assert np.array_equal(fused.frame_offsets, data.target.frame_offsets)  # one piece per ground-truth piece
+    order = np.lexsort((fused.points[:, 0, :, 0].round(3).sum(1), fused.kind, fused.frame_index()))
+    truth = np.lexsort((data.target.points[:, 0, :, 0].round(3).sum(1), data.target.kind, data.target.frame_index()))
+    assert np.array_equal(fused.change[order], data.target.change[truth])
+    assert np.abs(fused.points[order] - data.target.points[truth]).max() < 0.05
+    inserted = fused.flagged(Change.INSERTED)
+    assert inserted.sum() > 0 and np.all(fused.score[~inserted] == 1.0) and np.all(fused.score[inserted] == 1.0)
+    rows = evaluate(pairs, out / "predictions.parquet", tmp_path / "r", progress=False).rows
+    for change in ("all", "insertion", "deletion"):
+        assert pick(rows, "a" if change == "all" else "c", change, 0.3)["macc"] == 1.0
+    assert pick(rows, "i", obj="ped_crossing")["ap"] == pytest.approx(1.0)
+    # The prior: nothing accepted, so exactly what the pass-through baseline predicts.
+    write_passthrough(pairs, tmp_path / "prior.parquet")
+    update(pairs, tmp_path / "prior.parquet", tmp_path / "prior_update", progress=False)
+    a = read_predictions(tmp_path / "prior_update" / "predictions.parquet", data.frames).elements
+    b = read_predictions(tmp_path / "prior.parquet", data.frames).elements
+    for name in ("frame_offsets", "kind", "points", "left_type", "right_type", "score", "p_change"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
 
 
 def test_a_reviewer_keeps_a_detected_insertion_and_synth_accepts_it(demo: Path, tmp_path: Path) -> None:
@@ -326,7 +355,7 @@ def test_marking_votes_and_new_types_known_answer() -> None:
     kept = replace(pred, left_type=np.ones(3, np.int8))
     (change,) = fuse_log("log", np.arange(3), poses, prior, np.full(3, 42), kept, stale, (25.0, 25.0), FusionConfig())
     assert change.accepted and change.changed_sides == 0
-    assert marking_retypes(stale, [change]) == []
+    assert marking_boundaries(stale, [change]) == {}
     # A tie between the flagging frames keeps the stale type, whichever it is.
     for stale_type, other in ((2, 1), (1, 2)):
         tied = replace(pred, left_type=np.array([other, stale_type, 0], np.int8))

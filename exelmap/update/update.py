@@ -2,7 +2,9 @@
 
     UPDATE_DIR/changes.geojson              accepted changes, WGS84 (RFC 7946), one Feature each
     UPDATE_DIR/maps/<log_id>/<map file>     the stale AV2 map with the accepted changes applied
+    UPDATE_DIR/predictions.parquet          the updated map seen from every frame, for `evaluate` (`frames`)
     UPDATE_DIR/logs/<log_id>.json           every hypothesis of the log with its votes (resumable, atomic per log)
+    UPDATE_DIR/logs/<log_id>.parquet        the log's part of predictions.parquet
     UPDATE_DIR/update.json, update.md       per log: the changes, and the frames that argued for and against each
 
 Fusion rules: `exelmap.update.fusion`; file formats: `docs/format.md`. Per log, on prepare's executors; a rerun
@@ -29,17 +31,24 @@ from exelmap.data.dataset import PairsDataset, load_pairs
 from exelmap.data.elements import KIND_NAMES, PED_CROSSING, MapElements
 from exelmap.data.marks import BOUNDARY_TYPE_NAMES
 from exelmap.data.outputs import check_log_id, check_output_folder, remove_own_temporaries, writer_lock
-from exelmap.data.predictions import FrameElements, frame_elements_from_lists, read_predictions
+from exelmap.data.predictions import (
+    PREDICTIONS_KIND,
+    FrameElements,
+    frame_elements_from_lists,
+    read_predictions,
+    write_predictions,
+)
 from exelmap.errors import DataError, UsageError
 from exelmap.parallel import LogResult, RunSummary, check_executor, map_logs
 from exelmap.synth.edits import city_to_wgs84
 from exelmap.synth.marking import shared_copies
 from exelmap.update.av2_map import Retype, apply_map_changes, max_id, read_map_text
+from exelmap.update.frames import updated_frames
 from exelmap.update.fusion import FusedChange, FusionConfig, fuse_log
 
 KIND = "exelmap.update"
-OUTPUT_NAMES = ("changes.geojson", "update.json", "update.md", "maps", "logs")
-RECORD_VERSION = "2"  # of `logs/<log_id>.json` and the fusion rules: a record of another version is fused again
+OUTPUT_NAMES = ("changes.geojson", "update.json", "update.md", "predictions.parquet", "maps", "logs")
+RECORD_VERSION = "3"  # of `logs/<log_id>.json` and the fusion rules: a record of another version is fused again
 
 
 @dataclass
@@ -87,13 +96,13 @@ def stale_map_text(
     return path.name, text, json.loads(text)
 
 
-def marking_retypes(stale: MapElements, accepted: list[FusedChange]) -> list[Retype]:
-    """The AV2 lane segment boundaries the accepted marking changes retype: every source segment of the element,
-    on each changed side, and every copy of that painted line in the neighbouring lanes
-    (`exelmap.synth.marking.shared_copies`), so the written map never calls one copy solid and another dashed."""
+def marking_boundaries(stale: MapElements, accepted: list[FusedChange]) -> dict[tuple[int, int], int]:
+    """`(stale row, side index)` → new boundary type, for every boundary the accepted marking changes retype: the
+    element's changed sides and every copy of that painted line in the neighbouring lanes
+    (`exelmap.synth.marking.shared_copies`), so the updated map never calls one copy solid and another dashed."""
     marking = [c for c in accepted if c.change == Change.MARKING and c.changed_sides and c.new_types is not None]
     if not marking:
-        return []
+        return {}
     rows = {int(e): k for k, e in enumerate(stale.element_id.tolist())}
     copies = shared_copies(stale)
     new_type: dict[tuple[int, int], int] = {}
@@ -102,7 +111,7 @@ def marking_retypes(stale: MapElements, accepted: list[FusedChange]) -> list[Ret
             if c.changed_sides & bit:
                 for boundary in copies.get((rows[c.element_id], side), [(rows[c.element_id], side)]):
                     new_type[boundary] = c.new_types[side]
-    return segment_retypes(stale, new_type)
+    return new_type
 
 
 def segment_retypes(stale: MapElements, new_type: dict[tuple[int, int], int]) -> list[Retype]:
@@ -122,7 +131,8 @@ def update_log(
     """Fuse one log's predictions and write its updated map and its `logs/<log_id>.json`; never raises for data."""
     start = perf_counter()
     record_path = out / "logs" / f"{log_id}.json"
-    if record_path.is_file():
+    frames_path = record_path.with_suffix(".parquet")
+    if record_path.is_file() and frames_path.is_file():
         try:
             done = json.loads(record_path.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError):
@@ -139,17 +149,9 @@ def update_log(
         prior = frame_elements_from_lists(table["prior"], pairs.num_points, where, truth=True)
         stale = schema.map_elements_from_table(pairs.map_table(log_id))
         cfg = pairs.manifest["prepare_config"]
-        fused = fuse_log(
-            log_id,
-            table["timestamp_ns"].to_numpy(),
-            poses,
-            prior,
-            _element_ids(table["prior"]),
-            pred,
-            stale,
-            (float(cfg["fov_x"]), float(cfg["fov_y"])),
-            config,
-        )
+        timestamps, prior_ids = table["timestamp_ns"].to_numpy(), _element_ids(table["prior"])
+        fov = (float(cfg["fov_x"]), float(cfg["fov_y"]))
+        fused = fuse_log(log_id, timestamps, poses, prior, prior_ids, pred, stale, fov, config)
         name, text, doc = stale_map_text(pairs, log_id, changes)
         next_id = max_id(doc) + 1
         accepted = [c for c in fused if c.accepted]
@@ -158,8 +160,12 @@ def update_log(
                 c.element_id, next_id = next_id, next_id + 1
         remove = [c.element_id for c in accepted if c.change == Change.DELETED and c.kind == PED_CROSSING]
         add = [(c.element_id, c.points) for c in accepted if c.change == Change.INSERTED and c.kind == PED_CROSSING]
-        retype = marking_retypes(stale, accepted)
+        retyped = marking_boundaries(stale, accepted)
+        retype = segment_retypes(stale, retyped)
         updated = apply_map_changes(text, doc, name, remove, add, retype)
+        frames = updated_frames(
+            prior, prior_ids, poses, accepted, retyped, stale.element_id, fov, float(cfg["min_piece_length"])
+        )
         city = table["city"][0].as_py()
         counts = {
             "frames": table.num_rows,
@@ -172,6 +178,7 @@ def update_log(
         }
         rows = [{**c.to_record(), "city": city} for c in fused]
         schema.write_text_atomic(updated, out / "maps" / log_id / name)
+        write_predictions(frames_path, [(log_id, int(t)) for t in timestamps], frames, {"exelmap.source": KIND})
         schema.write_json_atomic({"fingerprint": fingerprint, "counts": counts, "changes": rows}, record_path)
     except (DataError, OSError) as e:
         error = e if isinstance(e, DataError) else DataError(f"cannot read or write: {e}")
@@ -253,6 +260,7 @@ def update(
             if record.stem not in data.log_ids:
                 for old_map in (out / "maps" / record.stem).glob("log_map_archive_*.json"):
                     old_map.unlink()
+                record.with_suffix(".parquet").unlink(missing_ok=True)
                 record.unlink()
         results = map_logs(
             update_log,
@@ -271,10 +279,22 @@ def update(
         summary.changes = [FusedChange.from_record(r) for r in rows]
         cities = {r["log_id"]: r["city"] for r in rows}
         schema.write_json_atomic(_geojson(summary.changes, cities), out / "changes.geojson")
+        _write_frames(out, [r.log_id for r in results if r.status != "failed"], config)
         report = _report(summary, dataset, predictions, config)
         schema.write_json_atomic(report, out / "update.json")
         schema.write_text_atomic(format_update(report) + "\n", out / "update.md")
     return summary
+
+
+def _write_frames(out: Path, log_ids: list[str], config: FusionConfig) -> None:
+    """`predictions.parquet`: the logs' parts (`logs/<log_id>.parquet`) one after the other; the failed logs have
+    none, so `evaluate` reports their frames as missing."""
+    parts = [
+        schema.read_parquet(out / "logs" / f"{log_id}.parquet").replace_schema_metadata(None) for log_id in log_ids
+    ]
+    table = pa.concat_tables(parts) if parts else schema.predictions_schema().empty_table()
+    meta = {"exelmap.kind": PREDICTIONS_KIND, "exelmap.source": KIND, "exelmap.fusion_config_hash": config.hash()}
+    schema.write_parquet_atomic(table.replace_schema_metadata(None), out / "predictions.parquet", meta)
 
 
 def read_update_report(update_dir: Path) -> dict[str, Any]:

@@ -434,6 +434,36 @@ def test_fusion_known_answer() -> None:
     assert [t for t, _ in first.votes] == [0, 10, 20, 30]
 
 
+def test_fused_crossing_is_robust_to_noisy_and_cut_detections() -> None:
+    """A crossing inserted at x = 10 m, y 22–28 m (city frame). From the origin the field of view (±25 m) cuts it at
+    y = 25 in 4 frames; from y = 5 it is seen whole in 4 more, each detection with 0.2 m of noise on every point and
+    one of them 3 m too long. The fused crossing takes its far end from the whole views only, and the medians
+    ignore the long one: every corner within 0.3 m of the truth."""
+    rng = np.random.default_rng(0)
+    truth = crossing(10, 25)
+    cut = truth.copy()
+    cut[:, :, 1] = np.linspace(22, 25, 10)[None]  # the piece inside the view from the origin
+    views = [cut + rng.normal(0, 0.2, cut.shape) for _ in range(4)]
+    ego = [truth - [0, 5, 0] + rng.normal(0, 0.2, truth.shape) for _ in range(4)]
+    ego[1][:, :, 1] = np.linspace(17, 26, 10)[None]  # 3 m too long
+    for v in views:
+        v[:, -1, 1] = 25.0  # prepare-like: the cut end lies on the field-of-view edge
+    poses = np.repeat(np.eye(4)[None], 8, axis=0)
+    poses[4:, 1, 3] = 5.0
+    pred = _frames([[v] for v in views + ego], [[(0.9, 0)]] * 8)
+    empty = _frames([[]] * 8, [[]] * 8)
+    from exelmap.synth.changes import polygon_crossing
+
+    stale = polygon_crossing(np.array([[-20.0, -20, 0], [-17, -20, 0], [-17, -14, 0], [-20, -14, 0]]), 7)
+    (fused,) = fuse_log(
+        "log", np.arange(8), poses, empty, np.zeros(0, np.int64), pred, stale, (25.0, 25.0), FusionConfig()
+    )
+    assert fused.change == Change.INSERTED and fused.accepted and fused.frames_seen == 8
+    corners = fused.points[1:][:, [0, -1], :2].reshape(-1, 2)
+    want = truth[1:][:, [0, -1], :2].reshape(-1, 2)
+    assert np.abs(np.sort(corners, axis=0) - np.sort(want, axis=0)).max() < 0.3
+
+
 def test_deletion_evidence_only_from_frames_that_see_the_element() -> None:
     """A stale crossing in the prior of frames 0-2 (it left the view in frame 3): flagged deleted in 2 of them."""
     a = crossing(10, 0)

@@ -245,7 +245,16 @@ def _insertions(
         seen_frames = set(frame_of[candidates[members[h]]].tolist())
         evidence = sorted(set(visible.tolist()) | seen_frames)
         mine = np.asarray(members[h])
-        geometry = city[rep] if kind != PED_CROSSING else _crossing_from_pieces(city[mine], int(np.argmax(areas[mine])))
+        if kind != PED_CROSSING:
+            geometry = city[rep]
+        elif ROBUST:
+            ego = pred.points[candidates[mine]]
+            cut = (np.abs(ego[..., 0]) >= fov[0] - CLIP_TOLERANCE_M) | (
+                np.abs(ego[..., 1]) >= fov[1] - CLIP_TOLERANCE_M
+            )
+            geometry = _crossing_from_views(city[mine], int(np.argmax(areas[mine])), cut)
+        else:
+            geometry = _crossing_from_pieces(city[mine], int(np.argmax(areas[mine])))
         change = FusedChange(log_id, Change.INSERTED, kind, -1, geometry)
         change.votes = [(int(timestamps[f]), float(vote[f])) for f in evidence]
         change.frames_seen = len(seen_frames)
@@ -338,6 +347,50 @@ def _retyped_sides(
         if winner != stale_types[side]:
             sides, new[side] = sides | bit, winner
     return sides, (new[0], new[1])
+
+
+ROBUST = True
+CLIP_TOLERANCE_M = 0.5  # a detected point this close to its frame's field-of-view edge may be cut there
+
+
+def _crossing_from_views(pieces: NDArray[np.float64], largest: int, cut: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """`(3, P, 3)` polylines of a crossing detected in `(M, 3, P, 3)` pieces (city frame), robust to the noise of
+    single detections. Each edge is a straight segment (as AV2 draws a crossing's edges) along the principal axis
+    of the pieces' points of that edge, at their median offset from it, with a line fitted to their heights, from
+    the median of the pieces' starts to the median of their ends along it. A piece's start (end)
+    counts only where it is not `cut` `(M, 3, P)` (the point lies at its frame's field-of-view edge); where every
+    piece is cut there, the farthest one counts, so that pieces seen in different frames add up to the crossing."""
+    rep = pieces[largest]
+    side = {k: rep[k].mean(axis=0)[:2] for k in (1, 2)}
+    edges = []
+    for k in (1, 2):
+        # This edge in every piece (a piece with its sides swapped has it as its other edge).
+        mine = [
+            3 - k if np.linalg.norm(p[k].mean(0)[:2] - side[3 - k]) < np.linalg.norm(p[k].mean(0)[:2] - side[k]) else k
+            for p in pieces
+        ]
+        points = np.stack([p[e] for p, e in zip(pieces, mine, strict=True)])  # (M, P, 3)
+        points_cut = np.stack([c[e] for c, e in zip(cut, mine, strict=True)])  # (M, P)
+        origin = points[..., :2].reshape(-1, 2).mean(axis=0)
+        direction = np.linalg.svd(points[..., :2].reshape(-1, 2) - origin, full_matrices=False)[2][0]
+        if direction @ (rep[k][-1, :2] - rep[k][0, :2]) < 0:
+            direction = -direction  # the largest piece's sense
+        normal = np.array([-direction[1], direction[0]])
+        t = (points[..., :2] - origin) @ direction  # (M, P)
+        first, last = np.argmin(t, axis=1), np.argmax(t, axis=1)
+        rows = np.arange(len(points))
+        whole_start, whole_end = ~points_cut[rows, first], ~points_cut[rows, last]
+        t0 = float(np.median(t[rows, first][whole_start])) if whole_start.any() else float(t.min())
+        t1 = float(np.median(t[rows, last][whole_end])) if whole_end.any() else float(t.max())
+        offset = float(np.median((points[..., :2] - origin) @ normal))
+        z = points[..., 2].reshape(-1)
+        slope = np.polyfit(t.reshape(-1), z, 1)[0] if np.ptp(t) > 1e-6 else 0.0  # the edge's height, least squares
+        share = np.linspace(t0, t1, pieces.shape[2])
+        xy = origin + share[:, None] * direction + offset * normal
+        height = np.median(z - slope * t.reshape(-1)) + slope * share
+        edges.append(np.concatenate([xy, height[:, None]], axis=1))
+    left, right = edges
+    return np.stack([(left + right) / 2, left, right])
 
 
 def _crossing_from_pieces(pieces: NDArray[np.float64], largest: int) -> NDArray[np.float64]:

@@ -1,0 +1,78 @@
+"""The fused update against the frame-level predictions it is made from, for trained runs and their controls.
+
+For each run (a folder holding `model.pt`, e.g. from `bench/learning_bench.py`) and each held-out set of a demo
+world: predict every frame, fuse the log's frames with `exelmap update` (default `FusionConfig`), and evaluate both
+the frame-level predictions and `UPDATE_DIR/predictions.parquet` (the updated map cropped back into every frame)
+with the strategies (a)–(i), beside the pass-through prior, with the paired accuracy on the twin logs. Then the
+log-level events (j) of the update. Prints one markdown table per set; predictions, updates and reports stay in
+`--out`.
+
+    python bench/fused_bench.py --world DEMO --runs RUN [RUN ...] [--sets val test] [--out fused_bench]
+"""
+
+from __future__ import annotations
+
+import argparse
+from datetime import date
+from pathlib import Path
+
+from common import cpu_name
+
+from exelmap.eval.baselines import write_passthrough
+from exelmap.eval.evaluate import evaluate, pick
+from exelmap.model.train import predict
+from exelmap.update.update import update
+from exelmap.world.demo import format_comparison
+from exelmap.world.twins import twin_accuracy
+
+
+def events(report_rows: list, change: str) -> str:
+    """`P / R (TP, FP, FN)` of the crossing events (j) of one change noun."""
+    m = pick(report_rows, "j", change, obj="ped_crossing")
+
+    def pct(v: float | None) -> str:
+        return "–" if v is None else f"{100 * v:.0f}"
+
+    return f"{pct(m['precision'])} / {pct(m['recall'])} ({m['tp']}, {m['fp']}, {m['fn']})"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--world", type=Path, required=True, help="a demo folder (`run_demo(..., no_train=True)`)")
+    parser.add_argument("--runs", type=Path, nargs="+", required=True, help="run folders holding model.pt")
+    parser.add_argument("--sets", nargs="+", default=["val", "test"])
+    parser.add_argument("--out", type=Path, default=Path("fused_bench"))
+    args = parser.parse_args()
+    print(f"{date.today()}, {cpu_name()}, world {args.world}")
+    for split in args.sets:
+        pairs = args.world / "pairs" / split
+        out = args.out / split
+        out.mkdir(parents=True, exist_ok=True)
+        preds = {"passthrough": out / "passthrough.parquet"}
+        if not preds["passthrough"].exists():
+            write_passthrough(pairs, preds["passthrough"])
+        updates = {}
+        for run in args.runs:
+            frame = out / f"{run.name}.parquet"
+            if not frame.exists():
+                predict(run / "model.pt", pairs, frame, batch_size=4, progress=False, threads=1)
+            updates[run.name] = out / f"{run.name}_update"
+            if not (updates[run.name] / "predictions.parquet").exists():
+                update(pairs, frame, updates[run.name], progress=False)
+            preds[run.name] = frame
+            preds[f"{run.name}, fused"] = updates[run.name] / "predictions.parquet"
+        reports = {
+            f"{split}/{who}": evaluate(pairs, path, out / "reports" / who.replace(", ", "_"), progress=False)
+            for who, path in preds.items()
+        }
+        twins = {f"{split}/{who}": paired for who, paired in twin_accuracy(pairs, preds).items()}
+        print(f"\n{split}:\n\n" + format_comparison(reports, twins))
+        print("\n| run | (j) insertions P / R (TP, FP, FN) | (j) deletions P / R |\n|---|---|---|")
+        for name, folder in updates.items():
+            report = evaluate(pairs, preds[name], out / "reports" / f"{name}_events", progress=False, update_dir=folder)
+            rows = report.rows
+            print(f"| {name} | {events(rows, 'insertion')} | {events(rows, 'deletion')} |")
+
+
+if __name__ == "__main__":
+    main()

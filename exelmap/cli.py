@@ -480,7 +480,11 @@ def update_command(
     pairs: Annotated[Path, typer.Option(help="PAIRS folder the predictions are for.")],
     pred: Annotated[Path, typer.Option(help="predictions.parquet (interchange format, docs/format.md).")],
     out: Annotated[
-        Path, typer.Option(help="UPDATE_DIR to write: changes.geojson, maps/, logs/, update.json, update.md.")
+        Path,
+        typer.Option(
+            help="UPDATE_DIR to write: changes.geojson, maps/, logs/, update.json, update.md, and predictions.parquet "
+            "(the updated map seen from every frame, for evaluate --pred)."
+        ),
     ],
     min_frames: Annotated[int, typer.Option(help="Frames that must flag a change for it to be accepted.")] = 2,
     min_confidence: Annotated[
@@ -495,7 +499,8 @@ def update_command(
     ray_address: Annotated[str | None, typer.Option(help="Ray cluster to join (default: a local instance).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
-    """Fuse frame-level predictions per log into map changes: a GeoJSON change report and updated AV2 maps."""
+    """Fuse frame-level predictions per log into map changes: a GeoJSON change report, updated AV2 maps, and the
+    updated map cropped back into every frame."""
     from exelmap.update.fusion import FusionConfig
     from exelmap.update.update import format_summary, update
 

@@ -424,7 +424,7 @@ def format_summary(summary: UpdateSummary) -> str:
         f"logs     {len(summary.results)} ({len(summary.failed)} failed, "
         f"{sum(r.status == 'skipped' for r in summary.results)} already fused)",
         f"changes  {counts} accepted of {len(summary.changes)} hypotheses",
-        f"output   {summary.out}/changes.geojson, update.md, maps/",
+        f"output   {summary.out}/changes.geojson, update.md, maps/, predictions.parquet",
         f"time     {summary.seconds:.2f} s",
     ]
     return "\n".join(lines + [f"failed: {r.reason}" for r in summary.failed])

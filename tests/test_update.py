@@ -526,3 +526,8 @@ def test_bad_input_gives_one_line_and_writes_nothing(demo: Path, tmp_path: Path)
     assert not (tmp_path / "u").exists()
     with pytest.raises(UsageError, match="is the input"):
         update(pairs, tmp_path / "o.parquet", pairs, progress=False)
+    # The update's own frame predictions fed back in: refused, they would be overwritten while read.
+    update(pairs, tmp_path / "o.parquet", tmp_path / "u2", progress=False)
+    with pytest.raises(UsageError, match="holds the input"):
+        update(pairs, tmp_path / "u2" / "predictions.parquet", tmp_path / "u2", progress=False)
+    assert read_predictions(tmp_path / "u2" / "predictions.parquet", data.frames).missing == []

@@ -20,6 +20,7 @@ from common import cpu_name
 
 from exelmap.eval.baselines import write_passthrough
 from exelmap.eval.evaluate import evaluate, pick
+from exelmap.eval.events import EVENT_IOU
 from exelmap.model.train import predict
 from exelmap.update.update import update
 from exelmap.world.demo import format_comparison
@@ -28,7 +29,7 @@ from exelmap.world.twins import twin_accuracy
 
 def events(report_rows: list, change: str) -> str:
     """`P / R (TP, FP, FN)` of the crossing events (j) of one change noun."""
-    m = pick(report_rows, "j", change, obj="ped_crossing")
+    m = pick(report_rows, "j", change, theta=EVENT_IOU, obj="ped_crossing")
 
     def pct(v: float | None) -> str:
         return "–" if v is None else f"{100 * v:.0f}"

@@ -11,6 +11,7 @@ prediction that `evaluate` scores with the strategies (a)–(i), beside the netw
 - Every accepted insertion is cropped from the city frame into each frame with prepare's own field-of-view code
   (`exelmap.data.fov.crop_to_fov`: the same clipping, resampling, minimum length and crossing orientation as the
   ground truth), flagged inserted (p_insert 1), with its fused confidence as its score.
+- Lane insertions and deletions are in the frames too, though the updated AV2 map only reports them.
 
 So a log without accepted changes gives exactly the pass-through prediction, and the updated map's AP (i) ranks
 the new elements after the stale ones, by their confidence.
@@ -30,9 +31,8 @@ from exelmap.data.predictions import FrameElements, merge_frames, passthrough, p
 from exelmap.update.fusion import FusedChange
 
 
-def inserted_elements(accepted: list[FusedChange]) -> MapElements:
-    """The accepted insertions as city-frame `MapElements`, one rung per fused point (ids: the updated map's)."""
-    insertions = [c for c in accepted if c.change == Change.INSERTED]
+def inserted_elements(insertions: list[FusedChange]) -> MapElements:
+    """Fused insertions as city-frame `MapElements`, one rung per fused point (ids: the updated map's)."""
     n = len(insertions)
     points = np.asarray([c.points for c in insertions], np.float64).reshape(n, 3, -1, 3)
     rungs = points.shape[2]

@@ -46,6 +46,8 @@ from exelmap.data.marks import BOUNDARY_TYPES
 from exelmap.data.predictions import FLAG_THRESHOLD, FrameElements, outlines
 from exelmap.errors import UsageError
 
+CLIP_TOLERANCE_M = 0.5  # a detected point this close to its frame's field-of-view edge may be cut there
+
 
 @dataclass(frozen=True)
 class FusionConfig:
@@ -249,14 +251,12 @@ def _insertions(
         mine = np.asarray(members[h])
         if kind != PED_CROSSING:
             geometry = city[rep]
-        elif ROBUST:
+        else:
             ego = pred.points[candidates[mine]]
             cut = (np.abs(ego[..., 0]) >= fov[0] - CLIP_TOLERANCE_M) | (
                 np.abs(ego[..., 1]) >= fov[1] - CLIP_TOLERANCE_M
             )
             geometry = _crossing_from_views(city[mine], int(np.argmax(areas[mine])), cut)
-        else:
-            geometry = _crossing_from_pieces(city[mine], int(np.argmax(areas[mine])))
         change = FusedChange(log_id, Change.INSERTED, kind, -1, geometry)
         change.votes = [(int(timestamps[f]), float(vote[f])) for f in evidence]
         change.frames_seen = len(seen_frames)
@@ -351,17 +351,14 @@ def _retyped_sides(
     return sides, (new[0], new[1])
 
 
-ROBUST = True
-CLIP_TOLERANCE_M = 0.5  # a detected point this close to its frame's field-of-view edge may be cut there
-
-
 def _crossing_from_views(pieces: NDArray[np.float64], largest: int, cut: NDArray[np.bool_]) -> NDArray[np.float64]:
     """`(3, P, 3)` polylines of a crossing detected in `(M, 3, P, 3)` pieces (city frame), robust to the noise of
     single detections. Each edge is a straight segment (as AV2 draws a crossing's edges) along the principal axis
     of the pieces' points of that edge, at their median offset from it, with a line fitted to their heights, from
-    the median of the pieces' starts to the median of their ends along it. A piece's start (end)
-    counts only where it is not `cut` `(M, 3, P)` (the point lies at its frame's field-of-view edge); where every
-    piece is cut there, the farthest one counts, so that pieces seen in different frames add up to the crossing."""
+    the median of the pieces' starts to the median of their ends along it. A piece's start (end) counts only where
+    it is not `cut` `(M, 3, P)` (the point lies at its frame's field-of-view edge); where every piece is cut there,
+    the farthest one counts, so that pieces seen in different frames add up to the crossing. The sides follow the
+    largest piece (a piece with its sides swapped is turned round)."""
     rep = pieces[largest]
     side = {k: rep[k].mean(axis=0)[:2] for k in (1, 2)}
     edges = []
@@ -392,31 +389,6 @@ def _crossing_from_views(pieces: NDArray[np.float64], largest: int, cut: NDArray
         height = np.median(z - slope * t.reshape(-1)) + slope * share
         edges.append(np.concatenate([xy, height[:, None]], axis=1))
     left, right = edges
-    return np.stack([(left + right) / 2, left, right])
-
-
-def _crossing_from_pieces(pieces: NDArray[np.float64], largest: int) -> NDArray[np.float64]:
-    """`(3, P, 3)` polylines of a crossing seen in pieces `(M, 3, P, 3)` (city frame): each edge runs between the
-    extreme points, along the largest piece's direction, of all the pieces' points of that edge. Pieces the field
-    of view cut off, seen in different frames, so add up to the whole crossing; left and right follow the largest
-    piece (a piece with its sides swapped is turned round)."""
-    rep = pieces[largest]
-    direction = rep[1][-1, :2] - rep[1][0, :2]
-    direction /= max(float(np.linalg.norm(direction)), 1e-9)
-    side = {k: rep[k].mean(axis=0)[:2] for k in (1, 2)}
-    lefts, rights = [], []
-    for piece in pieces:
-        left, right = piece[1], piece[2]
-        if np.linalg.norm(left.mean(0)[:2] - side[2]) < np.linalg.norm(left.mean(0)[:2] - side[1]):
-            left, right = right, left
-        lefts.append(left)
-        rights.append(right)
-    edges = []
-    for points in (np.concatenate(lefts), np.concatenate(rights)):
-        t = (points[:, :2] - rep[1][0, :2]) @ direction
-        edges.append(np.stack([points[np.argmin(t)], points[np.argmax(t)]]))
-    share = np.linspace(0.0, 1.0, pieces.shape[2])[:, None]
-    left, right = (e[0] + share * (e[1] - e[0]) for e in edges)
     return np.stack([(left + right) / 2, left, right])
 
 

@@ -325,6 +325,20 @@ def test_marking_changes_fuse_and_are_written_to_the_map(prepared: Path, tmp_pat
     report = evaluate(pairs, tmp_path / "o.parquet", tmp_path / "r", progress=False, update_dir=out)
     (j,) = [r for r in report.rows if r.strategy == "j" and r.change == "marking" and r.object == "lane"]
     assert (j.metrics["tp"], j.metrics["fp"], j.metrics["fn"]) == (len(seen), 0, len(truth) - len(seen))
+    # The updated map seen from every frame: each retyped piece has the current map's types, labelled marking.
+    data = load_pairs(pairs)
+    fused = read_predictions(out / "predictions.parquet", data.frames).elements
+    marked = np.nonzero(fused.flagged(Change.MARKING))[0]
+    assert len(marked) > 0
+    target_frame, fused_frame = data.target.frame_index(), fused.frame_index()
+    for k in marked:
+        same = np.nonzero(target_frame == fused_frame[k])[0]
+        match = same[np.all(np.abs(data.target.points[same] - fused.points[k]) < 1e-4, axis=(1, 2, 3))]
+        assert len(match) == 1 and data.target.change[match[0]] == Change.MARKING
+        assert (fused.left_type[k], fused.right_type[k]) == (
+            data.target.left_type[match[0]],
+            data.target.right_type[match[0]],
+        )
 
 
 def test_marking_votes_and_new_types_known_answer() -> None:

@@ -2,7 +2,7 @@
 
     UPDATE_DIR/changes.geojson              accepted changes, WGS84 (RFC 7946), one Feature each
     UPDATE_DIR/maps/<log_id>/<map file>     the stale AV2 map with the accepted changes applied
-    UPDATE_DIR/predictions.parquet          the updated map seen from every frame, for `evaluate` (`frames`)
+    UPDATE_DIR/predictions.parquet          the updated map seen from every frame, for `evaluate` (`.frames`)
     UPDATE_DIR/logs/<log_id>.json           every hypothesis of the log with its votes (resumable, atomic per log)
     UPDATE_DIR/logs/<log_id>.parquet        the log's part of predictions.parquet
     UPDATE_DIR/update.json, update.md       per log: the changes, and the frames that argued for and against each

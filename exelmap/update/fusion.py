@@ -360,24 +360,23 @@ def _crossing_from_views(pieces: NDArray[np.float64], largest: int, cut: NDArray
     the farthest one counts, so that pieces seen in different frames add up to the crossing. The sides follow the
     largest piece (a piece with its sides swapped is turned round)."""
     rep = pieces[largest]
-    side = {k: rep[k].mean(axis=0)[:2] for k in (1, 2)}
+    # Per piece, whether its left edge lies nearer the largest piece's right one: its sides are swapped.
+    left_mean = pieces[:, 1, :, :2].mean(axis=1)
+    swapped = np.linalg.norm(left_mean - rep[2, :, :2].mean(0), axis=1) < np.linalg.norm(
+        left_mean - rep[1, :, :2].mean(0), axis=1
+    )
+    order = np.where(swapped[:, None], [2, 1], [1, 2])  # (M, 2): each piece's left and right edge
+    rows = np.arange(len(pieces))
     edges = []
-    for k in (1, 2):
-        # This edge in every piece (a piece with its sides swapped has it as its other edge).
-        mine = [
-            3 - k if np.linalg.norm(p[k].mean(0)[:2] - side[3 - k]) < np.linalg.norm(p[k].mean(0)[:2] - side[k]) else k
-            for p in pieces
-        ]
-        points = np.stack([p[e] for p, e in zip(pieces, mine, strict=True)])  # (M, P, 3)
-        points_cut = np.stack([c[e] for c, e in zip(cut, mine, strict=True)])  # (M, P)
+    for k in (0, 1):
+        points, points_cut = pieces[rows, order[:, k]], cut[rows, order[:, k]]  # (M, P, 3), (M, P)
         origin = points[..., :2].reshape(-1, 2).mean(axis=0)
         direction = np.linalg.svd(points[..., :2].reshape(-1, 2) - origin, full_matrices=False)[2][0]
-        if direction @ (rep[k][-1, :2] - rep[k][0, :2]) < 0:
+        if direction @ (rep[k + 1][-1, :2] - rep[k + 1][0, :2]) < 0:
             direction = -direction  # the largest piece's sense
         normal = np.array([-direction[1], direction[0]])
         t = (points[..., :2] - origin) @ direction  # (M, P)
         first, last = np.argmin(t, axis=1), np.argmax(t, axis=1)
-        rows = np.arange(len(points))
         whole_start, whole_end = ~points_cut[rows, first], ~points_cut[rows, last]
         t0 = float(np.median(t[rows, first][whole_start])) if whole_start.any() else float(t.min())
         t1 = float(np.median(t[rows, last][whole_end])) if whole_end.any() else float(t.max())

@@ -494,6 +494,9 @@ def update_command(
     assoc_overlap: Annotated[
         float, typer.Option(help="Overlap (intersection over the smaller polygon) that makes two detections one.")
     ] = 0.5,
+    merge_overlap: Annotated[
+        float, typer.Option(help="Overlap at which two crossing hypotheses, each joined from its detections, are one.")
+    ] = 0.1,
     workers: Annotated[int, typer.Option(help="Processes working on logs in parallel.")] = 1,
     executor: Annotated[str, typer.Option(help="local or ray (one Ray task per log).")] = "local",
     ray_address: Annotated[str | None, typer.Option(help="Ray cluster to join (default: a local instance).")] = None,
@@ -505,7 +508,11 @@ def update_command(
     from exelmap.update.update import format_summary, update
 
     config = FusionConfig(
-        min_score=min_score, assoc_overlap=assoc_overlap, min_frames=min_frames, min_confidence=min_confidence
+        min_score=min_score,
+        assoc_overlap=assoc_overlap,
+        merge_overlap=merge_overlap,
+        min_frames=min_frames,
+        min_confidence=min_confidence,
     )
     summary = update(
         pairs, pred, out, config, workers=workers, progress=not quiet, executor=executor, ray_address=ray_address

@@ -114,6 +114,33 @@ def test_tiny_forward_backward_and_every_parameter_learns() -> None:
         assert any(g.startswith(name) for g in groups)
 
 
+@pytest.mark.parametrize("backbone", ["tiny", "resnet18"])
+def test_the_fpn_can_start_at_the_stride_4_stage(backbone: str) -> None:
+    """`fpn_start_level` 2 adds C2 as the finest level: a quarter of the image size, one level more than from C3,
+    and the whole network still learns through it."""
+    from exelmap.model.backbone import Backbone
+
+    levels = {"tiny": 2, "resnet18": 3}[backbone]
+    base = replace(TINY, backbone=backbone, image_size=(64, 96), fpn_levels=levels)
+    fine = replace(base, fpn_start_level=2, fpn_levels=levels + 1)
+    images = torch.randn(2, 3, 64, 96)
+    coarse_maps, fine_maps = Backbone(base)(images), Backbone(fine)(images)
+    assert len(fine_maps) == len(coarse_maps) + 1
+    assert fine_maps[0].shape[-2:] == (16, 24) and coarse_maps[0].shape[-2:] == (8, 12)
+    assert [m.shape for m in fine_maps[1:]] == [m.shape for m in coarse_maps]
+    with pytest.raises(ValueError, match="FPN levels"):
+        Backbone(replace(fine, fpn_levels=levels))
+    with pytest.raises(ValueError, match="fpn_start_level"):
+        replace(TINY, fpn_start_level=1).validate()
+    if backbone == "tiny":
+        torch.manual_seed(0)
+        model = build_model(replace(TINY, fpn_start_level=2, fpn_levels=3))
+        loss, _ = total_loss(model(inputs(model.config)), targets(), model.config)
+        loss.backward()
+        assert model.backbone.body.stem[0].weight.grad.abs().sum() > 0
+        assert model.backbone.fpn.inner_blocks[0][0].weight.grad.abs().sum() > 0
+
+
 def test_paper_preset_forward_at_reduced_image_size() -> None:
     torch.manual_seed(0)
     cfg = replace(PRESETS["paper"], image_size=(64, 96))

@@ -478,6 +478,32 @@ def test_fused_crossing_is_robust_to_noisy_and_cut_detections() -> None:
     assert np.abs(np.sort(corners, axis=0) - np.sort(want, axis=0)).max() < 0.3
 
 
+def test_split_detections_of_one_crossing_are_merged() -> None:
+    """Six frames, the ego still: one crossing detected alternately at x = 10 and 1.6 m further (each overlapping
+    the other by 0.47 of its area, under `assoc_overlap`, so association starts a second hypothesis), and a second
+    crossing at x = 20. Without merging each half of the first gets a vote in half the frames (0.3: rejected);
+    merged, it is one crossing flagged in all six, beside the other one, which stays apart."""
+    one = [crossing(10 + 1.6 * (f % 2), 0) for f in range(6)]
+    pred = _frames([[a, crossing(20, 0)] for a in one], [[(0.6, 0), (0.7, 0)]] * 6)
+    poses = np.repeat(np.eye(4)[None], 6, axis=0)
+    empty = _frames([[]] * 6, [[]] * 6)
+    from exelmap.synth.changes import polygon_crossing
+
+    stale = polygon_crossing(np.array([[0.0, 40, 0], [3, 40, 0], [3, 46, 0], [0, 46, 0]]), 7)
+
+    def fuse(config: FusionConfig) -> list:
+        return fuse_log("log", np.arange(6), poses, empty, np.zeros(0, np.int64), pred, stale, (25.0, 25.0), config)
+
+    merged = sorted(fuse(FusionConfig()), key=lambda c: c.points[0, :, 0].mean())
+    assert [c.accepted for c in merged] == [True, True]
+    assert [c.frames_seen for c in merged] == [6, 6]
+    assert merged[0].confidence == pytest.approx(0.6) and merged[1].confidence == pytest.approx(0.7)
+    assert 10 < merged[0].points[0, :, 0].mean() < 11.6 and merged[1].points[0, :, 0].mean() == pytest.approx(20)
+    split = fuse(FusionConfig(merge_overlap=1.0))  # only identical outlines merge: the split stays
+    assert sorted(round(c.confidence, 6) for c in split) == [0.3, 0.3, 0.7]
+    assert sum(c.accepted for c in split) == 1
+
+
 def test_deletion_evidence_only_from_frames_that_see_the_element() -> None:
     """A stale crossing in the prior of frames 0-2 (it left the view in frame 3): flagged deleted in 2 of them."""
     a = crossing(10, 0)

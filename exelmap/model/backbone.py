@@ -3,7 +3,9 @@
 `resnet50` is torchvision's ResNet-50 with stage 1 (stem and layer1) frozen and every BatchNorm frozen (eval mode,
 no gradient), as LaneSegNet; an FPN maps C3–C5 to `fpn_channels` and one extra stride-2 conv on the top output
 adds a fourth level. Pretrained weights are a torchvision ResNet-50 state dict loaded from a user-given path;
-nothing is downloaded. `tiny` is a small 3-stage conv net with the same interface (2 levels), for tests and the demo.
+nothing is downloaded. `tiny` is a small 3-stage conv net with the same interface (C3–C4, 2 levels), for tests and
+the demo. With `fpn_start_level` 2 the FPN also takes the stride-4 stage C2 (ResNet's layer1, tiny's first
+stage) as its finest level, as mmdetection's `start_level=0` does.
 """
 
 from __future__ import annotations
@@ -33,9 +35,9 @@ class _ExtraConv(ExtraFPNBlock):
 
 
 class _TinyNet(nn.Module):
-    """Three conv stages at strides 4, 8, 16 (channels 16, 32, 64); features of the last two."""
+    """Three conv stages at strides 4, 8, 16 (channels 16, 32, 64): C2, C3, C4."""
 
-    channels = (32, 64)
+    channels = (16, 32, 64)
 
     def __init__(self) -> None:
         super().__init__()
@@ -55,8 +57,9 @@ class _TinyNet(nn.Module):
         self.layer3 = stage(32, 64, 2)
 
     def forward(self, x: Tensor) -> list[Tensor]:
-        c3 = self.layer2(self.stem(x))
-        return [c3, self.layer3(c3)]
+        c2 = self.stem(x)
+        c3 = self.layer2(c2)
+        return [c2, c3, self.layer3(c3)]
 
 
 class Backbone(nn.Module):
@@ -67,7 +70,7 @@ class Backbone(nn.Module):
         self.kind = config.backbone
         if config.backbone == "tiny":
             self.body: nn.Module = _TinyNet()
-            in_channels = list(_TinyNet.channels)
+            in_channels = list(_TinyNet.channels)  # C2, C3, C4
         else:
             net = getattr(torchvision.models, config.backbone)(weights=None)
             self.body = nn.ModuleDict(
@@ -76,7 +79,7 @@ class Backbone(nn.Module):
                     for name in ("conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4")
                 }
             )
-            in_channels = [_out_channels(net.layer2), _out_channels(net.layer3), _out_channels(net.layer4)]
+            in_channels = [_out_channels(net.layer1)] + [_out_channels(getattr(net, f"layer{i}")) for i in (2, 3, 4)]
             for name in ("conv1", "bn1", "layer1"):  # frozen stage 1
                 for p in self.body[name].parameters():
                     p.requires_grad_(False)
@@ -84,10 +87,12 @@ class Backbone(nn.Module):
             if isinstance(m, nn.BatchNorm2d):
                 for p in m.parameters():
                     p.requires_grad_(False)
+        self.first = config.fpn_start_level - 2  # index of the first stage the FPN takes (C2 is index 0)
+        in_channels = in_channels[self.first :]
         if config.fpn_levels not in (len(in_channels), len(in_channels) + 1):
             raise ValueError(
-                f"{config.backbone} gives {len(in_channels)} or {len(in_channels) + 1} FPN levels, "
-                f"not {config.fpn_levels}"
+                f"{config.backbone} from C{config.fpn_start_level} gives {len(in_channels)} or "
+                f"{len(in_channels) + 1} FPN levels, not {config.fpn_levels}"
             )
         extra = _ExtraConv(config.fpn_channels) if config.fpn_levels > len(in_channels) else None
         self.fpn = FeaturePyramidNetwork(in_channels, config.fpn_channels, extra_blocks=extra)
@@ -108,7 +113,8 @@ class Backbone(nn.Module):
             c2 = b["layer1"](x)
             c3 = b["layer2"](c2)
             c4 = b["layer3"](c3)
-            feats = [c3, c4, b["layer4"](c4)]
+            feats = [c2, c3, c4, b["layer4"](c4)]
+        feats = feats[self.first :]
         return list(self.fpn(OrderedDict((str(i), f) for i, f in enumerate(feats))).values())
 
     def load_resnet_weights(self, path: Path) -> None:

@@ -28,7 +28,9 @@ class ModelConfig:
             conv net for tests and the demo, 2 levels).
         fpn_channels: channels of every FPN level.
         fpn_levels: FPN levels used by the spatial cross-attention: 3 or 4 for the ResNets (4 adds a stride-2
-            conv on the top level), 2 or 3 for `tiny`.
+            conv on the top level), 2 or 3 for `tiny`; one more each with `fpn_start_level` 2.
+        fpn_start_level: the finest backbone stage the FPN takes: 3 (C3, stride 8, as LaneSegNet) or 2 (C2, stride
+            4: at 192 × 256 a crossing's edge 10 m ahead moves by about one image pixel per half metre).
         image_size: `(height, width)` every camera image is resized to (K scaled accordingly).
         fov_x, fov_y: half extents of the field of view, metres (ego x forward, y left).
         z_range: `(min, max)` height range of the geometry normalisation, metres.
@@ -91,6 +93,7 @@ class ModelConfig:
     backbone: str = "resnet50"
     fpn_channels: int = 256
     fpn_levels: int = 4
+    fpn_start_level: int = 3
     image_size: tuple[int, int] = (768, 1024)
     fov_x: float = 25.0
     fov_y: float = 25.0
@@ -154,6 +157,8 @@ class ModelConfig:
             raise ValueError(f"num_boundary_types must be {len(BOUNDARY_TYPES)} (exelmap.data.marks.BOUNDARY_TYPES)")
         if self.backbone not in ("resnet50", "resnet18", "tiny"):
             raise ValueError(f"unknown backbone {self.backbone!r}")
+        if self.fpn_start_level not in (2, 3):
+            raise ValueError(f"fpn_start_level must be 2 (C2) or 3 (C3), got {self.fpn_start_level}")
         if self.fpn_channels != self.dim:
             raise ValueError(f"fpn_channels ({self.fpn_channels}) must equal dim ({self.dim})")
         if self.dim % self.heads or self.dim % self.prior_heads:

@@ -13,7 +13,9 @@ and seen in how many frames. Rules (`docs/format.md`, "update"):
   segment on the principal axis of the detections' points of that edge, at their median offset, from the median
   of their starts to the median of their ends, where an end that lies at its frame's field-of-view edge does not
   count (so that frames seeing different parts of it add up to the whole); a lane one keeps its largest detection
-  (the least cut by the field of view).
+  (the least cut by the field of view). Crossing hypotheses whose joined crossings overlap by `merge_overlap` are
+  then one crossing (a map holds no two overlapping crossings: detections a metre or two apart, each overlapping
+  the first one less than `assoc_overlap`, had split it in two), joined again from all their detections.
 - **Deletions** (stale elements the world no longer has) and **marking changes** (stale lanes the world paints
   with another boundary type). Each stale element is matched, in every frame whose prior holds it, to the predicted
   element of its class that overlaps it most (ego frame, overlap ≥ `assoc_overlap`). A marking change's sides and
@@ -33,12 +35,15 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 import shapely
 from numpy.typing import NDArray
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from exelmap.data.change import SIDE_BITS, Change
 from exelmap.data.elements import LANE, PED_CROSSING, MapElements
@@ -57,23 +62,26 @@ class FusionConfig:
         min_score: detections with a lower element score are ignored.
         assoc_overlap: overlap (intersection over the smaller polygon) that makes two detections, or a detection
             and a stale element, one element.
+        merge_overlap: overlap at which two crossing hypotheses, each joined from its detections, are one crossing.
         min_frames: frames that must flag a change for it to be accepted.
         min_confidence: mean vote over the frames of evidence needed to accept a change.
     """
 
     min_score: float = 0.3
     assoc_overlap: float = 0.5
+    merge_overlap: float = 0.1
     min_frames: int = 2
     min_confidence: float = 0.5
 
     def validate(self) -> None:
         """Raise `UsageError` for values outside their ranges."""
-        for name in ("min_score", "assoc_overlap", "min_confidence"):
+        for name in ("min_score", "assoc_overlap", "merge_overlap", "min_confidence"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise UsageError(f"{name} must be within [0, 1], got {value}")
-        if self.assoc_overlap == 0.0:
-            raise UsageError("assoc_overlap must be above 0")
+        for name in ("assoc_overlap", "merge_overlap"):
+            if getattr(self, name) == 0.0:
+                raise UsageError(f"{name} must be above 0")
         if self.min_frames < 1:
             raise UsageError(f"min_frames must be at least 1, got {self.min_frames}")
 
@@ -232,37 +240,91 @@ def _insertions(
         else:
             members.append([j])
             representative.append(int(j))
+
+    def join(mine: list[int]) -> NDArray[np.float64]:
+        return _hypothesis_geometry(pred, candidates, city, areas, mine, fov)
+
+    members, geometry = _merge_crossings(members, [join(m) for m in members], pred.kind[candidates], join, config)
     fused = []
     ego_SE3_city = np.linalg.inv(poses)
-    for h, rep in enumerate(representative):
+    p_insert = pred.p_change[:, Change.INSERTED.column][candidates]
+    for mine, points in zip(members, geometry, strict=True):
+        mine = np.asarray(mine)
+        rep = int(mine[np.argmax(areas[mine])])
         kind = int(pred.kind[candidates[rep]])
         centroid = polygons[rep].centroid
-        c = np.array([centroid.x, centroid.y, city[rep][:, :, 2].mean(), 1.0])
+        c = np.array([centroid.x, centroid.y, points[:, :, 2].mean(), 1.0])
         in_view = np.abs((ego_SE3_city @ c)[:, :2]) <= np.asarray(fov)
         visible = np.nonzero(in_view.all(axis=1))[0]
         # Votes: in each frame of evidence, the highest p_insert among the detections overlapping the hypothesis.
         same_kind = np.nonzero(pred.kind[candidates] == kind)[0]
         near = same_kind[overlap(np.full(len(same_kind), polygons[rep]), polygons[same_kind]) >= config.assoc_overlap]
-        near = np.union1d(near, members[h])
+        near = np.union1d(near, mine)
         vote = np.zeros(len(poses))
-        np.maximum.at(vote, frame_of[candidates[near]], pred.p_change[:, Change.INSERTED.column][candidates[near]])
-        seen_frames = set(frame_of[candidates[members[h]]].tolist())
+        np.maximum.at(vote, frame_of[candidates[near]], p_insert[near])
+        seen_frames = set(frame_of[candidates[mine]].tolist())
         evidence = sorted(set(visible.tolist()) | seen_frames)
-        mine = np.asarray(members[h])
-        if kind != PED_CROSSING:
-            geometry = city[rep]
-        else:
-            ego = pred.points[candidates[mine]]
-            cut = (np.abs(ego[..., 0]) >= fov[0] - CLIP_TOLERANCE_M) | (
-                np.abs(ego[..., 1]) >= fov[1] - CLIP_TOLERANCE_M
-            )
-            geometry = _crossing_from_views(city[mine], int(np.argmax(areas[mine])), cut)
-        change = FusedChange(log_id, Change.INSERTED, kind, -1, geometry)
+        change = FusedChange(log_id, Change.INSERTED, kind, -1, points)
         change.votes = [(int(timestamps[f]), float(vote[f])) for f in evidence]
         change.frames_seen = len(seen_frames)
         _decide(change, config)
         fused.append(change)
     return fused
+
+
+def _hypothesis_geometry(
+    pred: FrameElements,
+    candidates: NDArray[np.int64],
+    city: NDArray[np.float64],
+    areas: NDArray[np.float64],
+    members: list[int],
+    fov: tuple[float, float],
+) -> NDArray[np.float64]:
+    """`(3, P, 3)` city-frame polylines of an insertion hypothesis from its member detections (indices into
+    `candidates`): a crossing joined from its views, a lane its largest detection (the least cut by the view)."""
+    mine = np.asarray(members)
+    largest = int(np.argmax(areas[mine]))
+    if pred.kind[candidates[mine[0]]] != PED_CROSSING:
+        return city[mine[largest]]
+    ego = pred.points[candidates[mine]]
+    cut = (np.abs(ego[..., 0]) >= fov[0] - CLIP_TOLERANCE_M) | (np.abs(ego[..., 1]) >= fov[1] - CLIP_TOLERANCE_M)
+    return _crossing_from_views(city[mine], largest, cut)
+
+
+def _merge_crossings(
+    members: list[list[int]],
+    geometry: list[NDArray[np.float64]],
+    kind: NDArray[np.int64],
+    join: Callable[[list[int]], NDArray[np.float64]],
+    config: FusionConfig,
+) -> tuple[list[list[int]], list[NDArray[np.float64]]]:
+    """Crossing hypotheses (`members`: detection indices, `kind` per detection) whose `geometry` outlines overlap
+    by `merge_overlap` or more are one crossing (a map holds no two overlapping crossings): merged, and `join`ed
+    again from all their detections, until none do."""
+    while True:
+        crossing = np.array([h for h, m in enumerate(members) if kind[m[0]] == PED_CROSSING])
+        if len(crossing) < 2:
+            return members, geometry
+        shapes = outlines(np.stack([geometry[h] for h in crossing]))
+        a, b = np.triu_indices(len(crossing), k=1)
+        touching = overlap(shapes[a], shapes[b]) >= config.merge_overlap
+        if not touching.any():
+            return members, geometry
+        graph = coo_matrix(
+            (np.ones(touching.sum()), (crossing[a[touching]], crossing[b[touching]])), (len(members),) * 2
+        )
+        groups = connected_components(graph, directed=False)[1]
+        merged_members, merged_geometry = [], []
+        for g in np.unique(groups):
+            hs = np.nonzero(groups == g)[0]
+            if len(hs) == 1:
+                merged_members.append(members[hs[0]])
+                merged_geometry.append(geometry[hs[0]])
+            else:
+                joined = sorted(j for h in hs for j in members[h])
+                merged_members.append(joined)
+                merged_geometry.append(join(joined))
+        members, geometry = merged_members, merged_geometry
 
 
 def _stale_changes(

@@ -504,6 +504,35 @@ def test_split_detections_of_one_crossing_are_merged() -> None:
     assert sum(c.accepted for c in split) == 1
 
 
+def test_crossings_of_a_real_map_that_meet_at_corners_stay_apart(fixtures: Path) -> None:
+    """The real AV2 log 7fab2350's 11 crossings, each detected as inserted in two frames: at the intersection's
+    corners 9 pairs of them overlap (by up to 0.12 of the smaller one, at 55-90 degrees), so an overlap alone would
+    merge them; every one stays its own accepted crossing, in its own place."""
+    log = fixtures / "av2" / "sensor" / "val" / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
+    static = ArgoverseStaticMap.from_json(next((log / "map").glob("log_map_archive_*.json")))
+    t = np.linspace(0, 1, 10)[:, None]
+    real = []
+    for pc in static.vector_pedestrian_crossings.values():
+        left, right = (e.xyz[0] + t * (e.xyz[-1] - e.xyz[0]) for e in (pc.edge1, pc.edge2))
+        real.append(np.stack([(left + right) / 2, left, right]))
+    centre = np.concatenate(real).reshape(-1, 3).mean(axis=0)
+    poses = np.repeat(np.eye(4)[None], 2, axis=0)
+    poses[:, :3, 3] = centre
+    ego = [r - centre for r in real]
+    pred = _frames([ego, ego], [[(0.9, 0)] * len(real)] * 2)
+    empty = _frames([[], []], [[], []])
+    from exelmap.synth.changes import polygon_crossing
+
+    stale = polygon_crossing(np.array([[0.0, 0, 0], [3, 0, 0], [3, 6, 0], [0, 6, 0]]) + centre + 500, 7)
+    fused = fuse_log(
+        "log", np.arange(2), poses, empty, np.zeros(0, np.int64), pred, stale, (200.0, 200.0), FusionConfig()
+    )
+    assert len(fused) == len(real) == 11 and all(c.accepted for c in fused)
+    found = np.stack([c.points[1:, :, :2].mean(axis=(0, 1)) for c in fused])
+    want = np.stack([r[1:, :, :2].mean(axis=(0, 1)) for r in real])
+    assert np.abs(np.sort(found, axis=0) - np.sort(want, axis=0)).max() < 1e-6
+
+
 def test_deletion_evidence_only_from_frames_that_see_the_element() -> None:
     """A stale crossing in the prior of frames 0-2 (it left the view in frame 3): flagged deleted in 2 of them."""
     a = crossing(10, 0)

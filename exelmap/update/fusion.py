@@ -13,9 +13,10 @@ and seen in how many frames. Rules (`docs/format.md`, "update"):
   segment on the principal axis of the detections' points of that edge, at their median offset, from the median
   of their starts to the median of their ends, where an end that lies at its frame's field-of-view edge does not
   count (so that frames seeing different parts of it add up to the whole); a lane one keeps its largest detection
-  (the least cut by the field of view). Crossing hypotheses whose joined crossings overlap by `merge_overlap` are
-  then one crossing (a map holds no two overlapping crossings: detections a metre or two apart, each overlapping
-  the first one less than `assoc_overlap`, had split it in two), joined again from all their detections.
+  (the least cut by the field of view). Crossing hypotheses whose joined crossings overlap by `merge_overlap` and
+  run parallel (within `MERGE_MAX_ANGLE_DEG`) are then one crossing, joined again from all their detections:
+  detections a metre or two apart, each overlapping the first one less than `assoc_overlap`, had split it. Two
+  crossings of a map overlap only where they meet at an angle, at intersection corners.
 - **Deletions** (stale elements the world no longer has) and **marking changes** (stale lanes the world paints
   with another boundary type). Each stale element is matched, in every frame whose prior holds it, to the predicted
   element of its class that overlaps it most (ego frame, overlap ≥ `assoc_overlap`). A marking change's sides and
@@ -52,6 +53,10 @@ from exelmap.data.predictions import FLAG_THRESHOLD, FrameElements, outlines
 from exelmap.errors import UsageError
 
 CLIP_TOLERANCE_M = 0.5  # a detected point this close to its frame's field-of-view edge may be cut there
+# Two crossings of one map overlap only where they meet at an angle (at intersection corners; in the real AV2
+# fixture maps by up to 0.16 of the smaller one, at 55-90 degrees), so only hypotheses closer to parallel than to
+# perpendicular are merged.
+MERGE_MAX_ANGLE_DEG = 45.0
 
 
 @dataclass(frozen=True)
@@ -299,15 +304,17 @@ def _merge_crossings(
     config: FusionConfig,
 ) -> tuple[list[list[int]], list[NDArray[np.float64]]]:
     """Crossing hypotheses (`members`: detection indices, `kind` per detection) whose `geometry` outlines overlap
-    by `merge_overlap` or more are one crossing (a map holds no two overlapping crossings): merged, and `join`ed
-    again from all their detections, until none do."""
+    by `merge_overlap` or more and run within `MERGE_MAX_ANGLE_DEG` of each other are one crossing: merged, and
+    `join`ed again from all their detections, until none are left to merge."""
     while True:
         crossing = np.array([h for h, m in enumerate(members) if kind[m[0]] == PED_CROSSING])
         if len(crossing) < 2:
             return members, geometry
-        shapes = outlines(np.stack([geometry[h] for h in crossing]))
+        points = np.stack([geometry[h] for h in crossing])  # (H, 3, P, 3)
+        shapes, direction = outlines(points), _long_axis(points)
         a, b = np.triu_indices(len(crossing), k=1)
-        touching = overlap(shapes[a], shapes[b]) >= config.merge_overlap
+        parallel = np.abs(np.sum(direction[a] * direction[b], axis=1)) >= np.cos(np.radians(MERGE_MAX_ANGLE_DEG))
+        touching = parallel & (overlap(shapes[a], shapes[b]) >= config.merge_overlap)
         if not touching.any():
             return members, geometry
         graph = coo_matrix(
@@ -325,6 +332,14 @@ def _merge_crossings(
                 merged_members.append(joined)
                 merged_geometry.append(join(joined))
         members, geometry = merged_members, merged_geometry
+
+
+def _long_axis(points: NDArray[np.float64]) -> NDArray[np.float64]:
+    """`(N, 2)` unit principal axis of the boundary points of `(N, 3, P, 3)` crossings: the axis across the road,
+    whichever of its sides a detection calls its edges."""
+    xy = points[:, 1:, :, :2].reshape(len(points), -1, 2)
+    xy = xy - xy.mean(axis=1, keepdims=True)
+    return np.linalg.eigh(np.einsum("npi,npj->nij", xy, xy))[1][:, :, -1]  # eigenvector of the largest eigenvalue
 
 
 def _stale_changes(

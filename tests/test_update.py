@@ -478,6 +478,46 @@ def test_fused_crossing_is_robust_to_noisy_and_cut_detections() -> None:
     assert np.abs(np.sort(corners, axis=0) - np.sort(want, axis=0)).max() < 0.3
 
 
+def test_fused_crossing_keeps_its_edge_directions_and_a_simple_outline() -> None:
+    """Six detections of one crossing, 0.8 m apart along the road, whose two edges each lean by up to 12 degrees,
+    each its own way, and one drawn turned by 90 degrees (its edges along the road): the fused crossing's edges run
+    within 5 degrees of the truth's, its outline is a simple polygon (no bowtie for the AV2 map), and its corners
+    lie near the truth."""
+    rng = np.random.default_rng(1)
+    truth = crossing(10, 0)
+
+    def lean(edge: np.ndarray, degrees: float) -> np.ndarray:
+        a = np.radians(degrees)
+        rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        out = edge.copy()
+        out[:, :2] = (edge[:, :2] - edge[:, :2].mean(0)) @ rot.T + edge[:, :2].mean(0)
+        return out
+
+    views = []
+    for k in range(6):
+        shift = np.array([0.8 * (k % 2) - 0.4, 0, 0])
+        left, right = lean(truth[1] + shift, rng.uniform(-12, 12)), lean(truth[2] + shift, rng.uniform(-12, 12))
+        views.append(np.stack([(left + right) / 2, left, right]))
+    turned = np.stack([np.stack([np.linspace(8.6, 11.4, 10), np.full(10, y), np.zeros(10)], 1) for y in (0, 3, -3)])
+    pred = _frames([[v] for v in [*views, turned]], [[(0.9, 0)]] * 7)
+    poses = np.repeat(np.eye(4)[None], 7, axis=0)
+    empty = _frames([[]] * 7, [[]] * 7)
+    from exelmap.synth.changes import polygon_crossing
+
+    stale = polygon_crossing(np.array([[0.0, 40, 0], [3, 40, 0], [3, 46, 0], [0, 46, 0]]), 7)
+    (fused,) = fuse_log(
+        "log", np.arange(7), poses, empty, np.zeros(0, np.int64), pred, stale, (25.0, 25.0), FusionConfig()
+    )
+    left, right = fused.points[1, :, :2], fused.points[2, :, :2]
+    for edge in (left, right):
+        run = edge[-1] - edge[0]
+        assert np.degrees(np.arccos(abs(run[1]) / np.linalg.norm(run))) < 5  # the truth's edges run along y
+    assert shapely.Polygon(np.concatenate([left, right[::-1]])).is_valid
+    corners = fused.points[1:][:, [0, -1], :2].reshape(-1, 2)
+    want = truth[1:][:, [0, -1], :2].reshape(-1, 2)
+    assert np.abs(np.sort(corners, axis=0) - np.sort(want, axis=0)).max() < 0.5
+
+
 def test_split_detections_of_one_crossing_are_merged() -> None:
     """Six frames, the ego still: one crossing detected alternately at x = 10 and 1.6 m further (each overlapping
     the other by 0.47 of its area, under `assoc_overlap`, so association starts a second hypothesis), and a second

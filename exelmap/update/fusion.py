@@ -9,9 +9,9 @@ and seen in how many frames. Rules (`docs/format.md`, "update"):
   `city_SE3_ego` and associated across frames greedily, in time order: a detection joins the hypothesis of the same
   class whose outline it overlaps most, if the overlap reaches `assoc_overlap`, else it starts a new one. Overlap is
   the intersection over the smaller polygon, so a piece the field of view cut off still joins its whole element.
-  A crossing hypothesis joins its detections into one crossing, robust to their noise: each edge is a straight
-  segment on the principal axis of the detections' points of that edge, at their median offset, from the median
-  of their starts to the median of their ends, where an end that lies at its frame's field-of-view edge does not
+  A crossing hypothesis joins its detections into one crossing, robust to their noise: its two edges are parallel
+  straight segments along the principal axis of the detections' edge points, each at its median offset, from the
+  median of its starts to the median of its ends, where an end that lies at its frame's field-of-view edge does not
   count (so that frames seeing different parts of it add up to the whole); a lane one keeps its largest detection
   (the least cut by the field of view). Crossing hypotheses whose joined crossings overlap by `merge_overlap` and
   run parallel (within `MERGE_MAX_ANGLE_DEG`) are then one crossing, joined again from all their detections:
@@ -431,12 +431,20 @@ def _retyped_sides(
 def _crossing_from_views(pieces: NDArray[np.float64], largest: int, cut: NDArray[np.bool_]) -> NDArray[np.float64]:
     """`(3, P, 3)` polylines of a crossing detected in `(M, 3, P, 3)` pieces (city frame), robust to the noise of
     single detections. Each edge is a straight segment (as AV2 draws a crossing's edges) along the principal axis
-    of the pieces' points of that edge, at their median offset from it, with a line fitted to their heights, from
-    the median of the pieces' starts to the median of their ends along it. A piece's start (end) counts only where
-    it is not `cut` `(M, 3, P)` (the point lies at its frame's field-of-view edge); where every piece is cut there,
-    the farthest one counts, so that pieces seen in different frames add up to the crossing. The sides follow the
-    largest piece (a piece with its sides swapped is turned round)."""
+    of its pieces' points, each piece's taken about its own mean, at their median offset from it, with a line
+    fitted to its heights, from the median of its pieces' starts to the median of their ends along it. A piece's
+    start (end) counts only where it is not `cut` `(M, 3, P)` (the point lies at its frame's field-of-view edge);
+    where every piece is cut there, the farthest one counts, so that pieces seen in different frames add up to the
+    crossing.
+    The sides and the sense follow the largest piece: a piece with its sides swapped is turned round, and a piece
+    whose edges run closer to perpendicular to the largest one's (its edges drawn along the road) is left out."""
     rep = pieces[largest]
+    reference = rep[1, -1, :2] - rep[1, 0, :2]
+    reference /= max(float(np.linalg.norm(reference)), 1e-9)
+    run = pieces[:, 1, -1, :2] - pieces[:, 1, 0, :2]
+    aligned = np.abs(run @ reference) >= np.cos(np.radians(MERGE_MAX_ANGLE_DEG)) * np.linalg.norm(run, axis=1)
+    aligned[largest] = True
+    pieces, cut = pieces[aligned], cut[aligned]
     # Per piece, whether its left edge lies nearer the largest piece's right one: its sides are swapped.
     left_mean = pieces[:, 1, :, :2].mean(axis=1)
     swapped = np.linalg.norm(left_mean - rep[2, :, :2].mean(0), axis=1) < np.linalg.norm(
@@ -444,14 +452,17 @@ def _crossing_from_views(pieces: NDArray[np.float64], largest: int, cut: NDArray
     )
     order = np.where(swapped[:, None], [2, 1], [1, 2])  # (M, 2): each piece's left and right edge
     rows = np.arange(len(pieces))
+    sides = [(pieces[rows, order[:, k]], cut[rows, order[:, k]]) for k in (0, 1)]  # (M, P, 3), (M, P) each
     edges = []
-    for k in (0, 1):
-        points, points_cut = pieces[rows, order[:, k]], cut[rows, order[:, k]]  # (M, P, 3), (M, P)
-        origin = points[..., :2].reshape(-1, 2).mean(axis=0)
-        direction = np.linalg.svd(points[..., :2].reshape(-1, 2) - origin, full_matrices=False)[2][0]
-        if direction @ (rep[k + 1][-1, :2] - rep[k + 1][0, :2]) < 0:
+    for points, points_cut in sides:
+        # The edge's direction: the principal axis of its pieces' points, each piece's about its own mean (so that
+        # pieces placed apart do not tilt it); its origin the mean of them all.
+        along = (points[..., :2] - points[..., :2].mean(axis=1, keepdims=True)).reshape(-1, 2)
+        direction = np.linalg.svd(along, full_matrices=False)[2][0]
+        if direction @ reference < 0:
             direction = -direction  # the largest piece's sense
         normal = np.array([-direction[1], direction[0]])
+        origin = points[..., :2].reshape(-1, 2).mean(axis=0)
         t = (points[..., :2] - origin) @ direction  # (M, P)
         first, last = np.argmin(t, axis=1), np.argmax(t, axis=1)
         whole_start, whole_end = ~points_cut[rows, first], ~points_cut[rows, last]
@@ -461,9 +472,9 @@ def _crossing_from_views(pieces: NDArray[np.float64], largest: int, cut: NDArray
         z = points[..., 2].reshape(-1)
         slope = np.polyfit(t.reshape(-1), z, 1)[0] if np.ptp(t) > 1e-6 else 0.0  # the edge's height, least squares
         share = np.linspace(t0, t1, pieces.shape[2])
-        xy = origin + share[:, None] * direction + offset * normal
+        line = origin + share[:, None] * direction + offset * normal
         height = np.median(z - slope * t.reshape(-1)) + slope * share
-        edges.append(np.concatenate([xy, height[:, None]], axis=1))
+        edges.append(np.concatenate([line, height[:, None]], axis=1))
     left, right = edges
     return np.stack([(left + right) / 2, left, right])
 

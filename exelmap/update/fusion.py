@@ -9,14 +9,15 @@ and seen in how many frames. Rules (`docs/format.md`, "update"):
   `city_SE3_ego` and associated across frames greedily, in time order: a detection joins the hypothesis of the same
   class whose outline it overlaps most, if the overlap reaches `assoc_overlap`, else it starts a new one. Overlap is
   the intersection over the smaller polygon, so a piece the field of view cut off still joins its whole element.
-  A crossing hypothesis joins its detections into one crossing, robust to their noise: its two edges are parallel
-  straight segments along the principal axis of the detections' edge points, each at its median offset, from the
-  median of its starts to the median of its ends, where an end that lies at its frame's field-of-view edge does not
-  count (so that frames seeing different parts of it add up to the whole); a lane one keeps its largest detection
-  (the least cut by the field of view). Crossing hypotheses whose joined crossings overlap by `merge_overlap` and
-  run parallel (within `MERGE_MAX_ANGLE_DEG`) are then one crossing, joined again from all their detections:
-  detections a metre or two apart, each overlapping the first one less than `assoc_overlap`, had split it. Two
-  crossings of a map overlap only where they meet at an angle, at intersection corners.
+  A crossing hypothesis joins its detections into one crossing, robust to their noise: each edge is a straight
+  segment along the principal axis of the detections' points of that edge (each detection's about its own mean),
+  at their median offset, from the median of their starts to the median of their ends, where an end that lies at
+  its frame's field-of-view edge does not count (so that frames seeing different parts of it add up to the whole);
+  a lane one keeps its largest detection (the least cut by the field of view). Crossing hypotheses whose joined
+  crossings overlap by `merge_overlap` and run parallel (within `MERGE_MAX_ANGLE_DEG`) are then one crossing,
+  joined again from all their detections: detections a metre or two apart, each overlapping the first one less
+  than `assoc_overlap`, had split it. Two crossings of a map overlap only where they meet at an angle, at
+  intersection corners.
 - **Deletions** (stale elements the world no longer has) and **marking changes** (stale lanes the world paints
   with another boundary type). Each stale element is matched, in every frame whose prior holds it, to the predicted
   element of its class that overlaps it most (ego frame, overlap ≥ `assoc_overlap`). A marking change's sides and

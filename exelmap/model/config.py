@@ -30,7 +30,7 @@ class ModelConfig:
         fpn_levels: FPN levels used by the spatial cross-attention: 3 or 4 for the ResNets (4 adds a stride-2
             conv on the top level), 2 or 3 for `tiny`; one more each with `fpn_start_level` 2.
         fpn_start_level: the finest backbone stage the FPN takes: 3 (C3, stride 8, as LaneSegNet) or 2 (C2, stride
-            4: at 192 × 256 a crossing's edge 10 m ahead moves by about one image pixel per half metre).
+            4; on the demo world it did not place crossings closer, docs/benchmarks.md, "Split hypotheses merged").
         image_size: `(height, width)` every camera image is resized to (K scaled accordingly).
         fov_x, fov_y: half extents of the field of view, metres (ego x forward, y left).
         z_range: `(min, max)` height range of the geometry normalisation, metres.

@@ -14,7 +14,7 @@ and seen in how many frames. Rules (`docs/format.md`, "update"):
   at their median offset, from the median of their starts to the median of their ends, where an end that lies at
   its frame's field-of-view edge does not count (so that frames seeing different parts of it add up to the whole);
   a lane one keeps its largest detection (the least cut by the field of view). Crossing hypotheses whose joined
-  crossings overlap by `merge_overlap` and run parallel (within `MERGE_MAX_ANGLE_DEG`) are then one crossing,
+  crossings overlap by `merge_overlap` and run parallel (within `PARALLEL_MAX_ANGLE_DEG`) are then one crossing,
   joined again from all their detections: detections a metre or two apart, each overlapping the first one less
   than `assoc_overlap`, had split it. Two crossings of a map overlap only where they meet at an angle, at
   intersection corners.
@@ -54,10 +54,11 @@ from exelmap.data.predictions import FLAG_THRESHOLD, FrameElements, outlines
 from exelmap.errors import UsageError
 
 CLIP_TOLERANCE_M = 0.5  # a detected point this close to its frame's field-of-view edge may be cut there
-# Two crossings of one map overlap only where they meet at an angle (at intersection corners; in the real AV2
-# fixture maps by up to 0.16 of the smaller one, at 55-90 degrees), so only hypotheses closer to parallel than to
-# perpendicular are merged.
-MERGE_MAX_ANGLE_DEG = 45.0
+# Two crossing directions count as parallel when closer to parallel than to perpendicular. Two crossings of one map
+# overlap only where they meet at an angle (at intersection corners; in the real AV2 fixture maps by up to 0.16 of
+# the smaller one, at 55-90 degrees), so only parallel hypotheses are merged, and a joined crossing leaves out the
+# detections not parallel to its largest one.
+PARALLEL_MAX_ANGLE_DEG = 45.0
 
 
 @dataclass(frozen=True)
@@ -305,7 +306,7 @@ def _merge_crossings(
     config: FusionConfig,
 ) -> tuple[list[list[int]], list[NDArray[np.float64]]]:
     """Crossing hypotheses (`members`: detection indices, `kind` per detection) whose `geometry` outlines overlap
-    by `merge_overlap` or more and run within `MERGE_MAX_ANGLE_DEG` of each other are one crossing: merged, and
+    by `merge_overlap` or more and run within `PARALLEL_MAX_ANGLE_DEG` of each other are one crossing: merged, and
     `join`ed again from all their detections, until none are left to merge."""
     while True:
         crossing = np.array([h for h, m in enumerate(members) if kind[m[0]] == PED_CROSSING])
@@ -314,7 +315,7 @@ def _merge_crossings(
         points = np.stack([geometry[h] for h in crossing])  # (H, 3, P, 3)
         shapes, direction = outlines(points), _long_axis(points)
         a, b = np.triu_indices(len(crossing), k=1)
-        parallel = np.abs(np.sum(direction[a] * direction[b], axis=1)) >= np.cos(np.radians(MERGE_MAX_ANGLE_DEG))
+        parallel = np.abs(np.sum(direction[a] * direction[b], axis=1)) >= np.cos(np.radians(PARALLEL_MAX_ANGLE_DEG))
         touching = parallel & (overlap(shapes[a], shapes[b]) >= config.merge_overlap)
         if not touching.any():
             return members, geometry
@@ -443,7 +444,7 @@ def _crossing_from_views(pieces: NDArray[np.float64], largest: int, cut: NDArray
     reference = rep[1, -1, :2] - rep[1, 0, :2]
     reference /= max(float(np.linalg.norm(reference)), 1e-9)
     run = pieces[:, 1, -1, :2] - pieces[:, 1, 0, :2]
-    aligned = np.abs(run @ reference) >= np.cos(np.radians(MERGE_MAX_ANGLE_DEG)) * np.linalg.norm(run, axis=1)
+    aligned = np.abs(run @ reference) >= np.cos(np.radians(PARALLEL_MAX_ANGLE_DEG)) * np.linalg.norm(run, axis=1)
     aligned[largest] = True
     pieces, cut = pieces[aligned], cut[aligned]
     # Per piece, whether its left edge lies nearer the largest piece's right one: its sides are swapped.

@@ -19,22 +19,11 @@ from pathlib import Path
 from common import cpu_name
 
 from exelmap.eval.baselines import write_passthrough
-from exelmap.eval.evaluate import evaluate, pick
-from exelmap.eval.events import EVENT_IOU
+from exelmap.eval.evaluate import evaluate
 from exelmap.model.train import predict
 from exelmap.update.update import update
-from exelmap.world.demo import format_comparison
+from exelmap.world.demo import format_comparison, format_events
 from exelmap.world.twins import twin_accuracy
-
-
-def events(report_rows: list, change: str) -> str:
-    """`P / R (TP, FP, FN)` of the crossing events (j) of one change noun."""
-    m = pick(report_rows, "j", change, theta=EVENT_IOU, obj="ped_crossing")
-
-    def pct(v: float | None) -> str:
-        return "–" if v is None else f"{100 * v:.0f}"
-
-    return f"{pct(m['precision'])} / {pct(m['recall'])} ({m['tp']}, {m['fp']}, {m['fn']})"
 
 
 def main() -> None:
@@ -68,11 +57,13 @@ def main() -> None:
         }
         twins = {f"{split}/{who}": paired for who, paired in twin_accuracy(pairs, preds).items()}
         print(f"\n{split}:\n\n" + format_comparison(reports, twins))
-        print("\n| run | (j) insertions P / R (TP, FP, FN) | (j) deletions P / R |\n|---|---|---|")
-        for name, folder in updates.items():
-            report = evaluate(pairs, preds[name], out / "reports" / f"{name}_events", progress=False, update_dir=folder)
-            rows = report.rows
-            print(f"| {name} | {events(rows, 'insertion')} | {events(rows, 'deletion')} |")
+        events = {
+            f"{split}/{name}": evaluate(
+                pairs, preds[name], out / "reports" / f"{name}_events", progress=False, update_dir=folder
+            )
+            for name, folder in updates.items()
+        }
+        print("\n" + format_events(events))
 
 
 if __name__ == "__main__":

@@ -581,7 +581,7 @@ def show(
 @_handle_errors
 def demo(
     out: Annotated[
-        Path, typer.Option(help="Demo folder: logs/, dataset/, pairs/, run/, predictions/, reports/.")
+        Path, typer.Option(help="Demo folder: logs/, dataset/, pairs/, run/, predictions/, reports/, update/.")
     ] = Path("exelmap-demo"),
     logs: Annotated[
         int,
@@ -618,7 +618,7 @@ def demo(
     """Run the whole pipeline on generated towns in AV2 layout (no dataset download needed)."""
     from exelmap.data.prepare import format_summary as prepare_summary
     from exelmap.synth.pairs import format_summary as synth_summary
-    from exelmap.world.demo import format_comparison, run_demo
+    from exelmap.world.demo import format_comparison, format_events, run_demo
 
     if logs < 1:
         raise UsageError(f"--logs must be at least 1, got {logs}")
@@ -654,6 +654,13 @@ def demo(
         typer.echo("\nchange detection on held-out logs: the trained model against the pass-through prior\n")
         typer.echo(format_comparison(summary.reports, summary.twins))
         typer.echo(f"\nfull reports: {out / 'reports'}/<set>/<predictions>/report.md")
+    if summary.updates:
+        typer.echo("\nmap update (`exelmap update`): log-level crossing changes against the real ones\n")
+        typer.echo(format_events(summary.reports))
+        typer.echo(
+            f"\nchange reports and updated AV2 maps: {out / 'update'}/<set>/<predictions>/changes.geojson, update.md, "
+            "maps/"
+        )
     if summary.pictures:
         typer.echo("\npictures:\n" + "\n".join(str(p) for p in summary.pictures))
     if any(s.failed for s in (*summary.prepare.values(), *summary.synth.values())):

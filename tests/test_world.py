@@ -139,6 +139,18 @@ def test_demo_command_runs_the_whole_pipeline(tmp_path: Path) -> None:
             twins = json.loads((out / "reports" / split / who / "twins.json").read_text())
             assert set(twins) <= {"insertion", "deletion"} and all(v["pairs"] > 0 for v in twins.values())
     assert "| val | model |" in result.output and "| val | passthrough |" in result.output
+    # The map update: both networks' frames fused per log, the updated maps evaluated with their events (j).
+    for split in ("val", "test"):
+        for who in ("model", "no_image_model"):
+            folder = out / "update" / split / who
+            assert json.loads((folder / "changes.geojson").read_text())["type"] == "FeatureCollection"
+            assert len(list((folder / "maps").glob("*/log_map_archive_*.json"))) == 2
+            rows = read_report(out / "reports" / split / f"{who}_fused" / "report.json").rows
+            assert {r.strategy for r in rows} >= {"a", "i", "j"}
+        assert (
+            f"| {split} | model, fused |" in result.output and f"| {split} | no-image model, fused |" in result.output
+        )
+    assert "(j) inserted crossings" in result.output
     pictures = [line for line in result.output.splitlines() if line.endswith(".png")]
     assert len(pictures) >= 4 and all(Path(p).is_file() for p in pictures)
 

@@ -13,7 +13,10 @@
    control), and the pass-through baseline;
 6. `evaluate` both against val's and test's labels, and score the twin pairs (`exelmap.world.twins`,
    `reports/<set>/<predictions>/twins.json`);
-7. `show` a few frames with changes (cameras, prior, change map and updated map, ground truth and prediction).
+7. `update`: fuse the model's and the no-image control's frames per log (`update/<set>/<predictions>/`: the
+   GeoJSON change report, the updated AV2 maps) and evaluate the updated maps seen from every frame, with their
+   log-level change events (j) (`reports/<set>/<predictions>_fused/`);
+8. `show` a few frames with changes (cameras, prior, change map and updated map, ground truth and prediction).
 
 `no_train` stops after step 3 (a scale generator for benchmarking prepare and synth); `images=False` skips rendering.
 """
@@ -36,11 +39,13 @@ from exelmap.data.schema import write_json_atomic
 from exelmap.errors import UsageError
 from exelmap.eval.baselines import write_passthrough
 from exelmap.eval.evaluate import Report, evaluate, pick, validation_scores
+from exelmap.eval.events import EVENT_IOU
 from exelmap.model.config import PRESETS, ModelConfig
 from exelmap.model.train import TrainConfig, TrainResult, predict, train
 from exelmap.parallel import die_with_parent
 from exelmap.synth.pairs import SynthConfig, SynthSummary, synthesize, synthesize_tbv
 from exelmap.synth.propose import propose
+from exelmap.update.update import UpdateSummary, update
 from exelmap.world.town import WorldConfig, generate_log
 from exelmap.world.twins import PAIRED, twin_accuracy
 
@@ -56,6 +61,7 @@ class DemoSummary:
     control: TrainResult | None = None
     reports: dict[str, Report] = field(default_factory=dict)
     twins: dict[str, dict[str, dict]] = field(default_factory=dict)
+    updates: dict[str, UpdateSummary] = field(default_factory=dict)
     pictures: list[Path] = field(default_factory=list)
 
     @property
@@ -158,7 +164,7 @@ def run_demo(
     (notebooks and `exelmap demo` need nothing).
 
     Args:
-        out: demo folder: `logs/`, `dataset/`, `pairs/`, `run/`, `predictions/`, `reports/`.
+        out: demo folder: `logs/`, `dataset/`, `pairs/`, `run/`, `predictions/`, `reports/`, `update/`.
         logs: generated drives in all (`split_sizes`; each val and test drive is written twice, with its
             unchanged twin).
         seed: seed of everything; drive i uses seed `seed * 100003 + i`.
@@ -208,6 +214,10 @@ def run_demo(
     _predict_all(out, splits, progress)
     for split, preds in splits.items():
         reports, twins = _score_split(out, split, preds, progress)
+        summary.reports |= reports
+        summary.twins |= twins
+        updates, reports, twins = _update_split(out, split, preds, progress)
+        summary.updates |= updates
         summary.reports |= reports
         summary.twins |= twins
         summary.pictures += _pictures(out / "pairs" / split, preds["model"], out / "pictures" / split)
@@ -322,6 +332,46 @@ def _score_split(
     for who, paired in twins.items():
         write_json_atomic(paired, out / "reports" / split / PREDICTIONS[who] / "twins.json")
     return reports, {f"{split}/{who}": paired for who, paired in twins.items()}
+
+
+def _update_split(
+    out: Path, split: str, preds: dict[str, Path], progress: bool
+) -> tuple[dict[str, UpdateSummary], dict[str, Report], dict[str, dict[str, dict]]]:
+    """The model's and the no-image control's predictions of one split fused per log (`update/<set>/<who>/`), and
+    the updated maps evaluated with their change events (j) and scored on the twin pairs: by `"split/who, fused"`,
+    the update's summary, its report and its paired accuracies."""
+    pairs = out / "pairs" / split
+    updates, reports, fused = {}, {}, {}
+    for who in ("model", "no-image model"):
+        folder = out / "update" / split / PREDICTIONS[who]
+        key = f"{split}/{who}, fused"
+        updates[key] = update(pairs, preds[who], folder, progress=progress)
+        fused[f"{who}, fused"] = folder / "predictions.parquet"
+        report_dir = out / "reports" / split / f"{PREDICTIONS[who]}_fused"
+        reports[key] = evaluate(pairs, fused[f"{who}, fused"], report_dir, progress=progress, update_dir=folder)
+    twins = twin_accuracy(pairs, fused)
+    return updates, reports, {f"{split}/{who}": paired for who, paired in twins.items()}
+
+
+def format_events(reports: dict[str, Report]) -> str:
+    """The crossing change events (j) of the reports that have them (those evaluated with an `update_dir`), by the
+    reports' `"split/who"` keys: per change, precision / recall in % and the counts of true and false positives and
+    of missed events."""
+
+    def cell(rows: list, change: str) -> str:
+        m = pick(rows, "j", change, theta=EVENT_IOU, obj="ped_crossing")
+        pct = ["–" if m[k] is None else f"{100 * m[k]:.0f}" for k in ("precision", "recall")]
+        return f"{pct[0]} / {pct[1]} ({m['tp']}, {m['fp']}, {m['fn']})"
+
+    lines = [
+        "| set | predictions | (j) inserted crossings P / R (TP, FP, FN) | (j) deleted crossings P / R (TP, FP, FN) |",
+        "|---|---|---|---|",
+    ]
+    for name, report in reports.items():
+        if any(r.strategy == "j" for r in report.rows):
+            split, who = name.split("/")
+            lines.append(f"| {split} | {who} | {cell(report.rows, 'insertion')} | {cell(report.rows, 'deletion')} |")
+    return "\n".join(lines)
 
 
 RUNS = {"model": "run", "no-image model": "run_no_images"}

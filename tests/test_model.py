@@ -12,11 +12,17 @@ import torch
 from av2.geometry.camera.pinhole_camera import PinholeCamera
 
 from exelmap.data.cameras import RING_CAMERAS
-from exelmap.data.change import DETECTED
+from exelmap.data.change import DETECTED, Change
 from exelmap.errors import UsageError
 from exelmap.model.config import PRESETS, ModelConfig
 from exelmap.model.decoder import distinct_top
-from exelmap.model.geometry import bev_cell_centers, bev_cell_elements, bev_cell_targets, project_to_cameras
+from exelmap.model.geometry import (
+    bev_cell_centers,
+    bev_cell_coverage,
+    bev_cell_elements,
+    bev_cell_targets,
+    project_to_cameras,
+)
 from exelmap.model.losses import Target, cell_geometry_loss, layer_losses, match, sigmoid_focal, total_loss
 from exelmap.model.network import ModelInputs, build_model, load_model, outputs_to_elements, save_model
 from exelmap.model.prior_encoder import PriorEncoder
@@ -86,6 +92,8 @@ def check_outputs(outputs: list[dict], cfg: ModelConfig, b: int) -> None:
     if cfg.cell_geometry:
         cells = (b, cfg.bev_h * cfg.bev_w, cfg.num_classes, 3, p, 3)
         assert tuple(outputs[0]["cell_points"].shape) == cells
+    if cfg.w_mask:
+        shapes["masks"] = (b, q, cfg.bev_h * cfg.bev_w)
     for out in outputs:
         assert {k: tuple(v.shape) for k, v in out.items() if k not in ("cells", "cell_points")} == shapes
         assert all(torch.isfinite(v.float()).all() for v in out.values())
@@ -431,6 +439,67 @@ def test_selected_queries_start_from_the_elements_regressed_at_their_cells() -> 
         part = start[:, 5 * k : 5 * (k + 1)]
         apart = (part[:, :, None] - part[:, None]).norm(dim=-1) + 100 * torch.eye(5)
         assert float(apart.min()) >= 2.0 - 1e-3
+
+
+def test_instance_masks_learn_the_share_of_each_cell_their_element_covers() -> None:
+    cfg = replace(TINY, w_mask=3.0)  # 25 x 25 cells of 2 m over ±25 m: cell (12, 12) spans x, y in [-1, 1]
+    # A crossing over x in [-1, 2], y in [-1, 1]: the whole of cell (12, 12) and half of cell (13, 12).
+    crossing = np.zeros((3, 10, 3))
+    crossing[:, :, 0] = np.linspace(-1, 2, 10)
+    crossing[0, :, 1], crossing[1, :, 1], crossing[2, :, 1] = 0.0, 1.0, -1.0
+    coverage = bev_cell_coverage(np.stack([crossing, crossing + [30.0, 0.0, 0.0]]), cfg)
+    assert coverage.shape == (2, 625) and coverage[0, 12 * 25 + 12] == pytest.approx(1.0, abs=1e-5)
+    assert coverage[0, 13 * 25 + 12] == pytest.approx(0.5, abs=1e-5) and coverage[0].sum() == pytest.approx(
+        1.5, abs=1e-5
+    )
+    assert coverage[1].sum() == 0  # outside the field of view
+    assert bev_cell_coverage(np.zeros((0, 3, 10, 3)), cfg).shape == (0, 625)
+    # The network: a mask per query and layer, and every mask head learns.
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    outputs = model(inputs(cfg))
+    check_outputs(outputs, cfg, 2)
+    ts = [replace(t, coverage=torch.from_numpy(bev_cell_coverage(t.points.numpy(), cfg))) for t in targets()]
+    loss, terms = total_loss(outputs, ts, cfg)
+    assert terms["mask"] > 0
+    loss.backward()
+    assert all(heads.mask[-1].weight.grad.abs().sum() > 0 for heads in model.decoder.heads)
+    with pytest.raises(ValueError, match="lack mask coverage"):
+        total_loss(model(inputs(cfg)), targets(), cfg)
+    # Known answers, one element matched to query 0: a mask equal to its coverage costs nothing but the
+    # cross-entropy of the half-covered cell, logits 0 cost log 2 + the dice term, and a deleted element (which the
+    # cameras do not see) costs nothing.
+    q, hw = cfg.num_queries, 625
+    target = Target(
+        torch.from_numpy(crossing[None]).float(),
+        torch.tensor([1]),
+        torch.zeros(1, 2, dtype=torch.long),
+        torch.tensor([0]),
+        coverage=torch.from_numpy(coverage[:1]),
+    )
+    out = {
+        "logits": torch.full((1, q, 2), -10.0),
+        "points": torch.full((1, q, 3, 10, 3), 40.0),
+        "types": torch.zeros(1, q, 2, 3),
+        "topology": torch.zeros(1, q, q),
+        "change": torch.zeros(1, q, len(DETECTED)),
+        "masks": torch.zeros(1, q, hw),
+    }
+    out["points"][0, 0] = target.points[0]
+    out["logits"][0, 0, 1] = 10.0
+    dice = 1 - (2 * 0.5 * 1.5 + 1) / (0.5 * hw + 1.5 + 1)
+    assert float(layer_losses(out, [target], cfg)["mask"]) == pytest.approx(3.0 * (math.log(2) + dice), rel=1e-5)
+    cover = target.coverage[0]
+    out["masks"][0, 0] = torch.where(cover > 0.75, 30.0, torch.where(cover > 0.25, 0.0, -30.0))
+    bce_half = math.log(2) / hw  # the half-covered cell at logit 0: cross-entropy log 2, averaged over the cells
+    dice = 1 - (2 * (1 + 0.25) + 1) / ((1 + 0.5) + 1.5 + 1)
+    assert float(layer_losses(out, [target], cfg)["mask"]) == pytest.approx(3.0 * (bce_half + dice), rel=1e-4)
+    deleted = replace(target, change=torch.tensor([int(Change.DELETED)]))
+    assert float(layer_losses(out, [deleted], cfg)["mask"]) == 0
+    # Off by default: no mask head, so older checkpoints load unchanged.
+    assert not any("mask" in name for name, _ in build_model(TINY).named_parameters())
+    with pytest.raises(ValueError, match="w_mask"):
+        replace(TINY, w_mask=-1.0).validate()
 
 
 def test_distinct_top_cells_suppress_their_neighbours() -> None:

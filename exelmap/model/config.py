@@ -84,7 +84,11 @@ class ModelConfig:
         dropout: dropout in attention blocks and change heads.
         loss weights: `w_cls` (focal class), `w_reg` (L1 on 90 values), `w_type` (each boundary type),
             `w_topo` (topology), `w_change` (each change head), `w_bev` (BEV cells, with `selected_queries`),
-            `w_aux` (the one-to-many group's losses, with `aux_repeat`);
+            `w_aux` (the one-to-many group's losses, with `aux_repeat`), `w_mask` (LaneSegNet's instance masks: with
+            `w_mask` > 0 every decoder layer also predicts a BEV mask per query, the product of a query embedding
+            with the BEV features, and each matched query of an element the cameras see learns the share of each
+            cell its element's outline covers, by cross-entropy and dice, each weighed `w_mask`; LaneSegNet
+            weighs them 3 + 3; 0: no mask head);
             `focal_alpha`, `focal_gamma`; `insert_pos_weight`, `delete_pos_weight`, `marking_pos_weight`: weight of
             a changed query's term in each change head's cross-entropy (1: calibrated probabilities).
         match_cls, match_reg: Hungarian matching cost weights (focal class cost, L1 geometry cost).
@@ -134,6 +138,7 @@ class ModelConfig:
     w_change: float = 1.5
     w_bev: float = 1.0
     w_aux: float = 1.0
+    w_mask: float = 0.0
     insert_pos_weight: float = 1.0
     delete_pos_weight: float = 1.0
     marking_pos_weight: float = 1.0
@@ -169,6 +174,8 @@ class ModelConfig:
             raise ValueError(f"aux_repeat must be >= 0 and needs selected_queries, got {self.aux_repeat}")
         if self.cell_geometry and not self.selected_queries:
             raise ValueError("cell_geometry needs selected_queries")
+        if self.w_mask < 0:
+            raise ValueError(f"w_mask must be >= 0, got {self.w_mask}")
         if self.cell_nms_m < 0 or (self.cell_nms_m and not self.cell_geometry):
             raise ValueError(f"cell_nms_m must be >= 0 and needs cell_geometry, got {self.cell_nms_m}")
         free = self.num_queries - self.selected_queries

@@ -30,7 +30,7 @@ from exelmap.data.predictions import FrameElements, frame_elements_from_lists
 from exelmap.errors import DataError, UsageError
 from exelmap.model.augment import FlipGroup, FrameMaps, augment_frame
 from exelmap.model.config import ModelConfig
-from exelmap.model.geometry import bev_cell_elements
+from exelmap.model.geometry import bev_cell_coverage, bev_cell_elements
 from exelmap.model.losses import Target
 from exelmap.model.network import ModelInputs
 from exelmap.synth.changes import log_rng, polygon_crossing
@@ -342,6 +342,7 @@ class FrameDataset(Dataset):
             topology=torch.from_numpy(topology),
             cells=cells,
             cell_elements=cell_elements,
+            coverage=torch.from_numpy(bev_cell_coverage(maps.target_points, cfg)) if cfg.w_mask else None,
         )
         source = int(self.image_frame[f])
         cams = self.cameras[source]

@@ -10,7 +10,9 @@ the stale map (with `double_cross_attention`); feed-forward. After each layer th
 - left / right boundary type (3-way each);
 - lane-segment topology (successor logits between queries);
 - the change heads: one per detected change (insertion, deletion, marking), each Linear-ReLU-Dropout layers to one
-  logit, stacked as `change (B, Q, len(DETECTED))`.
+  logit, stacked as `change (B, Q, len(DETECTED))`;
+- with `w_mask`, LaneSegNet's instance mask: an MLP embedding of the query, multiplied with every BEV cell's
+  feature, one logit per cell.
 
 With `selected_queries` (two-stage query selection), a per-cell class head scores the BEV; the last queries start
 at the top cells of each class (the learned reference shape moved there) and add the cell's feature to their
@@ -100,6 +102,10 @@ class Heads(nn.Module):
         self.topo_src = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, d))
         self.topo_dst = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, d))
         self.change = nn.ModuleDict({c.noun: ChangeHead(d, config.change_hidden, config.dropout) for c in DETECTED})
+        # LaneSegNet's instance masks: a query embedding whose product with each BEV cell's feature is its logit.
+        self.mask = (
+            nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, d)) if config.w_mask > 0 else None
+        )
         nn.init.constant_(self.cls.bias, -4.6)  # prior probability 0.01 (focal-loss initialisation)
         nn.init.zeros_(self.reg[-1].weight)
         nn.init.zeros_(self.reg[-1].bias)
@@ -177,7 +183,8 @@ class MapDecoder(nn.Module):
         Returns:
             One dict per layer: `logits (B, Q, C)`, `points (B, Q, 3, P, 3)` (centerline, left, right; metres),
             `types (B, Q, 2, T)`, `topology (B, Q, Q)`, `change (B, Q, len(DETECTED))`, `valid (B, Q)` (false for
-            the padding slots, which are never matched to a target); with
+            the padding slots, which are never matched to a target); with `w_mask` the instance-mask logits
+            `masks (B, Q, bev_h · bev_w)`; with
             `selected_queries` the first also holds the BEV cell logits `cells (B, bev_h · bev_w, C)`, and with
             `cell_geometry` the elements regressed at the cells, `cell_points (B, bev_h · bev_w, C, 3, P, 3)`
             (centerline, left, right; metres).
@@ -263,6 +270,8 @@ class MapDecoder(nn.Module):
                 "points": torch.stack([c, c + offset, c - offset], 2),
                 "types": heads.types(x).view(b, -1, 2, cfg.num_boundary_types),
             }
+            if not detection_only and heads.mask is not None:
+                out["masks"] = torch.einsum("bqd,bdn->bqn", heads.mask(x), bev_map.flatten(2))
             if not detection_only:
                 out["topology"] = heads.topo_src(x) @ heads.topo_dst(x).transpose(1, 2) / cfg.dim**0.5
                 out["change"] = torch.stack([heads.change[c.noun](x)[..., 0] for c in DETECTED], -1)

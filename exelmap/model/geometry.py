@@ -5,7 +5,7 @@
 - BEV grid: `bev_h` rows along ego x, `bev_w` columns along ego y. A BEV sampling location is `(column, row)`
   normalised to `[0, 1]`, i.e. `((y + fov_y) / 2 fov_y, (x + fov_x) / 2 fov_x)`, as `grid_sample` expects.
 - BEV cell targets: a cell belongs to an element when the element's outline (left boundary, right boundary
-  reversed) meets the cell's square.
+  reversed) meets the cell's square; an element's mask target is the share of each cell's square its outline covers.
 - Cameras: `cam_SE3_ego = inverse(ego_SE3_cam)`; a point projects to `K @ p_cam / z_cam` (pixels of the resized
   image), in front of the camera and inside the image; normalised by the image size.
 """
@@ -64,13 +64,33 @@ def bev_cell_elements(
         return out
     points = np.asarray(points, np.float64)
     centers = bev_cell_centers(config).numpy().astype(np.float64)
-    hx, hy = config.fov_x / config.bev_h, config.fov_y / config.bev_w
-    cells = shapely.box(centers[:, 0] - hx, centers[:, 1] - hy, centers[:, 0] + hx, centers[:, 1] + hy)
-    element, cell = shapely.STRtree(cells).query(outlines(points), predicate="intersects")
+    element, cell = shapely.STRtree(_cell_squares(config)).query(outlines(points), predicate="intersects")
     distance = np.linalg.norm(points[element, 0, :, :2].mean(1) - centers[cell], axis=1)
     order = np.argsort(-distance, kind="stable")  # the nearest written last
     out[np.asarray(kind)[element[order]], cell[order]] = element[order]
     return out
+
+
+def bev_cell_coverage(points: NDArray[np.floating], config: ModelConfig) -> NDArray[np.float32]:
+    """`(T, bev_h · bev_w)` in `[0, 1]`: the share of each BEV cell's square (row-major, as `bev_cell_centers`) that
+    the outline of each of `(T, 3, P, 3)` ego-frame elements (centerline, left, right) covers (the instance-mask
+    targets of `ModelConfig.w_mask`)."""
+    out = np.zeros((len(points), config.bev_h * config.bev_w), np.float32)
+    if len(points) == 0:
+        return out
+    squares = _cell_squares(config)
+    shapes = outlines(np.asarray(points, np.float64))
+    element, cell = shapely.STRtree(squares).query(shapes, predicate="intersects")
+    shared = shapely.area(shapely.intersection(shapes[element], squares[cell])) / shapely.area(squares[cell])
+    out[element, cell] = np.clip(shared, 0.0, 1.0)
+    return out
+
+
+def _cell_squares(config: ModelConfig) -> NDArray[np.object_]:
+    """`(bev_h · bev_w,)` the BEV cells' squares, ego-frame metres, row-major."""
+    centers = bev_cell_centers(config).numpy().astype(np.float64)
+    hx, hy = config.fov_x / config.bev_h, config.fov_y / config.bev_w
+    return shapely.box(centers[:, 0] - hx, centers[:, 1] - hy, centers[:, 0] + hx, centers[:, 1] + hy)
 
 
 def bev_cell_targets(

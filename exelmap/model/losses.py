@@ -10,6 +10,9 @@ Losses, for every decoder layer (auxiliary outputs) and summed:
 - geometry: L1 over the 90 values of matched queries / max(1, matched);
 - boundary types: cross-entropy of left and right types of matched queries (each weighted `w_type`);
 - topology: sigmoid focal loss on the successor logits between matched queries, averaged over those pairs;
+- instance masks (models with `w_mask`): per matched query of an element that is not deleted (the cameras see
+  it), binary cross-entropy of its BEV mask logits against `Target.coverage`, averaged over the cells, plus
+  the dice loss 1 − (2 Σ p·t + 1) / (Σ p + Σ t + 1), each weighed `w_mask`, / max(1, matched), as LaneSegNet;
 - BEV cells (models with `selected_queries`, once, not per layer): sigmoid focal loss of the cell class logits
   against `Target.cells`, summed and divided by max(1, covered cells);
 - each detected change (insertion, deletion, marking): binary cross-entropy over all queries (matched ones take
@@ -34,7 +37,7 @@ import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
-from exelmap.data.change import DETECTED
+from exelmap.data.change import DETECTED, Change
 from exelmap.model.config import ModelConfig
 
 
@@ -52,6 +55,8 @@ class Target:
             ones are not painted), for models with `selected_queries`; else None.
         cell_elements: `(num_classes, bev_h · bev_w)` long: the index into `points` of the current map's element
             that covers each cell (`exelmap.model.geometry.bev_cell_elements`), -1 where none; with `cells`.
+        coverage: `(T, bev_h · bev_w)` float: the share of each BEV cell each element covers
+            (`exelmap.model.geometry.bev_cell_coverage`), for models with `w_mask`; else None.
     """
 
     points: Tensor
@@ -61,6 +66,7 @@ class Target:
     topology: Tensor | None = None
     cells: Tensor | None = None
     cell_elements: Tensor | None = None
+    coverage: Tensor | None = None
 
 
 def sigmoid_focal(logits: Tensor, targets: Tensor, alpha: float, gamma: float) -> Tensor:
@@ -111,7 +117,7 @@ def layer_losses(
     cls_target = torch.zeros(b, q, c, device=device)
     change_target = torch.zeros(b, q, len(DETECTED), device=device)
     detected = torch.as_tensor([int(c) for c in DETECTED], device=device)
-    reg, types, topo = [], [], []
+    reg, types, topo, masks = [], [], [], []
     num_matched = 0
     for i, t in enumerate(targets):
         rows, cols = match(out["logits"][i], out["points"][i], t, cfg, out["valid"][i] if "valid" in out else None)
@@ -127,6 +133,11 @@ def layer_losses(
                 out["types"][i, r].reshape(-1, cfg.num_boundary_types), t.types[k].reshape(-1), reduction="sum"
             )
         )
+        if "masks" in out:
+            if t.coverage is None:
+                raise ValueError("targets lack mask coverage: build samples with the model config that has w_mask")
+            seen = t.change[k] != int(Change.DELETED)
+            masks.append(_mask_loss(out["masks"][i, r[seen]], t.coverage[k[seen]].to(out["masks"])))
         if not detection_only and t.topology is not None and len(rows) > 1:
             pred = out["topology"][i][r][:, r]
             topo.append(sigmoid_focal(pred, t.topology[k][:, k].float(), cfg.focal_alpha, cfg.focal_gamma).mean())
@@ -137,6 +148,10 @@ def layer_losses(
         "reg": cfg.w_reg * (torch.stack(reg).sum() if reg else zero) / norm,
         "types": cfg.w_type * (torch.stack(types).sum() if types else zero) / norm,
     }
+    if masks:
+        terms["mask"] = cfg.w_mask * torch.stack(masks).sum() / norm
+    elif "masks" in out:
+        terms["mask"] = zero + out["masks"].sum() * 0
     if detection_only:
         return terms
     return terms | {
@@ -146,6 +161,14 @@ def layer_losses(
             for k, c in enumerate(DETECTED)
         },
     }
+
+
+def _mask_loss(logits: Tensor, coverage: Tensor) -> Tensor:
+    """Summed over `(M, HW)` masks: cross-entropy averaged over the cells, plus dice (module docstring)."""
+    bce = F.binary_cross_entropy_with_logits(logits, coverage, reduction="none").mean(1)
+    p = logits.sigmoid()
+    dice = 1 - (2 * (p * coverage).sum(1) + 1) / (p.sum(1) + coverage.sum(1) + 1)
+    return (bce + dice).sum()
 
 
 def _change_bce(logits: Tensor, target: Tensor, pos_weight: float) -> Tensor:

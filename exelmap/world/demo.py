@@ -216,7 +216,7 @@ def run_demo(
         reports, twins = _score_split(out, split, preds, progress)
         summary.reports |= reports
         summary.twins |= twins
-        updates, reports, twins = _update_split(out, split, preds, progress)
+        updates, reports, twins = _update_split(out, split, preds, workers, progress)
         summary.updates |= updates
         summary.reports |= reports
         summary.twins |= twins
@@ -335,7 +335,7 @@ def _score_split(
 
 
 def _update_split(
-    out: Path, split: str, preds: dict[str, Path], progress: bool
+    out: Path, split: str, preds: dict[str, Path], workers: int, progress: bool
 ) -> tuple[dict[str, UpdateSummary], dict[str, Report], dict[str, dict[str, dict]]]:
     """The model's and the no-image control's predictions of one split fused per log (`update/<set>/<who>/`), and
     the updated maps evaluated with their change events (j) and scored on the twin pairs: by `"split/who, fused"`,
@@ -345,7 +345,7 @@ def _update_split(
     for who in ("model", "no-image model"):
         folder = out / "update" / split / PREDICTIONS[who]
         key = f"{split}/{who}, fused"
-        updates[key] = update(pairs, preds[who], folder, progress=progress)
+        updates[key] = update(pairs, preds[who], folder, workers=workers, progress=progress)
         fused[f"{who}, fused"] = folder / "predictions.parquet"
         report_dir = out / "reports" / split / f"{PREDICTIONS[who]}_fused"
         reports[key] = evaluate(pairs, fused[f"{who}, fused"], report_dir, progress=progress, update_dir=folder)

@@ -180,8 +180,8 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
     def macc(who: str, change: str) -> float:
         return pick(reports[who].rows, "a" if change == "all" else "c", change, 0.3)["macc"]
 
-    # Measured (seed 0): SF 74.4, insertion 74.3, deletion 81.1; no-image 40.0 / 50.0 / 45.8; another log's
-    # images 53.6 / 57.6 / 58.7; pass-through 50.0.
+    # Measured (seed 0, 2026-12-18): SF 78.0, insertion 75.6, deletion 84.2; no-image 39.4 / 50.0 / 44.2; another
+    # log's images 54.5 / 55.2 / 59.4; pass-through 50.0.
     assert macc("passthrough", "all") == 0.5
     assert macc("model", "all") >= macc("passthrough", "all") + 0.15
     for change in ("all", "insertion", "deletion"):
@@ -189,7 +189,7 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
         assert macc("model", change) >= macc("no_image_model", change) + 0.15, change
     assert macc("model", "all") >= macc("model_other_log_images", "all") + 0.12
     # On the matched logs a model that does not read the images ties every pair; the model wins most of them
-    # (measured, seed 0: insertion 75.0, deletion 90.8).
+    # (measured, seed 0: insertion 86.1, deletion 88.8).
     twins = twin_accuracy(
         out / "pairs" / "val", {who: out / "predictions" / f"val_{who}.parquet" for who in ("model", "no_image_model")}
     )
@@ -197,6 +197,20 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
         assert twins["no_image_model"][change]["acc"] == 0.5, change
         assert twins["model"][change]["acc"] >= 0.65, change
     assert "twin pairs: insertion" in done.stdout
+    # The fused update: its updated map is the prior less the deletions and plus the insertions it accepts, so its
+    # crossing AP (i) is over the prior's, and its change flags over the fused control's (measured, seed 0: AP (i)
+    # 81.4 against 70.0; SF 87.5 against 41.7).
+    fused = {
+        who: read_report(out / "reports" / "val" / f"{who}_fused" / "report.json")
+        for who in ("model", "no_image_model")
+    }
+    fused_ap = pick(fused["model"].rows, "i", obj="ped_crossing")["ap"]
+    assert fused_ap >= pick(reports["passthrough"].rows, "i", obj="ped_crossing")["ap"] + 0.05
+
+    def fused_sf(who: str) -> float:
+        return pick(fused[who].rows, "a", "all", 0.3)["macc"]
+
+    assert fused_sf("model") >= fused_sf("no_image_model") + 0.15
 
 
 def test_held_out_splits_pair_every_changed_frame_with_the_same_prior_unchanged(tmp_path: Path) -> None:

@@ -1,8 +1,9 @@
 """`ModelConfig`: every constant of the ExelMap network, with presets `paper` and `tiny`.
 
 `paper` follows LaneSegNet (ResNet-50 + FPN 256 × 4 levels, 3 BEV encoder and 6 decoder layers, 200 queries,
-8 heads, lane attention with 32 points) and SMERF (stale-map tokens: 8 sine + 8 cosine frequencies per
-coordinate, 6-layer Transformer encoder with 4 heads), over ExelMap's ±25 m field of view on a 100 × 100 BEV grid.
+8 heads, lane attention with 32 points, instance masks) and SMERF (stale-map tokens: 8 sine + 8 cosine frequencies
+per coordinate, 6-layer Transformer encoder with 4 heads), over ExelMap's ±25 m field of view on a 100 × 100 BEV
+grid.
 `tiny` is the same architecture, small enough to train on a laptop CPU in minutes (tests and the demo).
 """
 
@@ -205,7 +206,7 @@ class ModelConfig:
 
 
 PRESETS: dict[str, ModelConfig] = {
-    "paper": ModelConfig(),
+    "paper": ModelConfig(w_mask=3.0),  # LaneSegNet's instance masks, 3 + 3
     "tiny": ModelConfig(
         backbone="tiny",
         fpn_channels=64,

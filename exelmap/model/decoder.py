@@ -270,12 +270,12 @@ class MapDecoder(nn.Module):
                 "points": torch.stack([c, c + offset, c - offset], 2),
                 "types": heads.types(x).view(b, -1, 2, cfg.num_boundary_types),
             }
-            if not detection_only and heads.mask is not None:
-                out["masks"] = torch.einsum("bqd,bdn->bqn", heads.mask(x), bev_map.flatten(2))
             if not detection_only:
                 out["topology"] = heads.topo_src(x) @ heads.topo_dst(x).transpose(1, 2) / cfg.dim**0.5
                 out["change"] = torch.stack([heads.change[c.noun](x)[..., 0] for c in DETECTED], -1)
                 out["valid"] = valid
+                if heads.mask is not None:
+                    out["masks"] = torch.einsum("bqd,bdn->bqn", heads.mask(x), bev_map.flatten(2))
             outputs.append(out)
             offset = offset.detach()
         return outputs

@@ -262,6 +262,7 @@ def test_quirk_each_prediction_looks_only_at_its_nearest_gt(devkit) -> None:
     assert a[2] < 1  # the second prediction is a false positive although g2 is free and within 3 m
 
 
+@pytest.mark.slow
 def test_export_runs_in_the_devkit_evaluate(devkit, tmp_path: Path) -> None:
     """The exported pickle goes through the devkit's own `evaluate` and gives our strategy (i) APs."""
     from typer.testing import CliRunner

@@ -152,6 +152,7 @@ def test_fuzz_corpus(tmp_path: Path) -> None:
     assert results["empty-map"].counts["elements"] == 0 and results["empty-map"].counts["frames"] == 101 // 10 + 1
 
 
+@pytest.mark.slow
 def test_ray_executor_gives_the_same_shards(many_logs: Path, tmp_path: Path) -> None:
     pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'exelmap[ray]')")
     from exelmap.synth.pairs import synthesize

@@ -132,6 +132,7 @@ def _pooled(pairs: list[Path], widen_fakes_m: float = 0.0) -> tuple[np.ndarray, 
     )
 
 
+@pytest.mark.slow
 def test_fake_crossings_cannot_be_told_from_real_ones_without_the_images(demo_pairs: list[Path]) -> None:
     x, y, groups = _pooled(demo_pairs)
     assert y.sum() >= 120 and (~y).sum() >= 200, (int(y.sum()), int((~y).sum()))
@@ -139,6 +140,7 @@ def test_fake_crossings_cannot_be_told_from_real_ones_without_the_images(demo_pa
     assert max(scores.values()) <= 0.60, scores
 
 
+@pytest.mark.slow
 def test_the_classifiers_find_a_half_metre_shortcut(demo_pairs: list[Path]) -> None:
     x, y, groups = _pooled(demo_pairs, widen_fakes_m=0.5)
     scores = held_out_balanced_accuracy(x, y, groups)

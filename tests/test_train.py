@@ -201,6 +201,7 @@ def test_missing_images_are_named_or_skipped(pairs: Path, tmp_path: Path) -> Non
         victim.write_bytes(backup)
 
 
+@pytest.mark.slow
 def test_tiny_model_overfits_and_change_heads_reach_the_labels(pairs: Path) -> None:
     ds = FrameDataset(pairs, TINY)
     # Two small frames (few elements), one with an insertion and one with a deletion.
@@ -231,6 +232,7 @@ def test_tiny_model_overfits_and_change_heads_reach_the_labels(pairs: Path) -> N
             assert torch.all((p[:, c.column] >= 0.5) == (change == c)), (c, p, change)
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_matches_an_uninterrupted_run(pairs: Path, tmp_path: Path) -> None:
     args = [
         "train",
@@ -309,6 +311,7 @@ def test_the_weights_average_is_validated_and_written_and_trains_nothing_else(pa
         TrainConfig(steps=1, ema_decay=1.0).validate()
 
 
+@pytest.mark.slow
 def test_distributed_training_with_gloo(pairs: Path, tmp_path: Path) -> None:
     cmd = [
         sys.executable,
@@ -453,6 +456,7 @@ def test_logs_without_images_are_refused_up_front_or_skipped_with_a_count(pairs:
     assert result.returncode == 1 and result.stderr.count("\n") == 1 and "without camera images" in result.stderr
 
 
+@pytest.mark.slow
 def test_paper_schedule_and_a_warning_for_a_random_frozen_backbone(pairs: Path, tmp_path: Path) -> None:
     out = tmp_path / "paper"
     result = run_cli("train", "--data", str(pairs), "--out", str(out), "--train-preset", "paper", "--steps", "1")
@@ -490,6 +494,7 @@ def test_validating_does_not_change_what_is_learnt(pairs: Path, tmp_path: Path) 
     assert (tmp_path / "val" / "validation" / "step_2" / "report.json").is_file()
 
 
+@pytest.mark.slow
 def test_other_log_images_pass_over_a_twin_of_the_same_drive(tmp_path: Path) -> None:
     """The image-swap control gives each frame the cameras of another drive, never of a log driven along the
     same poses (the demo's unchanged twins), where it would be no control."""
@@ -519,6 +524,7 @@ def _drives(folder: Path) -> dict[str, str]:
     return {i: twins.get(i, i) for i in ids}
 
 
+@pytest.mark.slow
 def test_loader_workers_do_not_change_what_is_learnt(pairs: Path, tmp_path: Path) -> None:
     """Samples loaded in a worker process (`num_workers`): the online prior changes of each epoch (drawn in the
     worker, from `(seed, epoch, frame)`) and every weight come out as without it."""

@@ -640,3 +640,42 @@ def test_bad_input_gives_one_line_and_writes_nothing(demo: Path, tmp_path: Path)
     with pytest.raises(UsageError, match="holds the input"):
         update(pairs, tmp_path / "u2" / "predictions.parquet", tmp_path / "u2", progress=False)
     assert read_predictions(tmp_path / "u2" / "predictions.parquet", data.frames).missing == []
+
+
+def test_inserted_crossings_take_the_height_of_the_stale_lanes_surface() -> None:
+    """Stale lanes on the plane z = 2 + 0.05 x (two lanes, x 0-40 m, y 0-7 m), a crossing detected across them with
+    heights 0.3 m too low and noisy: the fused crossing lies on the plane where it is over the lanes, and keeps its
+    detected heights past their edge (y > 7) and where the detection is 3 m off the surface (another level)."""
+    from exelmap.update.fusion import SURFACE_SNAP_M, on_surface, road_surface
+
+    def plane(xy: np.ndarray) -> np.ndarray:
+        return 2.0 + 0.05 * xy[..., 0]
+
+    x = np.linspace(0.0, 40.0, 9)
+    bounds = [np.stack([x, np.full(9, y), plane(np.stack([x, x], 1))], 1) for y in (0.0, 3.5, 7.0)]
+    lanes = MapElements(
+        element_id=np.array([1, 2]),
+        kind=np.array([LANE, LANE], np.int8),
+        left_type=np.zeros(2, np.int8),
+        right_type=np.zeros(2, np.int8),
+        is_intersection=np.zeros(2, bool),
+        lane_type=np.array(["VEHICLE", "VEHICLE"], dtype=object),
+        source_ids=[[1], [2]],
+        successors=[[], []],
+        offsets=np.array([0, 9, 18]),
+        left=np.concatenate([bounds[1], bounds[2]]),
+        right=np.concatenate([bounds[0], bounds[1]]),
+    )
+    rng = np.random.default_rng(0)
+    detected = crossing(20.0, 3.5, length=9.0)  # y from -1 to 8: 1 m past the lanes on each side
+    detected[..., 2] = plane(detected[..., :2]) - 0.3 + rng.normal(0, 0.05, detected.shape[:2])
+    fused = on_surface(detected, road_surface(lanes))
+    over = (detected[..., 1] >= 0) & (detected[..., 1] <= 7)
+    assert over.sum() >= 20 and (~over).sum() >= 4
+    assert np.abs(fused[..., 2] - plane(fused[..., :2]))[over].max() < 1e-9
+    assert np.array_equal(fused[~over], detected[~over])
+    assert np.array_equal(fused[..., :2], detected[..., :2])
+    below = detected.copy()
+    below[..., 2] = plane(below[..., :2]) - 3 * SURFACE_SNAP_M
+    assert np.array_equal(on_surface(below, road_surface(lanes)), below)
+    assert road_surface(lanes.take(np.array([], np.int64))) is None

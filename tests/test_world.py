@@ -125,6 +125,7 @@ def test_prepare_converts_generated_logs(tmp_path: Path) -> None:
     assert summary.total("elements") < summary.total("av2_lane_segments") + summary.total("av2_ped_crossings")
 
 
+@pytest.mark.slow
 def test_demo_command_runs_the_whole_pipeline(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     result = CliRunner().invoke(app, ["demo", "--out", str(out), "--logs", "3", "--steps", "10", "--quiet"])

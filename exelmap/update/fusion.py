@@ -18,6 +18,11 @@ and seen in how many frames. Rules (`docs/format.md`, "update"):
   joined again from all their detections: detections a metre or two apart, each overlapping the first one less
   than `assoc_overlap`, had split it. Two crossings of a map overlap only where they meet at an angle, at
   intersection corners.
+- **Heights.** An inserted element lies on the road the stale map's lanes record: its heights are that surface's
+  (linear over a triangulation of the lanes' boundary points) wherever it lies over them within `SURFACE_SNAP_M`
+  of its detected height, the detections' elsewhere (off the lanes, or where the triangulation spans two levels,
+  under a bridge). In the real AV2 fixture maps, crossing points lie a median 1–5 cm (90 % within 15 cm) from that
+  surface, nearer than a camera network regresses height.
 - **Deletions** (stale elements the world no longer has) and **marking changes** (stale lanes the world paints
   with another boundary type). Each stale element is matched, in every frame whose prior holds it, to the predicted
   element of its class that overlaps it most (ego frame, overlap ≥ `assoc_overlap`). A marking change's sides and
@@ -44,6 +49,7 @@ from typing import Any
 import numpy as np
 import shapely
 from numpy.typing import NDArray
+from scipy.interpolate import LinearNDInterpolator
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -59,6 +65,9 @@ CLIP_TOLERANCE_M = 0.5  # a detected point this close to its frame's field-of-vi
 # the smaller one, at 55-90 degrees), so only parallel hypotheses are merged, and a joined crossing leaves out the
 # detections not parallel to its largest one.
 PARALLEL_MAX_ANGLE_DEG = 45.0
+# An inserted point takes the stale lanes' surface height when its detected height is this close to it; farther, the
+# surface there is not its road (a triangle spanning a bridge and the road under it) and the detection stays.
+SURFACE_SNAP_M = 1.0
 
 
 @dataclass(frozen=True)
@@ -210,10 +219,35 @@ def fuse_log(
         fov: `(fov_x, fov_y)` half extents of the field of view.
     """
     detections = pred.score >= config.min_score
+    insertions = _insertions(log_id, timestamps, city_SE3_ego, pred, detections, fov, config)
+    if insertions:
+        surface = road_surface(stale)
+        for change in insertions:
+            change.points = on_surface(change.points, surface)
     return [
-        *_insertions(log_id, timestamps, city_SE3_ego, pred, detections, fov, config),
+        *insertions,
         *_stale_changes(log_id, timestamps, prior, prior_ids, pred, detections, stale, config),
     ]
+
+
+def road_surface(stale: MapElements) -> LinearNDInterpolator | None:
+    """The road surface of the stale map: heights linear over a Delaunay triangulation of its lanes' boundary
+    points (city frame); None when it has fewer than 3 such points, or all on one line."""
+    lanes = stale.take(np.nonzero(stale.kind == LANE)[0])
+    points = np.unique(np.concatenate([lanes.left, lanes.right]), axis=0)  # (N, 3)
+    if len(points) < 3 or np.linalg.matrix_rank(points[:, :2] - points[0, :2]) < 2:
+        return None
+    return LinearNDInterpolator(points[:, :2], points[:, 2])
+
+
+def on_surface(points: NDArray[np.float64], surface: LinearNDInterpolator | None) -> NDArray[np.float64]:
+    """`points` `(..., 3)` (city frame) with the heights of `surface` wherever it covers them within
+    `SURFACE_SNAP_M` of their own, their own elsewhere."""
+    if surface is None:
+        return points
+    z = surface(points[..., :2].reshape(-1, 2)).reshape(points.shape[:-1])
+    near = np.abs(z - points[..., 2]) <= SURFACE_SNAP_M  # False where z is NaN (off the lanes)
+    return np.concatenate([points[..., :2], np.where(near, z, points[..., 2])[..., None]], axis=-1)
 
 
 def _insertions(

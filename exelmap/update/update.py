@@ -48,7 +48,7 @@ from exelmap.update.fusion import FusedChange, FusionConfig, fuse_log
 
 KIND = "exelmap.update"
 OUTPUT_NAMES = ("changes.geojson", "update.json", "update.md", "predictions.parquet", "maps", "logs")
-RECORD_VERSION = "4"  # of `logs/<log_id>.json` and the fusion rules: a record of another version is fused again
+RECORD_VERSION = "5"  # of `logs/<log_id>.json` and the fusion rules: a record of another version is fused again
 
 
 @dataclass

@@ -8,7 +8,9 @@
    proposals as manual insertions) for train; `synth tbv` for the val and test logs' real changes;
 4. `train` the `tiny` network on train with online prior changes (`DEMO_TRAINING`), by default with the prior
    elements as decoder queries and two-stage query selection (`DEMO_MODEL_OVERRIDES`), and beside it, in a
-   second process, the same network without its camera branch (`images=False`): the no-image control;
+   second process, the same network without its camera branch (`images=False`): the no-image control. The
+   image model, the longest step, starts as soon as the train pairs exist, in a process of its own; steps 1–3 of
+   val and test, the control's training and its predictions take the other core meanwhile;
 5. `predict` on val and test with both, with the model given the cameras of another log (the image-swap
    control), and the pass-through baseline;
 6. `evaluate` both against val's and test's labels, and score the twin pairs (`exelmap.world.twins`,
@@ -26,7 +28,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -185,14 +187,9 @@ def run_demo(
     out = Path(out)
     summary = DemoSummary(out=out)
     sizes = split_sizes(logs) if sizes is None else _checked_sizes(sizes, no_train or not images)
-    _generate_logs(out / "logs", sizes, seed, images, workers, progress)
-    for split, count in sizes.items():
-        if count:
-            summary.prepare[split] = prepare(
-                out / "logs" / split, out / "dataset" / split, PrepareConfig(), workers=workers, progress=progress
-            )
-    summary.synth = _make_pairs(out, sizes, seed, changes_per_log, flips_per_log, workers, progress)
+    data = (seed, images, changes_per_log, flips_per_log)
     if no_train or not images:
+        _make_data(out, summary, sizes, SPLITS, *data, workers, progress)
         return summary
     overrides = DEMO_MODEL_OVERRIDES if model_overrides is None else model_overrides
     model = replace(PRESETS["tiny"], **overrides)
@@ -204,14 +201,29 @@ def run_demo(
         checkpoint_every=max(100, steps // 5),
         augment_flip=DEMO_FLIP if flips_per_log else 0.0,
     )
-    runs = {RUNS["model"]: model, RUNS["no-image model"]: replace(model, images=False)}
-    summary.training, summary.control = train_side_by_side(out / "pairs" / "train", out, runs, training, progress)
-    splits = {
-        split: _predictions(out, split, many_logs=count > 1)
-        for split, count in sizes.items()
-        if count and split != "train"
-    }
-    _predict_all(out, splits, progress)
+    _make_data(out, summary, sizes, ("train",), *data, workers, progress)
+    train_pairs = out / "pairs" / "train"
+    # The image model's training is the demo's longest step: it starts as soon as the train pairs exist and has a
+    # core to itself; the other core makes the held-out sets, trains the no-image control and predicts with it.
+    with _spawn_pool(2) as pool:
+        image_run = pool.submit(train, train_pairs, out / RUNS["model"], model, training, progress=progress, threads=1)
+        _make_data(out, summary, sizes, ("val", "test"), *data, max(1, workers - 1), progress=False)
+        control = replace(model, images=False)
+        control_run = pool.submit(
+            train, train_pairs, out / RUNS["no-image model"], control, training, progress=False, threads=1
+        )
+        splits = {
+            split: _predictions(out, split, many_logs=count > 1)
+            for split, count in sizes.items()
+            if count and split != "train"
+        }
+        jobs = _prediction_jobs(out, splits)
+        summary.control = control_run.result()
+        futures = [_submit_prediction(pool, *job) for job in jobs["no-image model"]]
+        summary.training = image_run.result()
+        futures += [_submit_prediction(pool, *job) for job in jobs["model"]]
+        for future in tqdm(as_completed(futures), total=len(futures), desc="predict", unit="set", disable=not progress):
+            future.result()
     for split, preds in splits.items():
         reports, twins = _score_split(out, split, preds, progress)
         summary.reports |= reports
@@ -224,17 +236,49 @@ def run_demo(
     return summary
 
 
-def _generate_logs(folder: Path, sizes: dict[str, int], seed: int, images: bool, workers: int, progress: bool) -> None:
-    """The demo's logs: drive i of all uses seed `seed * 100003 + i`. The train logs' worlds match their maps; each
-    val and test drive's world differs from its map (`WorldConfig.real_changes`), and it comes with its unchanged
-    twin (`WorldConfig.twin`): both held-out splits are drawn alike, and a model that does not read the images ties
-    on every pair (`exelmap.world.twins`)."""
+def _make_data(
+    out: Path,
+    summary: DemoSummary,
+    sizes: dict[str, int],
+    splits: tuple[str, ...],
+    seed: int,
+    images: bool,
+    changes_per_log: int,
+    flips_per_log: int,
+    workers: int,
+    progress: bool,
+) -> None:
+    """Steps 1–3 for `splits` of `sizes`: generate their logs, prepare them and make their pairs (into `summary`)."""
+    mine = {split: count if split in splits else 0 for split, count in sizes.items()}
+    _generate_logs(out / "logs", sizes, splits, seed, images, workers, progress)
+    for split, count in mine.items():
+        if count:
+            summary.prepare[split] = prepare(
+                out / "logs" / split, out / "dataset" / split, PrepareConfig(), workers=workers, progress=progress
+            )
+    summary.synth |= _make_pairs(out, mine, seed, changes_per_log, flips_per_log, workers, progress)
+
+
+def _generate_logs(
+    folder: Path,
+    sizes: dict[str, int],
+    splits: tuple[str, ...],
+    seed: int,
+    images: bool,
+    workers: int,
+    progress: bool,
+) -> None:
+    """The logs of `splits`: drive i of all of `sizes` uses seed `seed * 100003 + i`. The train logs' worlds match
+    their maps; each val and test drive's world differs from its map (`WorldConfig.real_changes`), and it comes with
+    its unchanged twin (`WorldConfig.twin`): both held-out splits are drawn alike, and a model that does not read
+    the images ties on every pair (`exelmap.world.twins`)."""
     jobs, drive = [], 0
     for split, count in sizes.items():
         world = WorldConfig(render=images, real_changes=0 if split == "train" else 1)
         for _ in range(count):
-            for config in (world,) if split == "train" else (world, replace(world, twin=True)):
-                jobs.append((folder / split, seed * 100003 + drive, config))
+            if split in splits:
+                for config in (world,) if split == "train" else (world, replace(world, twin=True)):
+                    jobs.append((folder / split, seed * 100003 + drive, config))
             drive += 1
     with tqdm(total=len(jobs), desc="generate", unit="log", disable=not progress) as bar:
         if workers <= 1:
@@ -292,30 +336,27 @@ def _predictions(out: Path, split: str, many_logs: bool) -> dict[str, Path]:
     }
 
 
-def _predict_all(out: Path, splits: dict[str, dict[str, Path]], progress: bool) -> None:
-    """Every split's predictions by the model, its controls and pass-through; the networks' in two spawned
-    processes of one thread each (both cores), largest first."""
-    model, control = out / RUNS["model"] / "model.pt", out / RUNS["no-image model"] / "model.pt"
-    jobs = []
-    for split, preds in splits.items():
+def _prediction_jobs(out: Path, splits: dict[str, dict[str, Path]]) -> dict[str, list[tuple[Path, Path, Path, str]]]:
+    """`(checkpoint, pairs, predictions, images_from)` of every split's predictions by each network (`"model"`,
+    its image-swap control included, and `"no-image model"`), test's first; the pass-through ones are written."""
+    jobs: dict[str, list[tuple[Path, Path, Path, str]]] = {"model": [], "no-image model": []}
+    for split in sorted(splits, key=lambda s: s != "test"):
         pairs = out / "pairs" / split
-        write_passthrough(pairs, preds["passthrough"])
-        for who, path in preds.items():
+        write_passthrough(pairs, splits[split]["passthrough"])
+        for who, path in splits[split].items():
             if who != "passthrough":
+                network = "no-image model" if who == "no-image model" else "model"
                 images_from = "other_log" if who == SWAPPED else "frame"
-                jobs.append((control if who == "no-image model" else model, pairs, path, images_from))
-    jobs.sort(key=lambda job: (job[0] == control, job[1].name != "test"))  # the image model's and test's first
-    with (
-        _spawn_pool(2) as pool,
-        tqdm(total=len(jobs), desc="predict", unit="set", disable=not progress) as bar,
-    ):
-        futures = [
-            pool.submit(predict, checkpoint, pairs, path, batch_size=4, progress=False, threads=1, images_from=where)
-            for checkpoint, pairs, path, where in jobs
-        ]
-        for future in as_completed(futures):
-            future.result()
-            bar.update()
+                jobs[network].append((out / RUNS[network] / "model.pt", pairs, path, images_from))
+    return jobs
+
+
+def _submit_prediction(
+    pool: ProcessPoolExecutor, checkpoint: Path, pairs: Path, path: Path, images_from: str
+) -> Future[int]:
+    return pool.submit(
+        predict, checkpoint, pairs, path, batch_size=4, progress=False, threads=1, images_from=images_from
+    )
 
 
 def _score_split(

@@ -31,7 +31,7 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from torch.optim.swa_utils import AveragedModel
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from exelmap import __version__
@@ -39,7 +39,7 @@ from exelmap.data.outputs import check_output_folder, remove_own_temporaries, wr
 from exelmap.data.predictions import FrameElements, check_predictions_out, merge_frames, passthrough, write_predictions
 from exelmap.errors import DataError, UsageError
 from exelmap.model.config import ModelConfig
-from exelmap.model.data import FrameDataset, collate
+from exelmap.model.data import FrameDataset, Sample, collate
 from exelmap.model.losses import total_loss
 from exelmap.model.network import (
     ExelMap,
@@ -454,7 +454,12 @@ def _train(
     model = build_model(model_config, backbone_weights if fresh else None).to(device)
     optimizer = _optimizer(model, config)
     ema = _averaged(model, config.ema_decay) if config.ema_decay else None
-    per_epoch = max(1, len(epoch_order(len(dataset), 0, 0, rank, world)) // config.batch_size)
+    per_epoch = len(epoch_order(len(dataset), 0, 0, rank, world)) // config.batch_size
+    if per_epoch == 0:
+        raise UsageError(
+            f"{pairs}: {len(dataset)} training samples for {world} process(es), fewer than batch_size "
+            f"{config.batch_size} each"
+        )
     total = config.steps if config.steps is not None else config.epochs * per_epoch
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, total, config))
     state = _State()
@@ -476,60 +481,60 @@ def _train(
     validation: dict[str, float | None] = {}
     used: ExelMap = ema.module if ema is not None else model  # validated and written as model.pt
     net.train()
-    while state.step < total:
-        order = epoch_order(len(dataset), config.seed, state.epoch, rank, world)
-        dataset.epoch = state.epoch  # the online prior changes of this epoch
-        loader = DataLoader(
-            dataset,
-            batch_sampler=_batches(order[state.position * config.batch_size :], config.batch_size),
-            collate_fn=collate,
-            num_workers=config.num_workers,
-            generator=torch.Generator().manual_seed(config.seed + state.epoch),
+    # One loader for the whole run (its workers start once), over batches of `(epoch, sample)` keys from where the
+    # state stands; `plan` walks the same batches beside it to keep the state's epoch and position.
+    plan = _Plan(len(dataset), config, state, rank, world)
+    loader = DataLoader(
+        _EpochSamples(dataset),
+        batch_sampler=plan,
+        collate_fn=collate,
+        num_workers=config.num_workers,
+        generator=torch.Generator().manual_seed(config.seed + state.epoch),
+    )
+    for (epoch, position), (inputs, targets, _) in zip(plan.positions(), loader, strict=True):
+        if state.step >= total:  # a finished run resumed
+            break
+        state.epoch, state.position = epoch, position
+        inputs = inputs.to(device)
+        targets = [_target_to(t, device) for t in targets]
+        with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=autocast):
+            outputs = net(inputs)
+        loss, terms = total_loss([full_precision(o) for o in outputs], targets, model_config)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+        optimizer.step()
+        scheduler.step()
+        if ema is not None:
+            ema.update_parameters(model)
+        state.step += 1
+        state.position += 1
+        last_loss = float(loss.detach())
+        lr = scheduler.get_last_lr()[1]
+        log.write(
+            {
+                "step": state.step,
+                "epoch": state.epoch,
+                "lr": lr,
+                "loss": last_loss,
+                "grad_norm": float(grad_norm),
+                **terms,
+            }
         )
-        for inputs, targets, _ in loader:
-            inputs = inputs.to(device)
-            targets = [_target_to(t, device) for t in targets]
-            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=autocast):
-                outputs = net(inputs)
-            loss, terms = total_loss([full_precision(o) for o in outputs], targets, model_config)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-            optimizer.step()
-            scheduler.step()
-            if ema is not None:
-                ema.update_parameters(model)
-            state.step += 1
-            state.position += 1
-            last_loss = float(loss.detach())
-            lr = scheduler.get_last_lr()[1]
-            log.write(
-                {
-                    "step": state.step,
-                    "epoch": state.epoch,
-                    "lr": lr,
-                    "loss": last_loss,
-                    "grad_norm": float(grad_norm),
-                    **terms,
-                }
-            )
-            bar.update()
-            bar.set_postfix(loss=f"{last_loss:.3f}", **{k: f"{v:.2f}" for k, v in terms.items()})
-            if state.step % config.checkpoint_every == 0 or state.step == total:
-                _save_checkpoint(out / "checkpoints" / "last.pt", model, optimizer, scheduler, state, config, ema)
-            due = (config.val_every and state.step % config.val_every == 0) or state.step == total
-            if val_pairs is not None and rank == 0 and due:
-                folder = out / "validation" / f"step_{state.step}"
-                saved = _rng_state()  # validating draws from the generators (its DataLoader's seed): train on as if not
-                validation = validate(used, val_pairs, folder, image_root, config.skip_missing, scorer)
-                _set_rng_state(saved)
-                log.write({"step": state.step, **{f"val/{k}": v for k, v in validation.items()}})
-                net.train()
-            if state.step >= total:
-                break
-        else:
-            state.epoch += 1
-            state.position = 0
+        bar.update()
+        bar.set_postfix(loss=f"{last_loss:.3f}", **{k: f"{v:.2f}" for k, v in terms.items()})
+        if state.step % config.checkpoint_every == 0 or state.step == total:
+            _save_checkpoint(out / "checkpoints" / "last.pt", model, optimizer, scheduler, state, config, ema)
+        due = (config.val_every and state.step % config.val_every == 0) or state.step == total
+        if val_pairs is not None and rank == 0 and due:
+            folder = out / "validation" / f"step_{state.step}"
+            saved = _rng_state()  # validating draws from the generators (its DataLoader's seed): train on as if not
+            validation = validate(used, val_pairs, folder, image_root, config.skip_missing, scorer)
+            _set_rng_state(saved)
+            log.write({"step": state.step, **{f"val/{k}": v for k, v in validation.items()}})
+            net.train()
+        if state.step >= total:
+            break
     bar.close()
     if rank == 0:
         save_model(out / "model.pt", used, {"step": state.step, "ema_decay": config.ema_decay})
@@ -550,6 +555,44 @@ def _averaged(model: ExelMap, decay: float) -> AveragedModel:
 
 def _batches(order: list[int], batch_size: int) -> list[list[int]]:
     return [order[i : i + batch_size] for i in range(0, len(order) - batch_size + 1, batch_size)]
+
+
+class _Plan:
+    """The training batches from `state`'s epoch and position on, epoch after epoch (`epoch_order`, full batches
+    only): as `(epoch, sample)` keys (iterating: a DataLoader's batch sampler), or as `(epoch, position)`."""
+
+    def __init__(self, n: int, config: TrainConfig, state: _State, rank: int, world: int) -> None:
+        self.n, self.seed, self.batch_size = n, config.seed, config.batch_size
+        self.epoch, self.position, self.rank, self.world = state.epoch, state.position, rank, world
+
+    def _walk(self) -> Iterator[tuple[int, int, list[int]]]:
+        epoch, position = self.epoch, self.position
+        while True:
+            batches = _batches(epoch_order(self.n, self.seed, epoch, self.rank, self.world), self.batch_size)
+            for p in range(position, len(batches)):
+                yield epoch, p, batches[p]
+            epoch, position = epoch + 1, 0
+
+    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
+        return ([(epoch, i) for i in batch] for epoch, _, batch in self._walk())
+
+    def positions(self) -> Iterator[tuple[int, int]]:
+        return ((epoch, p) for epoch, p, _ in self._walk())
+
+
+class _EpochSamples(Dataset):
+    """A training dataset keyed by `(epoch, sample)`: each sample gets that epoch's online prior changes, so that
+    one loader and its workers serve every epoch."""
+
+    def __init__(self, dataset: FrameDataset) -> None:
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, key: tuple[int, int]) -> Sample:
+        self.dataset.epoch, i = key
+        return self.dataset[i]
 
 
 def _target_to(t: Any, device: torch.device) -> Any:

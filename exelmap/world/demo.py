@@ -219,19 +219,29 @@ def run_demo(
         }
         jobs = _prediction_jobs(out, splits)
         summary.control = control_run.result()
-        futures = [_submit_prediction(pool, *job) for job in jobs["no-image model"]]
+        for future in [_submit_prediction(pool, *job) for job in jobs["no-image model"]]:
+            future.result()
+        # While the image model trains: the prior's and the control's scores, and the control's update.
+        early = [
+            _score(out, split, preds, ("no-image model", "passthrough"), 1, False) for split, preds in splits.items()
+        ]
         summary.training = image_run.result()
-        futures += [_submit_prediction(pool, *job) for job in jobs["model"]]
+        futures = [_submit_prediction(pool, *job) for job in jobs["model"]]
         for future in tqdm(as_completed(futures), total=len(futures), desc="predict", unit="set", disable=not progress):
             future.result()
-    for split, preds in splits.items():
-        reports, twins = _score_split(out, split, preds, progress)
-        summary.reports |= reports
-        summary.twins |= twins
-        updates, reports, twins = _update_split(out, split, preds, workers, progress)
-        summary.updates |= updates
-        summary.reports |= reports
-        summary.twins |= twins
+    late = [
+        _score(out, split, preds, tuple(n for n in ("model", SWAPPED) if n in preds), workers, progress)
+        for split, preds in splits.items()
+    ]
+    reports, twins, updates = {}, {}, {}
+    for r, t, u in [*early, *late]:
+        reports, twins, updates = reports | r, twins | t, updates | u
+    for split, preds in splits.items():  # the table's order: per set, the model, its controls, the prior, fused
+        for key in (f"{split}/{name}" for name in [*PREDICTIONS, "model, fused", "no-image model, fused"]):
+            if key in reports:
+                summary.reports[key], summary.twins[key] = reports[key], twins[key]
+            if key in updates:
+                summary.updates[key] = updates[key]
         summary.pictures += _pictures(out / "pairs" / split, preds["model"], out / "pictures" / split)
     return summary
 
@@ -359,39 +369,34 @@ def _submit_prediction(
     )
 
 
-def _score_split(
-    out: Path, split: str, preds: dict[str, Path], progress: bool
-) -> tuple[dict[str, Report], dict[str, dict[str, dict]]]:
-    """The predictions of one split (`_predictions`) evaluated, and scored on the twin pairs (`twins.json` beside
-    each report): `"split/who"` → report, and → paired accuracies."""
+def _score(
+    out: Path, split: str, preds: dict[str, Path], who: tuple[str, ...], workers: int, progress: bool
+) -> tuple[dict[str, Report], dict[str, dict[str, dict]], dict[str, UpdateSummary]]:
+    """The predictions `who` of one split (`_predictions`) evaluated and scored on the twin pairs (`twins.json`
+    beside each report); the networks' among them (`"model"`, `"no-image model"`) also fused per log
+    (`update/<set>/<who>/`), their updated maps evaluated with their change events (j) and scored on the twins.
+    By `"split/who"` (`"split/who, fused"`): the reports, the paired accuracies and the updates' summaries."""
     pairs = out / "pairs" / split
-    reports = {
-        f"{split}/{who}": evaluate(pairs, path, out / "reports" / split / PREDICTIONS[who], progress=progress)
-        for who, path in preds.items()
-    }
-    twins = twin_accuracy(pairs, preds)
-    for who, paired in twins.items():
-        write_json_atomic(paired, out / "reports" / split / PREDICTIONS[who] / "twins.json")
-    return reports, {f"{split}/{who}": paired for who, paired in twins.items()}
-
-
-def _update_split(
-    out: Path, split: str, preds: dict[str, Path], workers: int, progress: bool
-) -> tuple[dict[str, UpdateSummary], dict[str, Report], dict[str, dict[str, dict]]]:
-    """The model's and the no-image control's predictions of one split fused per log (`update/<set>/<who>/`), and
-    the updated maps evaluated with their change events (j) and scored on the twin pairs: by `"split/who, fused"`,
-    the update's summary, its report and its paired accuracies."""
-    pairs = out / "pairs" / split
-    updates, reports, fused = {}, {}, {}
-    for who in ("model", "no-image model"):
-        folder = out / "update" / split / PREDICTIONS[who]
-        key = f"{split}/{who}, fused"
-        updates[key] = update(pairs, preds[who], folder, workers=workers, progress=progress)
-        fused[f"{who}, fused"] = folder / "predictions.parquet"
-        report_dir = out / "reports" / split / f"{PREDICTIONS[who]}_fused"
-        reports[key] = evaluate(pairs, fused[f"{who}, fused"], report_dir, progress=progress, update_dir=folder)
-    twins = twin_accuracy(pairs, fused)
-    return updates, reports, {f"{split}/{who}": paired for who, paired in twins.items()}
+    reports, scored, updates = {}, {}, {}
+    for name in who:
+        reports[name] = evaluate(pairs, preds[name], out / "reports" / split / PREDICTIONS[name], progress=progress)
+        scored[name] = preds[name]
+        if name in ("model", "no-image model"):
+            folder = out / "update" / split / PREDICTIONS[name]
+            updates[f"{name}, fused"] = update(pairs, preds[name], folder, workers=workers, progress=progress)
+            report_dir = out / "reports" / split / f"{PREDICTIONS[name]}_fused"
+            fused = folder / "predictions.parquet"
+            reports[f"{name}, fused"] = evaluate(pairs, fused, report_dir, progress=progress, update_dir=folder)
+            scored[f"{name}, fused"] = fused
+    twins = twin_accuracy(pairs, scored)
+    for name, paired in twins.items():
+        if name in preds:
+            write_json_atomic(paired, out / "reports" / split / PREDICTIONS[name] / "twins.json")
+    return (
+        {f"{split}/{k}": v for k, v in reports.items()},
+        {f"{split}/{k}": v for k, v in twins.items()},
+        {f"{split}/{k}": v for k, v in updates.items()},
+    )
 
 
 def format_events(reports: dict[str, Report]) -> str:

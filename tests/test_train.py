@@ -311,6 +311,16 @@ def test_the_weights_average_is_validated_and_written_and_trains_nothing_else(pa
         TrainConfig(steps=1, ema_decay=1.0).validate()
 
 
+def test_a_batch_larger_than_the_training_set_is_refused_not_looped_on(pairs: Path, tmp_path: Path) -> None:
+    """No full batch in an epoch would give a loader that never yields a step: refused up front, nothing trained."""
+    from exelmap.model.train import TrainConfig, train
+
+    frames = len(FrameDataset(pairs, TINY, load_images=False))
+    with pytest.raises(UsageError, match=f"{frames} training samples .* fewer than batch_size {frames + 1}"):
+        train(pairs, tmp_path / "run", TINY, TrainConfig(steps=2, batch_size=frames + 1), progress=False)
+    assert not (tmp_path / "run" / "model.pt").exists()
+
+
 @pytest.mark.slow
 def test_distributed_training_with_gloo(pairs: Path, tmp_path: Path) -> None:
     cmd = [

@@ -221,9 +221,9 @@ def fuse_log(
     detections = pred.score >= config.min_score
     insertions = _insertions(log_id, timestamps, city_SE3_ego, pred, detections, fov, config)
     if insertions:
-        surface = road_surface(stale)
-        for change in insertions:
-            change.points = on_surface(change.points, surface)
+        heights = on_surface(np.stack([c.points for c in insertions]), road_surface(stale))
+        for change, points in zip(insertions, heights, strict=True):
+            change.points = points
     return [
         *insertions,
         *_stale_changes(log_id, timestamps, prior, prior_ids, pred, detections, stale, config),

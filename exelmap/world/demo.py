@@ -222,15 +222,13 @@ def run_demo(
         for future in [_submit_prediction(pool, *job) for job in jobs["no-image model"]]:
             future.result()
         # While the image model trains: the prior's and the control's scores, and the control's update.
-        early = [
-            _score(out, split, preds, ("no-image model", "passthrough"), 1, False) for split, preds in splits.items()
-        ]
+        early = [_score(out, split, preds, ("no-image model", "passthrough"), False) for split, preds in splits.items()]
         summary.training = image_run.result()
         futures = [_submit_prediction(pool, *job) for job in jobs["model"]]
         for future in tqdm(as_completed(futures), total=len(futures), desc="predict", unit="set", disable=not progress):
             future.result()
     late = [
-        _score(out, split, preds, tuple(n for n in ("model", SWAPPED) if n in preds), workers, progress)
+        _score(out, split, preds, tuple(n for n in ("model", SWAPPED) if n in preds), progress)
         for split, preds in splits.items()
     ]
     reports, twins, updates = {}, {}, {}
@@ -370,12 +368,14 @@ def _submit_prediction(
 
 
 def _score(
-    out: Path, split: str, preds: dict[str, Path], who: tuple[str, ...], workers: int, progress: bool
+    out: Path, split: str, preds: dict[str, Path], who: tuple[str, ...], progress: bool
 ) -> tuple[dict[str, Report], dict[str, dict[str, dict]], dict[str, UpdateSummary]]:
     """The predictions `who` of one split (`_predictions`) evaluated and scored on the twin pairs (`twins.json`
     beside each report); the networks' among them (`"model"`, `"no-image model"`) also fused per log
     (`update/<set>/<who>/`), their updated maps evaluated with their change events (j) and scored on the twins.
-    By `"split/who"` (`"split/who, fused"`): the reports, the paired accuracies and the updates' summaries."""
+    By `"split/who"` (`"split/who, fused"`): the reports, the paired accuracies and the updates' summaries. The
+    update runs in this process: a pool's start costs more than it saves on the demo's logs (test: 9.3 s with two
+    workers, 6.9 s in one process)."""
     pairs = out / "pairs" / split
     reports, scored, updates = {}, {}, {}
     for name in who:
@@ -383,7 +383,7 @@ def _score(
         scored[name] = preds[name]
         if name in ("model", "no-image model"):
             folder = out / "update" / split / PREDICTIONS[name]
-            updates[f"{name}, fused"] = update(pairs, preds[name], folder, workers=workers, progress=progress)
+            updates[f"{name}, fused"] = update(pairs, preds[name], folder, progress=progress)
             report_dir = out / "reports" / split / f"{PREDICTIONS[name]}_fused"
             fused = folder / "predictions.parquet"
             reports[f"{name}, fused"] = evaluate(pairs, fused, report_dir, progress=progress, update_dir=folder)

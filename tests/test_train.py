@@ -282,6 +282,12 @@ def test_resume_after_sigkill_matches_an_uninterrupted_run(pairs: Path, tmp_path
     assert set(checkpoint) >= {"optimizer", "scheduler", "rng", "config", "train_config", "ema"}
     full_raw = torch.load(tmp_path / "full" / "checkpoints" / "last.pt", weights_only=True)["model"]
     assert all(torch.equal(full_raw[k], checkpoint["model"][k]) for k in full_raw)
+    # A finished run resumed trains nothing more and keeps its metrics and weights.
+    again = run_cli(*args, "--out", str(run), "--resume")
+    assert again.returncode == 0, again.stderr
+    assert (tmp_path / "full" / "metrics.jsonl").read_text() == metrics.read_text()
+    kept = torch.load(run / "model.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], kept[k]) for k in a)
 
 
 def test_the_weights_average_is_validated_and_written_and_trains_nothing_else(pairs: Path, tmp_path: Path) -> None:

@@ -491,9 +491,8 @@ def _train(
         num_workers=config.num_workers,
         generator=torch.Generator().manual_seed(config.seed + state.epoch),
     )
-    for (epoch, position), (inputs, targets, _) in zip(plan.positions(), loader, strict=True):
-        if state.step >= total:  # a finished run resumed
-            break
+    batches = zip(plan.positions(), loader, strict=True)
+    for (epoch, position), (inputs, targets, _) in batches if state.step < total else ():  # () if resumed finished
         state.epoch, state.position = epoch, position
         inputs = inputs.to(device)
         targets = [_target_to(t, device) for t in targets]

@@ -86,8 +86,8 @@ def main() -> None:
                 widths.append(edge_error(truth[1:, :, :2], truth[1:, :, :2])[1])
     r, truth_width = np.asarray(rows), np.asarray(widths)
     print(f"{date.today()}, {cpu_name()}, {args.checkpoint} on {args.pairs}: {len(r)} inserted pieces followed")
-    print("\n| stage | edge error median, m | under 0.25 m | width error median, m | width's correlation with the truth |")
-    print("|---|---|---|---|---|")
+    header = ["stage", "edge error median, m", "under 0.25 m", "width error median, m", "width's correlation"]
+    print("\n| " + " | ".join(header) + " |\n" + "|---" * len(header) + "|")
     stages = len(r[0]) // 2 if len(r) else 0
     for s in range(stages):
         error, width = r[:, s], r[:, stages + s]

@@ -607,36 +607,6 @@ def test_losses_are_normalised_by_matched_targets() -> None:
             assert torch.isclose(losses[c.noun], torch.tensor(cfg.w_change * q * math.log(2) / max(1, n)))
 
 
-def test_change_heads_can_learn_from_the_matched_queries_alone() -> None:
-    """With `change_matched_only` an unmatched query's change logits get no gradient and add nothing to the loss,
-    so a head's probability is that of the change given an element: a confident "changed" on an unmatched query
-    costs nothing, on a matched unchanged one it costs as before."""
-    q = TINY.num_queries
-    cfg = replace(TINY, change_matched_only=True)
-    change = torch.full((1, q, len(DETECTED)), 3.0, requires_grad=True)  # every query says "changed"
-    out = {
-        "logits": torch.zeros(1, q, 2),
-        "points": torch.zeros(1, q, 3, 10, 3),
-        "types": torch.zeros(1, q, 2, 3),
-        "topology": torch.zeros(1, q, q),
-        "change": change,
-    }
-    t = Target(  # two unchanged elements: ties match the first two queries
-        torch.zeros(2, 3, 10, 3),
-        torch.zeros(2, dtype=torch.long),
-        torch.zeros(2, 2, dtype=torch.long),
-        torch.zeros(2, dtype=torch.long),
-    )
-    losses = layer_losses(out, [t], cfg)
-    per_query = torch.nn.functional.binary_cross_entropy_with_logits(torch.tensor(3.0), torch.tensor(0.0))
-    for c in DETECTED:
-        assert torch.isclose(losses[c.noun], cfg.w_change * 2 * per_query / 2)
-    sum(losses[c.noun] for c in DETECTED).backward()
-    assert change.grad[0, :2].abs().min() > 0 and not change.grad[0, 2:].any()
-    everywhere = layer_losses(out, [t], TINY)
-    assert all(torch.isclose(everywhere[c.noun], TINY.w_change * q * per_query / 2) for c in DETECTED)
-
-
 def test_save_load_round_trip(tmp_path: Path) -> None:
     torch.manual_seed(0)
     model = build_model(TINY).eval()

@@ -91,11 +91,7 @@ class ModelConfig:
             cell its element's outline covers, by cross-entropy and dice, each weighed `w_mask`; LaneSegNet
             weighs them 3 + 3; 0: no mask head);
             `focal_alpha`, `focal_gamma`; `insert_pos_weight`, `delete_pos_weight`, `marking_pos_weight`: weight of
-            a changed query's term in each change head's cross-entropy (1: calibrated probabilities);
-            `change_matched_only`: the change heads learn from the matched queries alone, so that a head's
-            probability is that of the change given that the query is an element (the class score says whether it
-            is one), as DETR-style attribute heads learn; else every unmatched query is also a "no change" example,
-            and a head's probability is that of a changed element (both at once).
+            a changed query's term in each change head's cross-entropy (1: calibrated probabilities).
         match_cls, match_reg: Hungarian matching cost weights (focal class cost, L1 geometry cost).
     """
 
@@ -147,7 +143,6 @@ class ModelConfig:
     insert_pos_weight: float = 1.0
     delete_pos_weight: float = 1.0
     marking_pos_weight: float = 1.0
-    change_matched_only: bool = False
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
     match_cls: float = 1.5

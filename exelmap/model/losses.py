@@ -16,10 +16,9 @@ Losses, for every decoder layer (auxiliary outputs) and summed:
 - BEV cells (models with `selected_queries`, once, not per layer): sigmoid focal loss of the cell class logits
   against `Target.cells`, summed and divided by max(1, covered cells);
 - each detected change (insertion, deletion, marking): binary cross-entropy over all queries (matched ones take
-  the target's `change` label, unmatched ones "no change"), or with `change_matched_only` over the matched ones
-  alone, summed and divided by max(1, matched); a changed query's term weighs `ModelConfig.pos_weight(change)`.
-  The evaluation flags a change where its probability reaches 0.5: with weight 1 the heads are calibrated (p = how
-  likely the query is a changed element; with `change_matched_only`, how likely an element is changed), and a
+  the target's `change` label, unmatched ones "no change"), summed and divided by max(1, matched); a changed
+  query's term weighs `ModelConfig.pos_weight(change)`. The evaluation flags a change where its probability
+  reaches 0.5: with weight 1 the heads are calibrated (p = how likely the query is a changed element), and a
   weight w > 1 moves the flag to a calibrated probability of 1 / (1 + w), for the balanced accuracies the paper
   reports. (A focal loss, as for the classes, holds every probability near its α-weighted equilibrium, about
   0.3, below 0.5.)
@@ -117,7 +116,6 @@ def layer_losses(
     device = out["logits"].device
     cls_target = torch.zeros(b, q, c, device=device)
     change_target = torch.zeros(b, q, len(DETECTED), device=device)
-    matched = torch.zeros(b, q, dtype=torch.bool, device=device)
     detected = torch.as_tensor([int(c) for c in DETECTED], device=device)
     reg, types, topo, masks = [], [], [], []
     num_matched = 0
@@ -129,7 +127,6 @@ def layer_losses(
         num_matched += len(rows)
         cls_target[i, r, t.kind[k]] = 1
         change_target[i, r] = (t.change[k, None] == detected).float()
-        matched[i, r] = True
         reg.append((out["points"][i, r] - t.points[k]).abs().sum())
         types.append(
             F.cross_entropy(
@@ -157,13 +154,10 @@ def layer_losses(
         terms["mask"] = zero + out["masks"].sum() * 0
     if detection_only:
         return terms
-    judged = matched if cfg.change_matched_only else torch.ones_like(matched)
     return terms | {
         "topology": cfg.w_topo * (torch.stack(topo).mean() if topo else zero + out["topology"].sum() * 0),
         **{
-            c.noun: cfg.w_change
-            * _change_bce(out["change"][..., k][judged], change_target[..., k][judged], cfg.pos_weight(c))
-            / norm
+            c.noun: cfg.w_change * _change_bce(out["change"][..., k], change_target[..., k], cfg.pos_weight(c)) / norm
             for k, c in enumerate(DETECTED)
         },
     }

@@ -618,9 +618,33 @@ def test_save_load_round_trip(tmp_path: Path) -> None:
     with torch.no_grad():
         a, b = model(x)[-1], loaded.eval()(x)[-1]
     assert all(torch.equal(a[k], b[k]) for k in a)
-    elements = outputs_to_elements(b)
+    elements = outputs_to_elements(b, TINY)
     assert len(elements) == TINY.num_queries and elements.points.shape == (TINY.num_queries, 3, 10, 3)
     assert np.all((elements.score >= 0) & (elements.score <= 1))
+
+
+def test_flag_threshold_moves_the_flag_to_the_head_probability_it_names() -> None:
+    torch.manual_seed(0)
+    model = build_model(TINY).eval()
+    with torch.no_grad():
+        out = model(inputs(TINY, b=1))[-1]
+    head = out["change"].sigmoid().reshape(-1, len(DETECTED)).numpy()
+    assert np.allclose(outputs_to_elements(out, TINY).p_change, head, atol=1e-6)  # 0.5: the head's own probability
+    k = Change.INSERTED.column
+    ranked = np.sort(head[:, k])
+    half = len(ranked) // 2
+    assert ranked[half] - ranked[half - 1] > 1e-5  # a threshold between the two middle queries
+    t = float(ranked[half - 1] + ranked[half]) / 2
+    moved = outputs_to_elements(out, replace(TINY, insert_flag_threshold=t))
+    assert np.array_equal(moved.flagged(Change.INSERTED), head[:, k] >= t)
+    assert moved.flagged(Change.INSERTED).sum() == len(ranked) - half
+    others = [c.column for c in DETECTED if c is not Change.INSERTED]
+    assert np.allclose(moved.p_change[:, others], head[:, others], atol=1e-6)
+    for bad in (0.0, 1.0, float("nan"), -0.2):
+        with pytest.raises(ValueError, match="insertion: the flag threshold"):
+            replace(TINY, insert_flag_threshold=bad).validate()
+    with pytest.raises(ValueError, match="deletion: the positive weight"):
+        replace(TINY, delete_pos_weight=0.0).validate()
 
 
 def test_backbone_weights_from_a_torchvision_state_dict(tmp_path: Path) -> None:

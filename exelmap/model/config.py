@@ -14,7 +14,7 @@ import json
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal
 
-from exelmap.data.change import Change
+from exelmap.data.change import DETECTED, Change
 from exelmap.data.marks import BOUNDARY_TYPES
 
 PriorMode = Literal["none", "cross_attention", "queries"]
@@ -92,6 +92,10 @@ class ModelConfig:
             weighs them 3 + 3; 0: no mask head);
             `focal_alpha`, `focal_gamma`; `insert_pos_weight`, `delete_pos_weight`, `marking_pos_weight`: weight of
             a changed query's term in each change head's cross-entropy (1: calibrated probabilities).
+        insert_flag_threshold, delete_flag_threshold, marking_flag_threshold: the head probability from which the
+            model flags each change. Predictions flag where their probability is ≥ 0.5
+            (`exelmap.data.predictions`), so the model writes σ(logit − logit(t)): the head's odds over those of
+            its threshold t (0.5: the head's own probability).
         match_cls, match_reg: Hungarian matching cost weights (focal class cost, L1 geometry cost).
     """
 
@@ -143,6 +147,9 @@ class ModelConfig:
     insert_pos_weight: float = 1.0
     delete_pos_weight: float = 1.0
     marking_pos_weight: float = 1.0
+    insert_flag_threshold: float = 0.5
+    delete_flag_threshold: float = 0.5
+    marking_flag_threshold: float = 0.5
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
     match_cls: float = 1.5
@@ -154,6 +161,14 @@ class ModelConfig:
             Change.INSERTED: self.insert_pos_weight,
             Change.DELETED: self.delete_pos_weight,
             Change.MARKING: self.marking_pos_weight,
+        }[change]
+
+    def flag_threshold(self, change: Change) -> float:
+        """The head probability from which `change` is flagged (`insert_flag_threshold`, ...)."""
+        return {
+            Change.INSERTED: self.insert_flag_threshold,
+            Change.DELETED: self.delete_flag_threshold,
+            Change.MARKING: self.marking_flag_threshold,
         }[change]
 
     def validate(self) -> None:
@@ -179,6 +194,12 @@ class ModelConfig:
             raise ValueError(f"w_mask must be >= 0, got {self.w_mask}")
         if self.cell_nms_m < 0 or (self.cell_nms_m and not self.cell_geometry):
             raise ValueError(f"cell_nms_m must be >= 0 and needs cell_geometry, got {self.cell_nms_m}")
+        for change in DETECTED:
+            weight, threshold = self.pos_weight(change), self.flag_threshold(change)
+            if not weight > 0:
+                raise ValueError(f"{change.noun}: the positive weight must be > 0, got {weight}")
+            if not 0 < threshold < 1:
+                raise ValueError(f"{change.noun}: the flag threshold must be in (0, 1), got {threshold}")
         free = self.num_queries - self.selected_queries
         if free < 0:
             raise ValueError("selected_queries must be <= num_queries")

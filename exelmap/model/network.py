@@ -19,6 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from exelmap import __version__
+from exelmap.data.change import DETECTED
 from exelmap.data.outputs import temporary_path
 from exelmap.data.predictions import FrameElements
 from exelmap.errors import UsageError, first_line
@@ -95,13 +96,16 @@ def full_precision(output: dict[str, Tensor]) -> dict[str, Tensor]:
     return {k: v.float() if v.is_floating_point() else v for k, v in output.items()}
 
 
-def outputs_to_elements(output: dict[str, Tensor]) -> FrameElements:
+def outputs_to_elements(output: dict[str, Tensor], config: ModelConfig) -> FrameElements:
     """The last layer's outputs → predicted elements of the B frames (the evaluate interchange format).
 
     Every query is an element: kind = the most likely class, score = its probability, p_change = the
-    change heads' probabilities, boundary types = the most likely types.
+    change heads' probabilities with each change's odds divided by those of its `ModelConfig.flag_threshold`
+    (so that the format's flag, ≥ 0.5, falls at that threshold), boundary types = the most likely types.
     """
     probs = output["logits"].detach().float().sigmoid()
+    thresholds = torch.tensor([config.flag_threshold(c) for c in DETECTED], device=probs.device)
+    p_change = (output["change"].detach().float() - torch.logit(thresholds)).sigmoid()
     score, kind = probs.max(-1)
     b, q = score.shape
     types = output["types"].detach().argmax(-1)
@@ -112,7 +116,7 @@ def outputs_to_elements(output: dict[str, Tensor]) -> FrameElements:
         left_type=types[..., 0].reshape(-1).cpu().numpy().astype(np.int8),
         right_type=types[..., 1].reshape(-1).cpu().numpy().astype(np.int8),
         score=score.reshape(-1).cpu().numpy().astype(np.float32),
-        p_change=output["change"].detach().float().sigmoid().reshape(b * q, -1).cpu().numpy().astype(np.float32),
+        p_change=p_change.reshape(b * q, -1).cpu().numpy().astype(np.float32),
         changed_sides=np.zeros(b * q, np.int8),
     )
 

@@ -614,7 +614,7 @@ def predict_elements(
                 outputs = model(inputs.to(device))
             unseen = passthrough(dataset.left_out_prior(list(range(done, done + len(keys)))))
             done += len(keys)
-            yield keys, merge_frames(outputs_to_elements(full_precision(outputs[-1])), unseen)
+            yield keys, merge_frames(outputs_to_elements(full_precision(outputs[-1]), model.config), unseen)
 
 
 def predict(

@@ -21,7 +21,8 @@ Losses, for every decoder layer (auxiliary outputs) and summed:
   reaches 0.5: with weight 1 the heads are calibrated (p = how likely the query is a changed element), and a
   weight w > 1 moves the flag to a calibrated probability of 1 / (1 + w), for the balanced accuracies the paper
   reports. (A focal loss, as for the classes, holds every probability near its α-weighted equilibrium, about
-  0.3, below 0.5.)
+  0.3, below 0.5.) `ModelConfig.flag_threshold` moves the flag at inference (the loss does not see it): the model
+  writes each head's odds over those of its threshold (`exelmap.model.network.outputs_to_elements`).
 - queries that are padding (`valid` false in the outputs) are never matched (`match`);
 - the one-to-many group (models with `aux_repeat`, the outputs' `aux_*` keys, every layer): class, geometry and
   type losses as above against the targets each repeated `aux_repeat` times, weighted `w_aux`.

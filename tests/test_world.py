@@ -181,8 +181,8 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
     def macc(who: str, change: str) -> float:
         return pick(reports[who].rows, "a" if change == "all" else "c", change, 0.3)["macc"]
 
-    # Measured (seed 0, 2026-12-18): SF 78.0, insertion 75.6, deletion 84.2; no-image 39.4 / 50.0 / 44.2; another
-    # log's images 54.5 / 55.2 / 59.4; pass-through 50.0.
+    # Measured (seed 0, 2026-12-18, insertions flagged from 0.4): SF 75.9, insertion 73.4, deletion 84.2; no-image
+    # 39.3 / 49.5 / 44.2; another log's images 53.7 / 54.4 / 59.4; pass-through 50.0.
     assert macc("passthrough", "all") == 0.5
     assert macc("model", "all") >= macc("passthrough", "all") + 0.15
     for change in ("all", "insertion", "deletion"):

@@ -9,11 +9,14 @@ from collections.abc import Callable
 from dataclasses import replace
 from functools import wraps
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
 from exelmap.errors import DataError, UsageError, first_line
+
+if TYPE_CHECKING:
+    from exelmap.data.change import Change
 
 app = typer.Typer(
     help="exelmap: explainable, element-based HD-map change detection and update (Argoverse 2 / TbV).",
@@ -374,6 +377,26 @@ def train(
             typer.echo(f"val {k}: {'–' if v is None else f'{v:.3f}'}")
 
 
+def _flag_thresholds(values: list[str]) -> dict[Change, float]:
+    """`--flag-threshold CHANGE=T` values → thresholds by detected change; `UsageError` for a malformed one."""
+    from exelmap.data.change import DETECTED, Change
+
+    thresholds: dict[Change, float] = {}
+    for value in values:
+        noun, sep, number = value.partition("=")
+        try:
+            change = Change.from_noun(noun.strip())
+            if change not in DETECTED:
+                raise ValueError(f"{noun!r} is not a detected change")
+            threshold = float(number)
+        except ValueError as e:
+            raise UsageError(f"--flag-threshold {value!r}: give CHANGE=T, e.g. insertion=0.4 ({e})") from None
+        if not sep or change in thresholds:
+            raise UsageError(f"--flag-threshold {value!r}: give CHANGE=T once per change, e.g. insertion=0.4")
+        thresholds[change] = threshold
+    return thresholds
+
+
 @app.command()
 @_handle_errors
 def predict(
@@ -396,11 +419,20 @@ def predict(
             "the next log."
         ),
     ] = "frame",
+    flag_threshold: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="CHANGE=T (repeatable; insertion, deletion or marking): flag that change where its head says T or "
+            "more, instead of the checkpoint's threshold; no retraining."
+        ),
+    ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Write predictions in the interchange format: a trained model's, or a baseline's."""
     if (checkpoint is None) == (baseline is None):
         raise UsageError("give either --checkpoint or --baseline passthrough")
+    if flag_threshold and baseline is not None:
+        raise UsageError("--flag-threshold needs --checkpoint: a baseline flags nothing")
     if baseline is not None:
         from exelmap.eval.baselines import write_passthrough
 
@@ -421,6 +453,7 @@ def predict(
         progress=not quiet,
         threads=threads,
         images_from=images_from.replace("-", "_"),
+        flag_thresholds=_flag_thresholds(flag_threshold or []),
     )
     typer.echo(f"{frames} frames of predictions written to {out}")
 

@@ -12,6 +12,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 import shapely
 import torch
@@ -20,7 +21,8 @@ from typer.testing import CliRunner
 
 from exelmap.cli import app
 from exelmap.data.change import DETECTED, Change
-from exelmap.data.dataset import PreparedDataset
+from exelmap.data.dataset import PreparedDataset, load_pairs
+from exelmap.data.predictions import read_predictions
 from exelmap.data.prepare import format_summary, prepare
 from exelmap.errors import DataError, UsageError
 from exelmap.model.config import PRESETS
@@ -402,6 +404,34 @@ def test_predict_and_evaluate_a_trained_model(pairs: Path, tmp_path: Path) -> No
     assert result.exit_code == 0, result.output
     report = json.loads((tmp_path / "report" / "report.json").read_text())
     assert report["counts"]["frames_without_predictions"] == 0 and report["counts"]["predicted_elements"] == 64 * 30
+    # The same checkpoint flagging insertions from another head probability: only that column moves, by the odds.
+    moved = tmp_path / "moved.parquet"
+    args = ["predict", "--checkpoint", str(tmp_path / "run" / "model.pt"), "--data", str(pairs), "--quiet"]
+    result = runner.invoke(app, [*args, "--out", str(moved), "--flag-threshold", "insertion=0.3"])
+    assert result.exit_code == 0, result.output
+    frames = load_pairs(pairs).frames
+    a = read_predictions(tmp_path / "pred.parquet", frames).elements.p_change.astype(np.float64)
+    b = read_predictions(moved, frames).elements.p_change.astype(np.float64)
+    k = Change.INSERTED.column
+    logit = lambda p: np.log(p / (1 - p))  # noqa: E731
+    assert np.allclose(logit(b[:, k]), logit(a[:, k]) - logit(0.3), atol=1e-3)
+    assert np.allclose(np.delete(a, k, 1), np.delete(b, k, 1), atol=1e-6)  # batch 1 against 4: float order
+    recorded = json.loads(pq.read_schema(moved).metadata[b"exelmap.flag_thresholds"])
+    assert recorded == {"insertion": pytest.approx(0.3), "deletion": 0.5, "marking": 0.5}
+    for bad, problem in (
+        (["--flag-threshold", "insertion=1.5"], "the flag threshold must be in (0, 1)"),
+        (["--flag-threshold", "insertion=nan"], "the flag threshold must be in (0, 1)"),
+        (["--flag-threshold", "unchanged=0.4"], "not a detected change"),
+        (["--flag-threshold", "insert=0.4"], "unknown change"),
+        (["--flag-threshold", "insertion"], "give CHANGE=T"),
+        (["--flag-threshold", "insertion=0.3", "--flag-threshold", "insertion=0.4"], "once per change"),
+    ):
+        result = runner.invoke(app, [*args, "--out", str(tmp_path / "bad.parquet"), *bad])
+        assert result.exit_code == 2 and problem in result.output, (bad, result.output)
+        assert not (tmp_path / "bad.parquet").exists()
+    baseline = ["predict", "--baseline", "passthrough", "--data", str(pairs), "--out", str(tmp_path / "bad.parquet")]
+    result = runner.invoke(app, [*baseline, "--flag-threshold", "insertion=0.4"])
+    assert result.exit_code == 2 and "needs --checkpoint" in result.output
 
 
 def test_prior_elements_beyond_the_cap_are_passed_through_not_lost(pairs: Path) -> None:

@@ -11,13 +11,16 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Literal
 
 from exelmap.data.change import DETECTED, Change
 from exelmap.data.marks import BOUNDARY_TYPES
 
 PriorMode = Literal["none", "cross_attention", "queries"]
+
+# The prefix of each detected change's fields (`insert_pos_weight`, `insert_flag_threshold`, ...).
+_FIELD_PREFIX = {Change.INSERTED: "insert", Change.DELETED: "delete", Change.MARKING: "marking"}
 
 
 @dataclass(frozen=True)
@@ -157,19 +160,21 @@ class ModelConfig:
 
     def pos_weight(self, change: Change) -> float:
         """The positive weight of `change`'s head (`insert_pos_weight`, ...)."""
-        return {
-            Change.INSERTED: self.insert_pos_weight,
-            Change.DELETED: self.delete_pos_weight,
-            Change.MARKING: self.marking_pos_weight,
-        }[change]
+        return getattr(self, f"{_FIELD_PREFIX[change]}_pos_weight")
 
     def flag_threshold(self, change: Change) -> float:
         """The head probability from which `change` is flagged (`insert_flag_threshold`, ...)."""
-        return {
-            Change.INSERTED: self.insert_flag_threshold,
-            Change.DELETED: self.delete_flag_threshold,
-            Change.MARKING: self.marking_flag_threshold,
-        }[change]
+        return getattr(self, f"{_FIELD_PREFIX[change]}_flag_threshold")
+
+    def with_flag_thresholds(self, thresholds: dict[Change, float]) -> ModelConfig:
+        """This config with the flag thresholds of `thresholds` (the others kept); validated.
+
+        Raises:
+            ValueError: a threshold outside (0, 1).
+        """
+        config = replace(self, **{f"{_FIELD_PREFIX[c]}_flag_threshold": float(t) for c, t in thresholds.items()})
+        config.validate()
+        return config
 
     def validate(self) -> None:
         if self.prior_mode not in ("none", "cross_attention", "queries"):

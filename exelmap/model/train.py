@@ -35,6 +35,7 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from exelmap import __version__
+from exelmap.data.change import DETECTED, Change
 from exelmap.data.outputs import check_output_folder, remove_own_temporaries, writer_lock
 from exelmap.data.predictions import FrameElements, check_predictions_out, merge_frames, passthrough, write_predictions
 from exelmap.errors import DataError, UsageError
@@ -627,16 +628,24 @@ def predict(
     progress: bool = True,
     threads: int = 0,
     images_from: str = "frame",
+    flag_thresholds: dict[Change, float] | None = None,
 ) -> int:
     """`exelmap predict`: write the model's predictions for every frame of `pairs`; returns frames predicted.
 
     Frames dropped for missing images (with `skip_missing`) get no row: evaluate reports them. `images_from`
     "other_log" is a control: each frame gets the cameras of the frame at its place in the next log
-    (`FrameDataset`).
+    (`FrameDataset`). `flag_thresholds` replaces the checkpoint's `ModelConfig.flag_threshold` of the changes it
+    names (the head probability from which each is flagged; no retraining). The file's metadata records the
+    checkpoint and the thresholds used.
     """
     check_predictions_out(out, [pairs])
     configure_threads(threads)
     model, _ = load_model(checkpoint)
+    if flag_thresholds:
+        try:
+            model.config = model.config.with_flag_thresholds(flag_thresholds)
+        except ValueError as e:
+            raise UsageError(f"--flag-threshold: {e}") from None
     model.to(_device())
     dataset = FrameDataset(pairs, model.config, image_root, skip_missing=skip_missing, images_from=images_from)
     for note in dataset.notes():
@@ -648,7 +657,9 @@ def predict(
     elements = FrameElements.concatenate_frames(parts) if parts else None
     if elements is None:
         raise DataError("no frames to predict", path=pairs)
-    write_predictions(out, keys, elements, {"exelmap.checkpoint": str(checkpoint)})
+    thresholds = {c.noun: model.config.flag_threshold(c) for c in DETECTED}
+    metadata = {"exelmap.checkpoint": str(checkpoint), "exelmap.flag_thresholds": json.dumps(thresholds)}
+    write_predictions(out, keys, elements, metadata)
     return len(keys)
 
 

@@ -77,7 +77,9 @@ DEMO_MODEL_OVERRIDES: dict[str, object] = {
     "num_queries": 40,
     "selected_queries": 10,
     "insert_pos_weight": 2.0,
-    "insert_flag_threshold": 0.4,  # chosen on the val logs of five seeds (docs/benchmarks.md)
+    # Flag thresholds chosen on the val logs of five seeds (docs/benchmarks.md, "The insertion flag's threshold").
+    "insert_flag_threshold": 0.4,
+    "delete_flag_threshold": 0.7,
 }
 DEMO_TRAINING = TrainConfig(
     steps=2000, batch_size=2, lr=1e-3, warmup_steps=100, augment_drop=0.2, augment_fake=0.1, augment_undo=0.5

@@ -181,8 +181,8 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
     def macc(who: str, change: str) -> float:
         return pick(reports[who].rows, "a" if change == "all" else "c", change, 0.3)["macc"]
 
-    # Measured (seed 0, 2026-12-18, insertions flagged from 0.4): SF 75.9, insertion 73.4, deletion 84.2; no-image
-    # 39.3 / 49.5 / 44.2; another log's images 53.7 / 54.4 / 59.4; pass-through 50.0.
+    # Measured (seed 0, 2026-12-18, insertions flagged from 0.4, deletions from 0.7): SF 77.8, insertion 73.4,
+    # deletion 84.8; no-image 47.8 / 49.5 / 50.0; another log's images 53.7 / 54.4 / 61.4; pass-through 50.0.
     assert macc("passthrough", "all") == 0.5
     assert macc("model", "all") >= macc("passthrough", "all") + 0.15
     for change in ("all", "insertion", "deletion"):
@@ -200,7 +200,7 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
     assert "twin pairs: insertion" in done.stdout
     # The fused update: its updated map is the prior less the deletions and plus the insertions it accepts, so its
     # crossing AP (i) is over the prior's, and its change flags over the fused control's (measured, seed 0: AP (i)
-    # 81.4 against 70.0; SF 87.5 against 41.7).
+    # 81.4 against 70.0; SF 87.5 against 50.0).
     fused = {
         who: read_report(out / "reports" / "val" / f"{who}_fused" / "report.json")
         for who in ("model", "no_image_model")

@@ -383,15 +383,15 @@ def _flag_thresholds(values: list[str]) -> dict[Change, float]:
 
     thresholds: dict[Change, float] = {}
     for value in values:
-        noun, sep, number = value.partition("=")
+        noun, _, number = value.partition("=")
         try:
             change = Change.from_noun(noun.strip())
             if change not in DETECTED:
                 raise ValueError(f"{noun!r} is not a detected change")
-            threshold = float(number)
+            threshold = float(number)  # no "=": float("") fails here
         except ValueError as e:
             raise UsageError(f"--flag-threshold {value!r}: give CHANGE=T, e.g. insertion=0.4 ({e})") from None
-        if not sep or change in thresholds:
+        if change in thresholds:
             raise UsageError(f"--flag-threshold {value!r}: give CHANGE=T once per change, e.g. insertion=0.4")
         thresholds[change] = threshold
     return thresholds

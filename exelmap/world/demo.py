@@ -77,7 +77,8 @@ DEMO_MODEL_OVERRIDES: dict[str, object] = {
     "num_queries": 40,
     "selected_queries": 10,
     "insert_pos_weight": 2.0,
-    # Flag thresholds chosen on the val logs of five seeds (docs/benchmarks.md, "The insertion flag's threshold").
+    # Flag thresholds chosen on the val logs of five seeds (docs/benchmarks.md, "The insertion flag's threshold",
+    # "The deletion flag's threshold"; `bench/flag_threshold_bench.py`).
     "insert_flag_threshold": 0.4,
     "delete_flag_threshold": 0.7,
 }

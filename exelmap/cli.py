@@ -77,19 +77,19 @@ def prepare(
     ] = "exelmap",
     fov: Annotated[
         float | None,
-        typer.Option(help="Half size of the square field of view, metres [default: the preset's, 25 for exelmap]."),
+        typer.Option(help="Half size of the square field of view, metres \\[default: the preset's, 25 for exelmap]."),
     ] = None,
     rate: Annotated[
-        float | None, typer.Option(help="Frames per second sampled from each log [default: the preset's, 2].")
+        float | None, typer.Option(help="Frames per second sampled from each log \\[default: the preset's, 2].")
     ] = None,
     min_length: Annotated[
-        float | None, typer.Option(help="Drop cropped pieces shorter than this, metres [default: the preset's, 1].")
+        float | None, typer.Option(help="Drop cropped pieces shorter than this, metres \\[default: the preset's, 1].")
     ] = None,
     on_bad_element: Annotated[
         str | None,
         typer.Option(
             help="fail: a bad lane or crossing fails its log; drop: drop the element and record a warning "
-            "[default: the preset's, fail]."
+            "\\[default: the preset's, fail]."
         ),
     ] = None,
     workers: Annotated[int, typer.Option(help="Processes working on logs in parallel.")] = 1,
@@ -279,16 +279,16 @@ def train(
             help="Training schedule: default, or paper (20 epochs, batch 8, AdamW 2e-4); the options below override it."
         ),
     ] = "default",
-    epochs: Annotated[int | None, typer.Option(help="Passes over the data [default: the schedule's].")] = None,
+    epochs: Annotated[int | None, typer.Option(help="Passes over the data \\[default: the schedule's].")] = None,
     steps: Annotated[int | None, typer.Option(help="Optimizer steps (instead of --epochs).")] = None,
     batch_size: Annotated[
-        int | None, typer.Option(help="Samples per step and process [default: the schedule's, 1 or 8].")
+        int | None, typer.Option(help="Samples per step and process \\[default: the schedule's, 1 or 8].")
     ] = None,
     lr: Annotated[
-        float | None, typer.Option(help="Learning rate, the backbone gets x0.1 [default: the schedule's, 2e-4].")
+        float | None, typer.Option(help="Learning rate, the backbone gets x0.1 \\[default: the schedule's, 2e-4].")
     ] = None,
     warmup_steps: Annotated[
-        int | None, typer.Option(help="Warm-up steps, at most a tenth of the run [default: the schedule's, 500].")
+        int | None, typer.Option(help="Warm-up steps, at most a tenth of the run \\[default: the schedule's, 500].")
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of initialisation, data order and dropout.")] = 0,
     val: Annotated[Path | None, typer.Option(help="PAIRS folder to validate on with the evaluate metrics.")] = None,
@@ -580,7 +580,7 @@ def show(
     out: Annotated[Path, typer.Option(help="Folder for the PNGs.")],
     data: Annotated[Path | None, typer.Option(help="A synth PAIRS folder or a prepare DATASET.")] = None,
     frame: Annotated[
-        list[int] | None, typer.Option(help="Frame index to show (repeatable) [default: 0, the first frame].")
+        list[int] | None, typer.Option(help="Frame index to show (repeatable) \\[default: 0, the first frame].")
     ] = None,
     all_frames: Annotated[bool, typer.Option("--all", help="Show every frame of the log.")] = False,
     pred: Annotated[Path | None, typer.Option(help="predictions.parquet to show beside the ground truth.")] = None,
@@ -625,7 +625,7 @@ def demo(
     ] = 30,
     seed: Annotated[int, typer.Option(help="Seed of the whole demo (same seed, same output).")] = 0,
     steps: Annotated[
-        int | None, typer.Option(help="Training steps of the tiny network [default: the demo's own, DEMO_TRAINING].")
+        int | None, typer.Option(help="Training steps of the tiny network \\[default: the demo's own, DEMO_TRAINING].")
     ] = None,
     flips_per_log: Annotated[
         int, typer.Option(help="Boundary-type changes (solid <-> dashed) per train log; 0: none.")
@@ -641,9 +641,10 @@ def demo(
         list[str] | None,
         typer.Option(
             "--set",
-            help="Override a tiny model config field, KEY=VALUE "
-            "(default prior_mode=queries num_queries=40 selected_queries=10 insert_pos_weight=2.0; "
-            "--set prior_mode=cross_attention for ExelMap's own).",
+            help="Override a tiny model config field, KEY=VALUE, over the demo's own settings "
+            "(exelmap.world.demo.DEMO_MODEL_OVERRIDES: the stale map's elements as decoder queries, two-stage "
+            "query selection, the insertion head's weight, the change flags' thresholds); "
+            "--set prior_mode=cross_attention for ExelMap's own.",
         ),
     ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars.")] = False,

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import re
 
+import click
 import pyarrow as pa
+import typer
 from typer.testing import CliRunner
 
 from exelmap.cli import app
@@ -55,3 +57,24 @@ def test_help_lists_every_command() -> None:
         assert command in result.output
         sub = CliRunner().invoke(app, [command, "--help"])
         assert sub.exit_code == 0 and ("--out" in sub.output or command == "export")
+
+
+def _commands(group: click.Command, path: tuple[str, ...] = ()) -> list[tuple[tuple[str, ...], click.Command]]:
+    found = [(path, group)]
+    for name, sub in getattr(group, "commands", {}).items():
+        found += _commands(sub, (*path, name))
+    return found
+
+
+def test_help_shows_every_option_text_whole() -> None:
+    """Every option's help text reaches `--help` whole: rich reads an unescaped `[...]` as markup and drops it
+    (the defaults that follow "[default:" had vanished)."""
+    runner = CliRunner()
+    for path, command in _commands(typer.main.get_command(app)):
+        output = runner.invoke(app, [*path, "--help"], env={"COLUMNS": "200"}).output
+        shown = " ".join(re.sub(r"[│╭╮╰╯─]", " ", output).split())
+        for param in command.params:
+            text = getattr(param, "help", None)
+            if text:
+                expected = " ".join(text.replace("\\[", "[").split())
+                assert expected in shown, (" ".join(path), param.name, expected)

@@ -521,8 +521,16 @@ def update_command(
     ],
     min_frames: Annotated[int, typer.Option(help="Frames that must flag a change for it to be accepted.")] = 2,
     min_confidence: Annotated[
-        float, typer.Option(help="Mean vote over the frames that see the element, needed to accept a change.")
+        float,
+        typer.Option(help="Mean vote over the frames that see the element, needed to accept a change."),
     ] = 0.5,
+    weigh_by_view: Annotated[
+        bool,
+        typer.Option(
+            help="Weigh each frame's vote by the element's area in its camera images, over the frame that sees it "
+            "best; --no-weigh-by-view: every frame of evidence counts alike."
+        ),
+    ] = True,
     min_score: Annotated[float, typer.Option(help="Detections with a lower element score are ignored.")] = 0.3,
     assoc_overlap: Annotated[
         float, typer.Option(help="Overlap (intersection over the smaller polygon) that makes two detections one.")
@@ -546,6 +554,7 @@ def update_command(
         merge_overlap=merge_overlap,
         min_frames=min_frames,
         min_confidence=min_confidence,
+        weigh_by_view=weigh_by_view,
     )
     summary = update(
         pairs, pred, out, config, workers=workers, progress=not quiet, executor=executor, ray_address=ray_address

@@ -31,7 +31,7 @@ from exelmap.synth.edits import read_edits, wgs84_to_city
 from exelmap.synth.marking import shared_copies
 from exelmap.synth.pairs import SynthConfig, synthesize
 from exelmap.update.av2_map import top_level_spans
-from exelmap.update.fusion import FusedChange, FusionConfig, fuse_log
+from exelmap.update.fusion import FusedChange, FusionConfig, Rigs, fuse_log, image_area
 from exelmap.update.update import marking_boundaries, stale_map_text, update
 from exelmap.viz.show import show_update
 from tests.helpers import AV2_LOG_IDS
@@ -446,6 +446,84 @@ def test_fusion_known_answer() -> None:
     assert first.confidence == pytest.approx((0.9 + 0.8 + 0.7 + 0.2) / 4) and first.accepted
     assert second.frames_seen == 1 and second.confidence == pytest.approx(0.6 / 4) and not second.accepted
     assert [t for t, _ in first.votes] == [0, 10, 20, 30]
+
+
+# One forward camera 1.6 m above the ego origin (the ground at z = 0 here), 640 × 480 pixels, f = 500.
+FORWARD_CAMERA = {
+    "K": [500.0, 0.0, 320.0, 0.0, 500.0, 240.0, 0.0, 0.0, 1.0],
+    "ego_SE3_cam": [0.0, 0.0, 1.0, 1.5, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.6, 0.0, 0.0, 0.0, 1.0],
+    "width": 640,
+    "height": 480,
+}
+
+
+def _projected_area(element: np.ndarray) -> float:
+    """The exact image area of a flat element `(3, P, 3)` (ego frame) in `FORWARD_CAMERA`: its corners projected."""
+    corners = np.stack([element[1, 0], element[1, -1], element[2, -1], element[2, 0]])
+    depth, right, down = corners[:, 0] - 1.5, -corners[:, 1], 1.6 - corners[:, 2]
+    uv = np.stack([500 * right / depth + 320, 500 * down / depth + 240], 1)
+    return float(shapely.Polygon(uv).area)
+
+
+def test_image_area_is_the_elements_area_in_the_image() -> None:
+    """A crossing's pixels in a camera, against its corners projected exactly: near and far, and none behind the
+    camera or under the car, where the camera does not look."""
+    rigs = Rigs.from_records([[FORWARD_CAMERA]])
+    assert rigs is not None and Rigs.from_records([[], []]) is None
+    identity = np.eye(4)[None]
+    for x in (8.0, 12.0, 24.0):
+        element = crossing(x, 0.0, length=4.0, width=3.0)
+        assert image_area(element, identity, rigs)[0] == pytest.approx(_projected_area(element), rel=0.01), x
+    near, far = (image_area(crossing(x, 0.0), identity, rigs)[0] for x in (8.0, 24.0))
+    assert far < near / 15  # about (8 / 24)³ once foreshortened
+    assert image_area(crossing(-10.0, 0.0), identity, rigs)[0] == 0.0  # behind the camera
+    assert image_area(crossing(1.0, 0.0, width=1.0), identity, rigs)[0] == 0.0  # under the car: below the image
+
+
+def test_votes_weigh_what_each_frame_sees() -> None:
+    """A crossing inserted 10 m ahead of the first two frames, flagged there (0.9); the ego then backs away, 24 m from
+    it for four frames that do not detect it (votes 0). Counted alike the mean vote is 0.3 (rejected); weighed by
+    what the camera sees of it, the far frames count about a fifteenth each and the change is accepted. A frame
+    without camera records makes every frame count alike; without `weigh_by_view` too."""
+    a = crossing(10, 0)
+    pred = _frames([[a], [a], [], [], [], []], [[(0.9, 0)], [(0.9, 0)], [], [], [], []])
+    poses = np.repeat(np.eye(4)[None], 6, axis=0)
+    poses[2:, 0, 3] = -14.0
+    empty = _frames([[]] * 6, [[]] * 6)
+    from exelmap.synth.changes import polygon_crossing
+
+    stale = polygon_crossing(np.array([[0.0, 40, 0], [3, 40, 0], [3, 46, 0], [0, 46, 0]]), 7)
+
+    def fused(rigs: Rigs | None, config: FusionConfig | None = None) -> FusedChange:
+        (change,) = fuse_log(
+            "log",
+            np.arange(6) * 10,
+            poses,
+            empty,
+            np.zeros(0, np.int64),
+            pred,
+            stale,
+            (25.0, 25.0),
+            config or FusionConfig(),
+            rigs,
+        )
+        return change
+
+    weighed = fused(Rigs.from_records([[FORWARD_CAMERA]] * 6))
+    far = (_projected_area(crossing(24, 0)) / _projected_area(crossing(10, 0)),) * 4
+    assert weighed.weights[:2] == [1.0, 1.0]
+    assert weighed.weights[2:] == pytest.approx(far, rel=0.05)
+    assert weighed.confidence == pytest.approx(1.8 / (2 + sum(weighed.weights[2:]))) and weighed.accepted
+    assert FusedChange.from_record(weighed.to_record()).weights == pytest.approx(weighed.weights, abs=1e-6)
+    for alike in (
+        fused(Rigs.from_records([[FORWARD_CAMERA]] * 5 + [[]])),
+        fused(None),
+        fused(Rigs.from_records([[FORWARD_CAMERA]] * 6), FusionConfig(weigh_by_view=False)),
+    ):
+        assert alike.weights == [] and alike.confidence == pytest.approx(0.3) and not alike.accepted
+    record = weighed.to_record()
+    del record["vote_weights"]  # a record of an earlier version: its votes counted alike
+    assert FusedChange.from_record(record).weights == []
 
 
 def test_fused_crossing_is_robust_to_noisy_and_cut_detections() -> None:

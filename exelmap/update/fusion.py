@@ -34,8 +34,13 @@ and seen in how many frames. Rules (`docs/format.md`, "update"):
   overlap the hypothesis (0 when nothing there: the model did not see it); for a deletion (marking change),
   `p_delete` (`p_marking`) of the matched prediction (0 when none matched: nothing claims it changed).
   Unflagged predictions and unmatched prior elements thus argue for "unchanged".
-- **Confidence** = the mean vote over the frames of evidence; a hypothesis is **accepted** when at least
-  `min_frames` frames flag it and its confidence reaches `min_confidence`.
+- **Weights.** A frame's vote counts as much as its cameras see of the element (`weigh_by_view`): the element's
+  area in the frame's images (`image_area`), over the largest of its frames of evidence. A crossing 25 m ahead,
+  a few pixels high, or under the car, where no camera looks, says little either way; the frame that sees it best
+  weighs 1. Frames without camera records (a log without `calibration/`) weigh 1 each.
+- **Confidence** = the weighted mean vote over the frames of evidence (0 when no camera of them sees the element);
+  a hypothesis is **accepted** when at least `min_frames` frames flag it and its confidence reaches
+  `min_confidence`.
 """
 
 from __future__ import annotations
@@ -58,6 +63,7 @@ from exelmap.data.elements import LANE, PED_CROSSING, MapElements
 from exelmap.data.marks import BOUNDARY_TYPES
 from exelmap.data.predictions import FLAG_THRESHOLD, FrameElements, outlines
 from exelmap.errors import UsageError
+from exelmap.eval.visibility import MIN_DEPTH_M
 
 CLIP_TOLERANCE_M = 0.5  # a detected point this close to its frame's field-of-view edge may be cut there
 # Two crossing directions count as parallel when closer to parallel than to perpendicular. Two crossings of one map
@@ -68,6 +74,7 @@ PARALLEL_MAX_ANGLE_DEG = 45.0
 # An inserted point takes the stale lanes' surface height when its detected height is this close to it; farther, the
 # surface there is not its road (a triangle spanning a bridge and the road under it) and the detection stays.
 SURFACE_SNAP_M = 1.0
+VIEW_SAMPLES = 6  # samples across an element (by its P points along) for its image area
 
 
 @dataclass(frozen=True)
@@ -80,7 +87,8 @@ class FusionConfig:
             and a stale element, one element.
         merge_overlap: overlap at which two crossing hypotheses, each joined from its detections, are one crossing.
         min_frames: frames that must flag a change for it to be accepted.
-        min_confidence: mean vote over the frames of evidence needed to accept a change.
+        min_confidence: weighted mean vote over the frames of evidence needed to accept a change.
+        weigh_by_view: weigh each frame's vote by the element's image area in its cameras (else all weigh 1).
     """
 
     min_score: float = 0.3
@@ -88,6 +96,7 @@ class FusionConfig:
     merge_overlap: float = 0.1
     min_frames: int = 2
     min_confidence: float = 0.5
+    weigh_by_view: bool = True
 
     def validate(self) -> None:
         """Raise `UsageError` for values outside their ranges."""
@@ -116,8 +125,9 @@ class FusedChange:
         element_id: the stale element (deletions), or -1 until the updated map gives it an id (insertions).
         points: `(3, P, 3)` centerline, left and right boundary, city frame (the stale element's, or the largest
             detection's).
-        confidence: mean vote over the frames of evidence.
+        confidence: weighted mean vote over the frames of evidence.
         votes: per frame of evidence, `(timestamp_ns, vote)`.
+        weights: per frame of evidence, the weight of its vote in [0, 1]; empty: each weighs 1.
         frames_seen: frames that flag the change.
         accepted: whether the change passes `min_frames` and `min_confidence`.
         changed_sides: for a marking change, the boundaries whose type the flagging predictions changed
@@ -132,6 +142,7 @@ class FusedChange:
     points: NDArray[np.float64]
     confidence: float = 0.0
     votes: list[tuple[int, float]] = field(default_factory=list)
+    weights: list[float] = field(default_factory=list)
     frames_seen: int = 0
     accepted: bool = False
     changed_sides: int = 0
@@ -164,6 +175,7 @@ class FusedChange:
             "accepted": self.accepted,
             "points": np.round(self.points, 4).tolist(),
             "votes": [[int(t), round(float(v), 6)] for t, v in self.votes],
+            "vote_weights": [round(float(w), 6) for w in self.weights],
             "changed_sides": self.changed_sides,
             "new_types": None if self.new_types is None else list(self.new_types),
         }
@@ -178,6 +190,7 @@ class FusedChange:
             points=np.asarray(r["points"], dtype=np.float64),
             confidence=float(r["confidence"]),
             votes=[(int(t), float(v)) for t, v in r["votes"]],
+            weights=[float(w) for w in r.get("vote_weights", [])],
             frames_seen=int(r["frames_seen"]),
             accepted=bool(r["accepted"]),
             changed_sides=int(r["changed_sides"]),
@@ -197,6 +210,83 @@ def overlap(a: NDArray[np.object_], b: NDArray[np.object_]) -> NDArray[np.float6
     return np.where(smaller > 0, shapely.area(shapely.intersection(a, b)) / np.maximum(smaller, 1e-12), 0.0)
 
 
+@dataclass(frozen=True)
+class Rigs:
+    """The cameras of a log's frames as arrays, frames with fewer cameras padded (`present` false).
+
+    Args:
+        K: `(F, C, 3, 3)` intrinsics (pixels); ego_SE3_cam: `(F, C, 4, 4)` (camera frame x right, y down, z
+            forward); size: `(F, C, 2)` image width and height (pixels); present: `(F, C)`.
+    """
+
+    K: NDArray[np.float64]
+    ego_SE3_cam: NDArray[np.float64]
+    size: NDArray[np.float64]
+    present: NDArray[np.bool_]
+
+    @staticmethod
+    def from_records(records: list[list[dict[str, Any]]]) -> Rigs | None:
+        """From the frames' `cameras` records (prepare's frames); None when no frame has one."""
+        c = max((len(r) for r in records), default=0)
+        if c == 0:
+            return None
+        f = len(records)
+        K, cam, size = np.zeros((f, c, 3, 3)), np.tile(np.eye(4), (f, c, 1, 1)), np.zeros((f, c, 2))
+        present = np.zeros((f, c), dtype=bool)
+        for i, frame in enumerate(records):
+            for j, r in enumerate(frame):
+                K[i, j] = np.asarray(r["K"], dtype=np.float64).reshape(3, 3)
+                cam[i, j] = np.asarray(r["ego_SE3_cam"], dtype=np.float64).reshape(4, 4)
+                size[i, j] = (r["width"], r["height"])
+                present[i, j] = True
+        return Rigs(K, cam, size, present)
+
+    def take(self, frames: NDArray[np.int64]) -> Rigs:
+        return Rigs(self.K[frames], self.ego_SE3_cam[frames], self.size[frames], self.present[frames])
+
+
+def image_area(points: NDArray[np.float64], ego_SE3_city: NDArray[np.float64], rigs: Rigs) -> NDArray[np.float64]:
+    """`(F,)` pixels an element covers in each frame's images, counted in its best camera.
+
+    The element `(3, P, 3)` (city frame; its left and right boundaries span it) is sampled at the middles of a grid
+    of `VIEW_SAMPLES` strips across by P - 1 along, each sample standing for an equal share dA of its area. A
+    ground patch dA at depth z, a height h below or above the camera, covers f_x f_y dA h / z³ pixels (the
+    Jacobian of a pinhole's view of a plane); a sample counts in the camera that shows it largest, and only where
+    it projects into that camera's image. `ego_SE3_city` `(F, 4, 4)` and `rigs` hold the F frames.
+    """
+    s = ((np.arange(VIEW_SAMPLES) + 0.5) / VIEW_SAMPLES)[:, None, None]  # the middles of equal strips
+    left, right = ((points[k, :-1] + points[k, 1:]) / 2 for k in (1, 2))
+    city = (left[None] * (1.0 - s) + right[None] * s).reshape(-1, 3)  # (S, 3)
+    d_area = float(shapely.area(outlines(points[None]))[0]) / len(city)
+    ego = np.einsum("fij,sj->fsi", ego_SE3_city[:, :3, :3], city) + ego_SE3_city[:, None, :3, 3]  # (F, S, 3)
+    rotation, origin = rigs.ego_SE3_cam[..., :3, :3], rigs.ego_SE3_cam[..., :3, 3]  # (F, C, 3, 3), (F, C, 3)
+    relative = ego[:, None] - origin[:, :, None]  # (F, C, S, 3), ego axes
+    p = np.einsum("fcij,fcsi->fcsj", rotation, relative)  # camera frame
+    z = p[..., 2]
+    uv = np.einsum("fcij,fcsj->fcsi", rigs.K, p)[..., :2] / np.maximum(z, 1e-9)[..., None]
+    inside = (z > MIN_DEPTH_M) & rigs.present[..., None]
+    inside &= (uv >= 0).all(-1) & (uv < rigs.size[:, :, None]).all(-1)
+    focal = rigs.K[..., 0, 0] * rigs.K[..., 1, 1]  # (F, C)
+    pixels = focal[..., None] * d_area * np.abs(relative[..., 2]) / np.maximum(z, MIN_DEPTH_M) ** 3
+    return np.where(inside, pixels, 0.0).max(axis=1).sum(axis=1)
+
+
+def _view_weights(
+    points: NDArray[np.float64],
+    frames: NDArray[np.int64],
+    ego_SE3_city: NDArray[np.float64],
+    rigs: Rigs | None,
+    config: FusionConfig,
+) -> list[float]:
+    """The weights of the votes of `frames` on an element `(3, P, 3)` (city frame): its image area in each, over
+    the largest; empty (each weighs 1) without `weigh_by_view` or where a frame has no camera."""
+    if not config.weigh_by_view or rigs is None or len(frames) == 0 or not rigs.present[frames].any(axis=1).all():
+        return []
+    area = image_area(points, ego_SE3_city[frames], rigs.take(frames))
+    top = float(area.max())
+    return (area / top if top > 0 else area).tolist()
+
+
 def fuse_log(
     log_id: str,
     timestamps: NDArray[np.int64],
@@ -207,6 +297,7 @@ def fuse_log(
     stale: MapElements,
     fov: tuple[float, float],
     config: FusionConfig,
+    rigs: Rigs | None = None,
 ) -> list[FusedChange]:
     """The change hypotheses of one log (see module docstring), insertions first, each with its votes.
 
@@ -217,16 +308,18 @@ def fuse_log(
         pred: the frames' predicted elements (ego frame), aligned to the same frames.
         stale: the stale map (city frame, full resolution).
         fov: `(fov_x, fov_y)` half extents of the field of view.
+        rigs: the frames' cameras, for the votes' weights; None: each frame weighs 1.
     """
     detections = pred.score >= config.min_score
-    insertions = _insertions(log_id, timestamps, city_SE3_ego, pred, detections, fov, config)
+    ego_SE3_city = np.linalg.inv(city_SE3_ego)
+    insertions = _insertions(log_id, timestamps, city_SE3_ego, ego_SE3_city, rigs, pred, detections, fov, config)
     if insertions:
         heights = on_surface(np.stack([c.points for c in insertions]), road_surface(stale))
         for change, points in zip(insertions, heights, strict=True):
             change.points = points
     return [
         *insertions,
-        *_stale_changes(log_id, timestamps, prior, prior_ids, pred, detections, stale, config),
+        *_stale_changes(log_id, timestamps, ego_SE3_city, rigs, prior, prior_ids, pred, detections, stale, config),
     ]
 
 
@@ -254,6 +347,8 @@ def _insertions(
     log_id: str,
     timestamps: NDArray[np.int64],
     poses: NDArray[np.float64],
+    ego_SE3_city: NDArray[np.float64],
+    rigs: Rigs | None,
     pred: FrameElements,
     detections: NDArray[np.bool_],
     fov: tuple[float, float],
@@ -287,7 +382,6 @@ def _insertions(
 
     members, geometry = _merge_crossings(members, [join(m) for m in members], pred.kind[candidates], join, config)
     fused = []
-    ego_SE3_city = np.linalg.inv(poses)
     p_insert = pred.p_change[:, Change.INSERTED.column][candidates]
     for mine, points in zip(members, geometry, strict=True):
         mine = np.asarray(mine)
@@ -307,6 +401,7 @@ def _insertions(
         evidence = sorted(set(visible.tolist()) | seen_frames)
         change = FusedChange(log_id, Change.INSERTED, kind, -1, points)
         change.votes = [(int(timestamps[f]), float(vote[f])) for f in evidence]
+        change.weights = _view_weights(points, np.asarray(evidence), ego_SE3_city, rigs, config)
         change.frames_seen = len(seen_frames)
         _decide(change, config)
         fused.append(change)
@@ -381,6 +476,8 @@ def _long_axis(points: NDArray[np.float64]) -> NDArray[np.float64]:
 def _stale_changes(
     log_id: str,
     timestamps: NDArray[np.int64],
+    ego_SE3_city: NDArray[np.float64],
+    rigs: Rigs | None,
     prior: FrameElements,
     prior_ids: NDArray[np.int64],
     pred: FrameElements,
@@ -407,6 +504,7 @@ def _stale_changes(
             points = np.stack([center[0], left[0], right[0]])
             fc = FusedChange(log_id, change, int(stale.kind[k]), int(element_id), points)
             fc.votes = [(int(timestamps[f]), float(vote[f])) for f in frames]
+            fc.weights = _view_weights(points, frames, ego_SE3_city, rigs, config)
             fc.frames_seen = int(np.sum(vote[frames] >= FLAG_THRESHOLD))
             if change == Change.MARKING:
                 flagged = pieces[piece_vote[pieces] >= FLAG_THRESHOLD]
@@ -517,5 +615,7 @@ def _crossing_from_views(pieces: NDArray[np.float64], largest: int, cut: NDArray
 
 def _decide(change: FusedChange, config: FusionConfig) -> None:
     votes = np.array([v for _, v in change.votes])
-    change.confidence = float(votes.mean()) if len(votes) else 0.0
+    weights = np.asarray(change.weights) if change.weights else np.ones(len(votes))
+    total = float(weights.sum())
+    change.confidence = float(weights @ votes) / total if total > 0 else 0.0
     change.accepted = change.frames_seen >= config.min_frames and change.confidence >= config.min_confidence

@@ -44,11 +44,11 @@ from exelmap.synth.edits import city_to_wgs84
 from exelmap.synth.marking import shared_copies
 from exelmap.update.av2_map import Retype, apply_map_changes, max_id, read_map_text
 from exelmap.update.frames import updated_frames
-from exelmap.update.fusion import FusedChange, FusionConfig, fuse_log
+from exelmap.update.fusion import FusedChange, FusionConfig, Rigs, fuse_log
 
 KIND = "exelmap.update"
 OUTPUT_NAMES = ("changes.geojson", "update.json", "update.md", "predictions.parquet", "maps", "logs")
-RECORD_VERSION = "5"  # of `logs/<log_id>.json` and the fusion rules: a record of another version is fused again
+RECORD_VERSION = "6"  # of `logs/<log_id>.json` and the fusion rules: a record of another version is fused again
 
 
 @dataclass
@@ -141,7 +141,7 @@ def update_log(
             return LogResult(log_id, None, "skipped", counts=done["counts"], records={"changes": done["changes"]})
     try:
         pairs = PairsDataset(pairs_path)
-        table = pairs.frames(log_id, ["timestamp_ns", "city", "city_SE3_ego", "prior"])
+        table = pairs.frames(log_id, ["timestamp_ns", "city", "city_SE3_ego", "prior", "cameras"])
         if table.num_rows == 0:
             raise DataError("the log has no frames (no poses)", log_id=log_id)
         poses = table["city_SE3_ego"].combine_chunks().flatten().to_numpy().reshape(-1, 4, 4)
@@ -151,7 +151,8 @@ def update_log(
         cfg = pairs.manifest["prepare_config"]
         timestamps, prior_ids = table["timestamp_ns"].to_numpy(), _element_ids(table["prior"])
         fov = (float(cfg["fov_x"]), float(cfg["fov_y"]))
-        fused = fuse_log(log_id, timestamps, poses, prior, prior_ids, pred, stale, fov, config)
+        rigs = Rigs.from_records(table["cameras"].to_pylist())
+        fused = fuse_log(log_id, timestamps, poses, prior, prior_ids, pred, stale, fov, config, rigs)
         name, text, doc = stale_map_text(pairs, log_id, changes)
         next_id = max_id(doc) + 1
         accepted = [c for c in fused if c.accepted]

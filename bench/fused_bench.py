@@ -8,6 +8,10 @@ log-level events (j) of the update. Prints one markdown table per set; predictio
 `--out`.
 
     python bench/fused_bench.py --world DEMO --runs RUN [RUN ...] [--sets val test] [--out fused_bench]
+        [--no-weigh-by-view]
+
+A run folder without `model.pt` names a demo folder's own predictions: `--runs DEMO/predictions/model` reads
+`DEMO/predictions/<set>_model.parquet`. Give each fusion setting its own `--out` (what is there is reused).
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from common import cpu_name
 from exelmap.eval.baselines import write_passthrough
 from exelmap.eval.evaluate import evaluate
 from exelmap.model.train import predict
+from exelmap.update.fusion import FusionConfig
 from exelmap.update.update import update
 from exelmap.world.demo import format_comparison, format_events
 from exelmap.world.twins import twin_accuracy
@@ -32,7 +37,11 @@ def main() -> None:
     parser.add_argument("--runs", type=Path, nargs="+", required=True, help="run folders holding model.pt")
     parser.add_argument("--sets", nargs="+", default=["val", "test"])
     parser.add_argument("--out", type=Path, default=Path("fused_bench"))
+    parser.add_argument(
+        "--no-weigh-by-view", action="store_true", help="count every frame's vote alike (FusionConfig.weigh_by_view)"
+    )
     args = parser.parse_args()
+    config = FusionConfig(weigh_by_view=not args.no_weigh_by_view)
     print(f"{date.today()}, {cpu_name()}, world {args.world}")
     for split in args.sets:
         pairs = args.world / "pairs" / split
@@ -44,11 +53,13 @@ def main() -> None:
         updates = {}
         for run in args.runs:
             frame = out / f"{run.name}.parquet"
-            if not frame.exists():
+            if not (run / "model.pt").is_file():
+                frame = run.parent / f"{split}_{run.name}.parquet"  # a demo folder's predictions
+            elif not frame.exists():
                 predict(run / "model.pt", pairs, frame, batch_size=4, progress=False, threads=1)
             updates[run.name] = out / f"{run.name}_update"
             if not (updates[run.name] / "predictions.parquet").exists():
-                update(pairs, frame, updates[run.name], progress=False)
+                update(pairs, frame, updates[run.name], config, progress=False)
             preds[run.name] = frame
             preds[f"{run.name}, fused"] = updates[run.name] / "predictions.parquet"
         reports = {

@@ -522,7 +522,10 @@ def update_command(
     min_frames: Annotated[int, typer.Option(help="Frames that must flag a change for it to be accepted.")] = 2,
     min_confidence: Annotated[
         float,
-        typer.Option(help="Mean vote over the frames that see the element, needed to accept a change."),
+        typer.Option(
+            help="Mean vote over the frames that see the element (weighed, see --weigh-by-view), needed to accept "
+            "a change."
+        ),
     ] = 0.5,
     weigh_by_view: Annotated[
         bool,

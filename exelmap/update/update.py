@@ -387,12 +387,13 @@ def _report(summary: UpdateSummary, dataset: PairsDataset, predictions: Path, co
 def format_update(report: dict[str, Any]) -> str:
     """`update.md`: per log its accepted changes and the frames for and against each, then the rejected ones."""
     c = report["counts"]
+    weighed = "weighted " if report["config"].get("weigh_by_view") else ""
     lines = [
         "# exelmap update",
         "",
         f"{c['logs']} logs ({c['logs_failed']} failed): {c['insertions']} insertions, {c['deletions']} deletions and "
         f"{c['markings']} marking changes accepted of {c['hypotheses']} hypotheses (rules: at least "
-        f"{report['config']['min_frames']} frames flag it, mean vote ≥ {report['config']['min_confidence']}).",
+        f"{report['config']['min_frames']} frames flag it, {weighed}mean vote ≥ {report['config']['min_confidence']}).",
     ]
     for log_id, entry in report["logs"].items():
         lines += ["", f"## {log_id}", ""]

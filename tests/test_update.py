@@ -596,6 +596,29 @@ def test_fused_crossing_keeps_its_edge_directions_and_a_simple_outline() -> None
     assert np.abs(np.sort(corners, axis=0) - np.sort(want, axis=0)).max() < 0.5
 
 
+def test_fused_crossing_keeps_its_width_when_views_lie_apart_along_the_road() -> None:
+    """A 3 m wide crossing seen in six frames, its detections up to 2.4 m apart along the road (over half its width)
+    and every other one with its sides named the other way round: the fused edges stay 3 m apart. (Telling a
+    swapped piece by which edge of the largest one lies nearer put both fused edges in the middle.)"""
+    truth = crossing(10, 0)
+    views = []
+    for k, shift in enumerate((0.0, 1.6, -0.8, 2.4, 0.8, -1.6)):
+        view = truth + [shift, 0.0, 0.0]
+        views.append(view[[0, 2, 1]] if k % 2 else view)
+    pred = _frames([[v] for v in views], [[(0.9, 0)]] * 6)
+    poses = np.repeat(np.eye(4)[None], 6, axis=0)
+    empty = _frames([[]] * 6, [[]] * 6)
+    from exelmap.synth.changes import polygon_crossing
+
+    stale = polygon_crossing(np.array([[0.0, 40, 0], [3, 40, 0], [3, 46, 0], [0, 46, 0]]), 7)
+    (fused,) = fuse_log(
+        "log", np.arange(6), poses, empty, np.zeros(0, np.int64), pred, stale, (25.0, 25.0), FusionConfig()
+    )
+    width = np.abs(fused.points[2, :, 0] - fused.points[1, :, 0])
+    assert np.allclose(width, 3.0, atol=0.3), width
+    assert fused.outline().area == pytest.approx(18.0, rel=0.15)
+
+
 def test_split_detections_of_one_crossing_are_merged() -> None:
     """Six frames, the ego still: one crossing detected alternately at x = 10 and 1.6 m further (each overlapping
     the other by 0.47 of its area, under `assoc_overlap`, so association starts a second hypothesis), and a second

@@ -570,8 +570,9 @@ def _crossing_from_views(pieces: NDArray[np.float64], largest: int, cut: NDArray
     start (end) counts only where it is not `cut` `(M, 3, P)` (the point lies at its frame's field-of-view edge);
     where every piece is cut there, the farthest one counts, so that pieces seen in different frames add up to the
     crossing.
-    The sides and the sense follow the largest piece: a piece with its sides swapped is turned round, and a piece
-    whose edges run closer to perpendicular to the largest one's (its edges drawn along the road) is left out."""
+    The sides and the sense follow the largest piece: a piece whose left-to-right direction runs against its own is
+    turned round, and a piece whose edges run closer to perpendicular to the largest one's (its edges drawn along
+    the road) is left out."""
     rep = pieces[largest]
     reference = rep[1, -1, :2] - rep[1, 0, :2]
     reference /= max(float(np.linalg.norm(reference)), 1e-9)
@@ -579,11 +580,11 @@ def _crossing_from_views(pieces: NDArray[np.float64], largest: int, cut: NDArray
     aligned = np.abs(run @ reference) >= np.cos(np.radians(PARALLEL_MAX_ANGLE_DEG)) * np.linalg.norm(run, axis=1)
     aligned[largest] = True
     pieces, cut = pieces[aligned], cut[aligned]
-    # Per piece, whether its left edge lies nearer the largest piece's right one: its sides are swapped.
-    left_mean = pieces[:, 1, :, :2].mean(axis=1)
-    swapped = np.linalg.norm(left_mean - rep[2, :, :2].mean(0), axis=1) < np.linalg.norm(
-        left_mean - rep[1, :, :2].mean(0), axis=1
-    )
+    # Per piece, whether its sides are swapped: its left-to-right direction runs against the largest piece's. (Which
+    # of the largest piece's edges is nearer does not tell: a piece placed over half a width along the road from it
+    # has its left edge nearer the other one, and both fused edges would then fall in the middle.)
+    across = pieces[:, 2, :, :2].mean(axis=1) - pieces[:, 1, :, :2].mean(axis=1)  # (M, 2)
+    swapped = across @ (rep[2, :, :2].mean(axis=0) - rep[1, :, :2].mean(axis=0)) < 0
     order = np.where(swapped[:, None], [2, 1], [1, 2])  # (M, 2): each piece's left and right edge
     rows = np.arange(len(pieces))
     sides = [(pieces[rows, order[:, k]], cut[rows, order[:, k]]) for k in (0, 1)]  # (M, P, 3), (M, P) each

@@ -181,8 +181,9 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
     def macc(who: str, change: str) -> float:
         return pick(reports[who].rows, "a" if change == "all" else "c", change, 0.3)["macc"]
 
-    # Measured (seed 0, 2026-12-18, insertions flagged from 0.4, deletions from 0.7): SF 77.8, insertion 73.4,
-    # deletion 84.8; no-image 47.8 / 49.5 / 50.0; another log's images 53.7 / 54.4 / 61.4; pass-through 50.0.
+    # Measured (seed 0, insertions flagged from 0.4, deletions from 0.7): SF 77.8, insertion 73.4, deletion 84.8 on
+    # an Intel Xeon (2026-12-18), 72.5 / 70.3 / 82.2 on an AMD EPYC (2026-12-20); no-image 47.8 / 49.5 / 50.0 and
+    # 50.0 / 50.0 / 50.0; another log's images 53.7 / 54.4 / 61.4 and 53.4 / 57.6 / 59.7; pass-through 50.0.
     assert macc("passthrough", "all") == 0.5
     assert macc("model", "all") >= macc("passthrough", "all") + 0.15
     for change in ("all", "insertion", "deletion"):
@@ -190,7 +191,7 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
         assert macc("model", change) >= macc("no_image_model", change) + 0.15, change
     assert macc("model", "all") >= macc("model_other_log_images", "all") + 0.12
     # On the matched logs a model that does not read the images ties every pair; the model wins most of them
-    # (measured, seed 0: insertion 86.1, deletion 88.8).
+    # (measured, seed 0: insertion 86.1, deletion 88.8 on the Xeon; 75.0, 90.8 on the EPYC).
     twins = twin_accuracy(
         out / "pairs" / "val", {who: out / "predictions" / f"val_{who}.parquet" for who in ("model", "no_image_model")}
     )
@@ -199,8 +200,8 @@ def test_demo_model_learns_from_the_images(tmp_path: Path) -> None:
         assert twins["model"][change]["acc"] >= 0.65, change
     assert "twin pairs: insertion" in done.stdout
     # The fused update: its updated map is the prior less the deletions and plus the insertions it accepts, so its
-    # crossing AP (i) is over the prior's, and its change flags over the fused control's (measured, seed 0: AP (i)
-    # 81.4 against 70.0; SF 87.5 against 50.0).
+    # crossing AP (i) is over the prior's, and its change flags over the fused control's (measured, seed 0, the
+    # EPYC, votes weighed by view: AP (i) 84.8 against 70.0; SF 98.8 against 50.0).
     fused = {
         who: read_report(out / "reports" / "val" / f"{who}_fused" / "report.json")
         for who in ("model", "no_image_model")

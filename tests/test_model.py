@@ -21,9 +21,19 @@ from exelmap.model.geometry import (
     bev_cell_coverage,
     bev_cell_elements,
     bev_cell_targets,
+    perspective_stride,
+    perspective_targets,
     project_to_cameras,
 )
-from exelmap.model.losses import Target, cell_geometry_loss, layer_losses, match, sigmoid_focal, total_loss
+from exelmap.model.losses import (
+    Target,
+    cell_geometry_loss,
+    layer_losses,
+    match,
+    perspective_loss,
+    sigmoid_focal,
+    total_loss,
+)
 from exelmap.model.network import ModelInputs, build_model, load_model, outputs_to_elements, save_model
 from exelmap.model.prior_encoder import PriorEncoder
 from tests.helpers import CALIBRATED_LOG
@@ -665,3 +675,96 @@ def test_backbone_weights_from_a_torchvision_state_dict(tmp_path: Path) -> None:
     (tmp_path / "empty.pth").write_bytes(b"")
     with pytest.raises(UsageError, match="not a readable torchvision state dict"):
         build_model(cfg, backbone_weights=tmp_path / "empty.pth")
+
+
+def ground_points(cfg: ModelConfig, K: np.ndarray, ego_SE3_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where each perspective grid cell's centre ray meets the road z = 0 (ego x, y; `(h, w, 2)`), and whether it
+    meets it ahead of the camera `(h, w)`: the reference the projected outlines are checked against."""
+    s = perspective_stride(cfg)
+    v, u = np.mgrid[0 : cfg.image_size[0] // s, 0 : cfg.image_size[1] // s]
+    pixels = np.stack([(u + 0.5) * s, (v + 0.5) * s, np.ones(u.shape)], -1)
+    rays = pixels @ np.linalg.inv(K).T @ ego_SE3_cam[:3, :3].T
+    down = rays[..., 2] < 0
+    t = np.where(down, -ego_SE3_cam[2, 3] / np.where(down, rays[..., 2], -1.0), 0.0)
+    return ego_SE3_cam[:2, 3] + t[..., None] * rays[..., :2], down
+
+
+def test_perspective_targets_fill_the_pixels_whose_ground_lies_inside_an_element() -> None:
+    cfg = replace(TINY, image_size=(192, 256), w_perspective=1.0)  # a 48 x 64 grid of 4-pixel cells
+    K, poses = (x[0].numpy().astype(np.float64) for x in rig(1, 2, cfg.image_size))  # 0 ahead, 1 behind; 1.6 m up
+    # On the road (z = 0): a crossing ahead, x in [6, 9], y in [-4, 4] (walking along y), and a lane from 10 m
+    # behind the ego to 20 m ahead, y in [-6, -4.5], that passes under the cameras (clipped at the near plane).
+    crossing = np.zeros((3, 10, 3))
+    crossing[:, :, 1] = np.linspace(-4, 4, 10)
+    crossing[0, :, 0], crossing[1, :, 0], crossing[2, :, 0] = 7.5, 6.0, 9.0
+    lane = np.zeros((3, 10, 3))
+    lane[:, :, 0] = np.linspace(-10, 20, 10)
+    lane[0, :, 1], lane[1, :, 1], lane[2, :, 1] = -5.25, -4.5, -6.0
+    masks, valid = perspective_targets(np.stack([crossing, lane]), np.array([1, 0]), K, poses, cfg)
+    assert masks.shape == (2, 2, 48, 64) and valid.shape == (2, 48, 64) and set(np.unique(masks)) <= {0.0, 1.0}
+    for cam in range(2):
+        ground, down = ground_points(cfg, K[cam], poses[cam])
+        x, y = ground[..., 0], ground[..., 1]
+        reference = {  # the cells whose centre ray meets the element on the road
+            1: down & (x >= 6) & (x <= 9) & (np.abs(y) <= 4),
+            0: down & (x >= -10) & (x <= 20) & (y >= -6) & (y <= -4.5),
+        }
+        for k, ref in reference.items():
+            # Exact but on the outline's own cells: a 4-pixel cell spans up to metres of road far ahead.
+            padded = np.pad(ref, 1, mode="edge")
+            shifted = [
+                padded[1 + i : 1 + i + ref.shape[0], 1 + j : 1 + j + ref.shape[1]]
+                for i in (-1, 0, 1)
+                for j in (-1, 0, 1)
+            ]
+            boundary = np.any([a != ref for a in shifted], axis=0)
+            assert ref.sum() > 10 or (cam, k) == (1, 1)
+            assert np.array_equal(masks[cam, k][~boundary] > 0, ref[~boundary])
+        # Pixels whose road lies beyond the field of view less 1 m are not learnt from; the sky is (nothing there).
+        far = down & ((np.abs(x) > 24.5) | (np.abs(y) > 24.5))
+        near = down & (np.abs(x) < 23.5) & (np.abs(y) < 23.5)
+        assert not valid[cam][far].any() and valid[cam][near | ~down].all() and far.any() and near.any()
+    assert masks[1, 1].sum() == 0 and masks[1, 0].sum() > 10  # the camera behind sees the lane, not the crossing
+    empty, everywhere = perspective_targets(np.zeros((0, 3, 10, 3)), np.zeros(0, np.int64), K, poses, cfg)
+    assert empty.sum() == 0 and everywhere.shape == (2, 48, 64)
+
+
+def test_perspective_supervision_trains_the_camera_features() -> None:
+    cfg = replace(TINY, w_perspective=1.0)
+    with pytest.raises(ValueError, match="w_perspective"):
+        replace(cfg, images=False).validate()
+    torch.manual_seed(0)
+    model = build_model(cfg).train()
+    batch = inputs(cfg)
+    outputs = model(batch)
+    h, w = (n // perspective_stride(cfg) for n in cfg.image_size)
+    assert tuple(outputs[0]["perspective"].shape) == (2, 7, cfg.num_classes, h, w)
+    K, poses = batch.K[0].numpy().astype(np.float64), batch.ego_SE3_cam[0].numpy().astype(np.float64)
+    ts = []
+    for t in targets():
+        masks, valid = perspective_targets(t.points.numpy(), t.kind.numpy(), K, poses, cfg)
+        ts.append(replace(t, perspective=torch.from_numpy(masks), perspective_valid=torch.from_numpy(valid)))
+    loss, terms = total_loss(outputs, ts, cfg)
+    assert terms["perspective"] > 0
+    loss.backward()
+    assert model.backbone.body.stem[0].weight.grad.abs().sum() > 0 and model.perspective[-1].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="lack perspective masks"):
+        total_loss(model(batch), targets(), cfg)
+    # Known answers on one camera of one sample: logits 0 cost log 2 + dice; exact logits cost about nothing; the
+    # pixels not learnt from cost nothing, and a sample's padded cameras are not read.
+    truth = torch.zeros(1, 2, h, w)
+    truth[0, 1, :4, :4] = 1
+    valid = torch.ones(1, h, w, dtype=torch.bool)
+    target = replace(ts[0], perspective=truth, perspective_valid=valid)
+    zero = torch.zeros(1, 3, 2, h, w)
+    dice = np.mean([1 - 1 / (0.5 * h * w + 1), 1 - (2 * 0.5 * 16 + 1) / (0.5 * h * w + 16 + 1)])
+    assert float(perspective_loss(zero, [target], cfg)) == pytest.approx(math.log(2) + dice, rel=1e-5)
+    exact = zero.clone()
+    exact[0, 0] = torch.where(truth[0] > 0, 30.0, -30.0)
+    exact[0, 1:] = float("nan")  # padded cameras
+    assert float(perspective_loss(exact, [target], cfg)) == pytest.approx(0.0, abs=1e-6)
+    masked = replace(target, perspective_valid=torch.zeros(1, h, w, dtype=torch.bool))
+    assert float(perspective_loss(zero, [masked], cfg)) == pytest.approx(0.0, abs=1e-6)
+    # Off by default: no head, so older checkpoints load unchanged; and none at inference.
+    assert model.eval()(batch)[0].get("perspective") is None
+    assert not any(name.startswith("perspective") for name, _ in build_model(TINY).named_parameters())

@@ -92,7 +92,11 @@ class ModelConfig:
             `w_mask` > 0 every decoder layer also predicts a BEV mask per query, the product of a query embedding
             with the BEV features, and each matched query of an element the cameras see learns the share of each
             cell its element's outline covers, by cross-entropy and dice, each weighed `w_mask`; LaneSegNet
-            weighs them 3 + 3; 0: no mask head);
+            weighs them 3 + 3; 0: no mask head), `w_perspective` (perspective supervision, as BEVFormer v2
+            supervises its image features directly: with > 0 and images, a head on the finest FPN level predicts,
+            on a grid of half its stride, which classes' elements each camera pixel shows (the current map's
+            outlines projected, `exelmap.model.geometry.perspective_targets`), by cross-entropy and dice, so that
+            the camera features keep where the paint lies to within a few pixels; 0: no such head);
             `focal_alpha`, `focal_gamma`; `insert_pos_weight`, `delete_pos_weight`, `marking_pos_weight`: weight of
             a changed query's term in each change head's cross-entropy (1: calibrated probabilities).
         insert_flag_threshold, delete_flag_threshold, marking_flag_threshold: the head probability from which the
@@ -147,6 +151,7 @@ class ModelConfig:
     w_bev: float = 1.0
     w_aux: float = 1.0
     w_mask: float = 0.0
+    w_perspective: float = 0.0
     insert_pos_weight: float = 1.0
     delete_pos_weight: float = 1.0
     marking_pos_weight: float = 1.0
@@ -197,6 +202,8 @@ class ModelConfig:
             raise ValueError("cell_geometry needs selected_queries")
         if self.w_mask < 0:
             raise ValueError(f"w_mask must be >= 0, got {self.w_mask}")
+        if self.w_perspective < 0 or (self.w_perspective and not self.images):
+            raise ValueError(f"w_perspective must be >= 0 and needs images, got {self.w_perspective}")
         if self.cell_nms_m < 0 or (self.cell_nms_m and not self.cell_geometry):
             raise ValueError(f"cell_nms_m must be >= 0 and needs cell_geometry, got {self.cell_nms_m}")
         for change in DETECTED:

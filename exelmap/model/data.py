@@ -30,7 +30,7 @@ from exelmap.data.predictions import FrameElements, frame_elements_from_lists
 from exelmap.errors import DataError, UsageError
 from exelmap.model.augment import FlipGroup, FrameMaps, augment_frame
 from exelmap.model.config import ModelConfig
-from exelmap.model.geometry import bev_cell_coverage, bev_cell_elements
+from exelmap.model.geometry import bev_cell_coverage, bev_cell_elements, perspective_targets
 from exelmap.model.losses import Target
 from exelmap.model.network import ModelInputs
 from exelmap.synth.changes import log_rng, polygon_crossing
@@ -359,6 +359,9 @@ class FrameDataset(Dataset):
                 K[k] = scale @ K[k]
                 imgs.append(_resize_normalise(img, (h, w)))
             images = torch.stack(imgs)
+            if cfg.w_perspective and source == f:  # another log's cameras do not see this frame's map
+                masks, valid = perspective_targets(maps.target_points[painted], maps.target_kind[painted], K, pose, cfg)
+                target.perspective, target.perspective_valid = torch.from_numpy(masks), torch.from_numpy(valid)
         return Sample(
             self.keys[f],
             images,

@@ -8,6 +8,10 @@
   reversed) meets the cell's square; an element's mask target is the share of each cell's square its outline covers.
 - Cameras: `cam_SE3_ego = inverse(ego_SE3_cam)`; a point projects to `K @ p_cam / z_cam` (pixels of the resized
   image), in front of the camera and inside the image; normalised by the image size.
+- Perspective targets: each current-map element's outline, with its points' own heights, clipped at 0.5 m in front
+  of a camera and projected into it, filled on a grid of `perspective_stride` pixels (pixel centres); a pixel whose
+  ray meets the frame's road plane (the elements' median height) outside the field of view less 1 m is ignored,
+  since the map there is cropped away.
 """
 
 from __future__ import annotations
@@ -146,3 +150,86 @@ def project_to_cameras(
     valid = (depth > 0.1) & (norm >= 0).all(-1) & (norm <= 1).all(-1)
     shape = (*K.shape[:2], *points.shape[:2])
     return norm.reshape(*shape, 2), valid.reshape(shape)
+
+
+NEAR_M = 0.5  # perspective targets: outlines are clipped this far in front of the camera
+
+
+def perspective_stride(config: ModelConfig) -> int:
+    """Pixels per cell of the perspective targets: half the finest FPN level's stride (C3: 8, C2: 4)."""
+    return 2 ** (config.fpn_start_level - 1)
+
+
+def perspective_targets(
+    points: NDArray[np.floating],
+    kind: NDArray[np.integer],
+    K: NDArray[np.floating],
+    ego_SE3_cam: NDArray[np.floating],
+    config: ModelConfig,
+) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+    """What each camera sees of the current map's elements (see module doc; `ModelConfig.w_perspective`).
+
+    Args:
+        points: `(T, 3, P, 3)` ego-frame elements (centerline, left, right), metres, cropped to the field of view.
+        kind: `(T,)` their classes.
+        K: `(N, 3, 3)` intrinsics in pixels of the `image_size` images.
+        ego_SE3_cam: `(N, 4, 4)` camera poses.
+
+    Returns:
+        `(N, num_classes, h, w)` 0/1 masks and `(N, h, w)` bool pixels to learn from, on the grid of
+        `perspective_stride` pixels (`h = image height // stride`).
+    """
+    stride = perspective_stride(config)
+    h, w = config.image_size[0] // stride, config.image_size[1] // stride
+    n = len(K)
+    masks = np.zeros((n, config.num_classes, h, w), np.float32)
+    points = np.asarray(points, np.float64)
+    rings = np.concatenate([points[:, 1], points[:, 2, ::-1]], axis=1)  # (T, 2P, 3) outlines with heights
+    road_z = float(np.median(points[..., 2])) if len(points) else 0.0
+    v, u = np.mgrid[0:h, 0:w]
+    pixels = np.stack([(u + 0.5) * stride, (v + 0.5) * stride, np.ones_like(u, dtype=np.float64)], -1).reshape(-1, 3)
+    valid = np.ones((n, h, w), bool)
+    for c in range(n):
+        ego_SE3 = np.asarray(ego_SE3_cam[c], np.float64)
+        rays = pixels @ np.linalg.inv(np.asarray(K[c], np.float64)).T @ ego_SE3[:3, :3].T  # (h·w, 3) ego frame
+        origin = ego_SE3[:3, 3]
+        down = rays[:, 2] < -1e-9
+        t = np.where(down, (road_z - origin[2]) / np.where(down, rays[:, 2], -1.0), 0.0)
+        ground = origin[:2] + t[:, None] * rays[:, :2]
+        outside = (np.abs(ground[:, 0]) > config.fov_x - 1) | (np.abs(ground[:, 1]) > config.fov_y - 1)
+        valid[c] = ~(down & outside).reshape(h, w)
+        cam_SE3_ego = np.linalg.inv(ego_SE3)
+        in_cam = rings @ cam_SE3_ego[:3, :3].T + cam_SE3_ego[:3, 3]  # (T, 2P, 3)
+        for k in np.nonzero((in_cam[..., 2] > NEAR_M).any(1))[0]:
+            ring = _clip_near(in_cam[k]) @ np.asarray(K[c], np.float64).T
+            _fill(masks[c, int(kind[k])], ring[:, :2] / ring[:, 2:] / stride - 0.5)  # cell centres at integers
+    return masks, valid
+
+
+def _clip_near(ring: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The closed polygon `(V, 3)` (camera frame) clipped to z ≥ `NEAR_M` (Sutherland–Hodgman on one plane)."""
+    out = []
+    for a, b in zip(ring, np.roll(ring, -1, axis=0), strict=True):
+        if a[2] >= NEAR_M:
+            out.append(a)
+        if (a[2] >= NEAR_M) != (b[2] >= NEAR_M):
+            out.append(a + (NEAR_M - a[2]) / (b[2] - a[2]) * (b - a))
+    return np.asarray(out)
+
+
+def _fill(mask: NDArray[np.float32], ring: NDArray[np.float64]) -> None:
+    """Set to 1 the cells of `mask` `(h, w)` whose centre (integer column, row) lies inside the polygon `(V, 2)`
+    (column, row): the crossing-number test over the polygon's bounding box."""
+    h, w = mask.shape
+    (c0, r0), (c1, r1) = np.ceil(ring.min(0)).astype(int), np.floor(ring.max(0)).astype(int)
+    c0, r0, c1, r1 = max(c0, 0), max(r0, 0), min(c1, w - 1), min(r1, h - 1)
+    if c0 > c1 or r0 > r1:
+        return
+    rows, cols = np.mgrid[r0 : r1 + 1, c0 : c1 + 1]
+    a, z = ring, np.roll(ring, -1, axis=0)  # edges a → z
+    y = rows[..., None].astype(np.float64)
+    spans = (a[:, 1] > y) != (z[:, 1] > y)
+    dy = np.where(z[:, 1] == a[:, 1], 1.0, z[:, 1] - a[:, 1])
+    x_cross = a[:, 0] + (y - a[:, 1]) * (z[:, 0] - a[:, 0]) / dy
+    inside = (spans & (cols[..., None] < x_cross)).sum(-1) % 2 == 1
+    mask[r0 : r1 + 1, c0 : c1 + 1][inside] = 1.0

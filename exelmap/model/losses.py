@@ -15,6 +15,9 @@ Losses, for every decoder layer (auxiliary outputs) and summed:
   the dice loss 1 − (2 Σ p·t + 1) / (Σ p + Σ t + 1), each weighed `w_mask`, / max(1, matched), as LaneSegNet;
 - BEV cells (models with `selected_queries`, once, not per layer): sigmoid focal loss of the cell class logits
   against `Target.cells`, summed and divided by max(1, covered cells);
+- perspective supervision (models with `w_perspective`, once): per present camera and class, binary
+  cross-entropy of the pixel logits against `Target.perspective` averaged over the pixels to learn from, plus the
+  dice loss over them, averaged over cameras and classes, weighed `w_perspective`;
 - each detected change (insertion, deletion, marking): binary cross-entropy over all queries (matched ones take
   the target's `change` label, unmatched ones "no change"), summed and divided by max(1, matched); a changed
   query's term weighs `ModelConfig.pos_weight(change)`. The evaluation flags a change where its probability
@@ -58,6 +61,9 @@ class Target:
             that covers each cell (`exelmap.model.geometry.bev_cell_elements`), -1 where none; with `cells`.
         coverage: `(T, bev_h · bev_w)` float: the share of each BEV cell each element covers
             (`exelmap.model.geometry.bev_cell_coverage`), for models with `w_mask`; else None.
+        perspective: `(N, num_classes, h, w)` float 0/1: what each camera shows of the current map, and
+        perspective_valid: `(N, h, w)` bool, the pixels to learn from (`exelmap.model.geometry.perspective_targets`),
+            for models with `w_perspective`; else None.
     """
 
     points: Tensor
@@ -68,6 +74,8 @@ class Target:
     cells: Tensor | None = None
     cell_elements: Tensor | None = None
     coverage: Tensor | None = None
+    perspective: Tensor | None = None
+    perspective_valid: Tensor | None = None
 
 
 def sigmoid_focal(logits: Tensor, targets: Tensor, alpha: float, gamma: float) -> Tensor:
@@ -192,6 +200,10 @@ def total_loss(
         cell_reg = cell_geometry_loss(outputs[0]["cell_points"], targets, config)
         total = total + cell_reg
         logged["cell_reg"] = float(cell_reg.detach())
+    if "perspective" in outputs[0]:
+        perspective = perspective_loss(outputs[0]["perspective"], targets, config)
+        total = total + perspective
+        logged["perspective"] = float(perspective.detach())
     if "aux_logits" in outputs[0]:
         repeated = [_repeated(t, config.aux_repeat) for t in targets]
         aux = [
@@ -235,3 +247,24 @@ def cell_geometry_loss(points: Tensor, targets: list[Target], config: ModelConfi
         total = total + (points[i, cell, k] - t.points[t.cell_elements[k, cell]].to(points)).abs().sum()
         count += len(k)
     return config.w_reg * total / max(1, count)
+
+
+def perspective_loss(logits: Tensor, targets: list[Target], config: ModelConfig) -> Tensor:
+    """Cross-entropy plus dice of the `(B, N, C, h, w)` perspective logits against each sample's cameras' masks
+    (module docstring); logits of another grid size are resized to the targets' first."""
+    if any(t.perspective is None or t.perspective_valid is None for t in targets):
+        raise ValueError("targets lack perspective masks: build samples with the model config that has w_perspective")
+    total, count = logits[:, :0].sum(), 0  # zero, in the graph; padded cameras are never read
+    for i, t in enumerate(targets):
+        truth, valid = t.perspective.to(logits), t.perspective_valid.to(logits.device)
+        pred = logits[i, : len(truth)]
+        if pred.shape[-2:] != truth.shape[-2:]:
+            pred = F.interpolate(pred, size=truth.shape[-2:], mode="bilinear", align_corners=False)
+        weight = valid[:, None].float().expand_as(truth)
+        pixels = weight.sum((2, 3)).clamp(min=1)
+        bce = (F.binary_cross_entropy_with_logits(pred, truth, reduction="none") * weight).sum((2, 3)) / pixels
+        p = pred.sigmoid() * weight
+        dice = 1 - (2 * (p * truth).sum((2, 3)) + 1) / (p.sum((2, 3)) + (truth * weight).sum((2, 3)) + 1)
+        total = total + (bce + dice).sum()
+        count += bce.numel()
+    return config.w_perspective * total / max(1, count)

@@ -70,6 +70,13 @@ class ExelMap(nn.Module):
         self.bev_encoder = BEVEncoder(config)
         self.prior_encoder = PriorEncoder(config) if config.prior_mode != "none" else None
         self.decoder = MapDecoder(config)
+        self.perspective = None
+        if config.w_perspective:  # the finest FPN level → class logits at half its stride (training only)
+            self.perspective = nn.Sequential(
+                nn.Conv2d(config.dim, config.dim, 3, padding=1),
+                nn.ReLU(inplace=True),
+                nn.ConvTranspose2d(config.dim, config.num_classes, 2, stride=2),
+            )
 
     def forward(self, inputs: ModelInputs) -> list[dict[str, Tensor]]:
         feats = self.backbone(inputs.images.flatten(0, 1)) if self.backbone is not None else None
@@ -78,7 +85,11 @@ class ExelMap(nn.Module):
             prior = self.prior_encoder(inputs.prior_points, inputs.prior_types, inputs.prior_mask)
         bev_prior = prior if self.config.prior_mode == "cross_attention" else None
         bev = self.bev_encoder(feats, inputs.K, inputs.ego_SE3_cam, inputs.cam_mask, bev_prior)
-        return self.decoder(bev, prior, inputs.prior_points, inputs.prior_mask, inputs.prior_kind)
+        outputs = self.decoder(bev, prior, inputs.prior_points, inputs.prior_mask, inputs.prior_kind)
+        if self.perspective is not None and self.training and feats is not None:
+            logits = self.perspective(feats[0])  # (B·N, C, h, w)
+            outputs[0]["perspective"] = logits.view(*inputs.images.shape[:2], *logits.shape[1:])
+        return outputs
 
 
 def build_model(config: ModelConfig, backbone_weights: Path | None = None) -> ExelMap:

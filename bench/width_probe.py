@@ -4,9 +4,10 @@ For every current-map crossing of sampled frames (centre within 21 m), on a fixe
 its centre (4 offsets across the road × 10 along it, 0.5 m apart, on the crossing's own plane; the pattern does
 not depend on the width), this reads the camera pixels, each FPN level's features (the camera that sees the
 crossing's two edges farthest apart) and the BEV features (bilinear), and fits a ridge regression from each to the
-crossing's width along the road, cross-validated over logs (5 folds). Beside them: how many image rows the width
-spans, and the width of the model's own nearest prediction for crossings the stale map lacks (inserted). A level
-the width cannot be read from, linearly, after a level it can, is where it is lost.
+crossing's width along the road (standardised values, the strength chosen within the training folds by log),
+cross-validated over logs (5 folds). Beside them: how many image rows the width spans, and the width of the
+model's own nearest prediction for crossings the stale map lacks (inserted). A level the width cannot be read
+from, linearly, after a level it can, is where it is lost.
 
     python bench/width_probe.py CHECKPOINT PAIRS [--frames 600]
 
@@ -16,13 +17,16 @@ Run it on training pairs: it reads the truth, so it needs no held-out set.
 from __future__ import annotations
 
 import argparse
+import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from sklearn.linear_model import RidgeCV
-from sklearn.model_selection import GroupKFold
+from sklearn.linear_model import Ridge
+from sklearn.model_selection import GridSearchCV, GroupKFold
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
 
 from exelmap.data.change import Change
 from exelmap.data.elements import PED_CROSSING
@@ -41,6 +45,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=600)
     args = parser.parse_args()
     torch.set_num_threads(1)
+    warnings.filterwarnings("ignore", module="sklearn")  # ill-conditioned folds at the weakest strengths
     model, _ = load_model(args.checkpoint)
     model.eval()
     cfg = model.config
@@ -101,8 +106,12 @@ def main() -> None:
     for name, rows in features.items():
         x = np.asarray(rows)
         guess = np.zeros_like(width)
-        for train, test in GroupKFold(5).split(x, width, log):
-            guess[test] = RidgeCV(alphas=np.logspace(-2, 6, 17)).fit(x[train], width[train]).predict(x[test])
+        groups = np.asarray(log)
+        for train, test in GroupKFold(5).split(x, width, groups):
+            probe = GridSearchCV(  # the ridge's strength chosen over the training folds' logs (nested)
+                make_pipeline(StandardScaler(), Ridge()), {"ridge__alpha": np.logspace(-1, 5, 13)}, cv=GroupKFold(4)
+            )
+            guess[test] = probe.fit(x[train], width[train], groups=groups[train]).predict(x[test])
         r2 = 1 - ((guess - width) ** 2).sum() / ((width - width.mean()) ** 2).sum()
         bands = " | ".join(f"{np.corrcoef(guess[m], width[m])[0, 1]:.2f}" for m in _bands(distance))
         print(f"| probe on {name} ({x.shape[1]} values) | {bands} | {np.corrcoef(guess, width)[0, 1]:.2f}, {r2:.2f} |")

@@ -27,6 +27,7 @@ from sklearn.linear_model import Ridge
 from sklearn.model_selection import GridSearchCV, GroupKFold
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
+from tqdm import tqdm
 
 from exelmap.data.change import Change
 from exelmap.data.elements import PED_CROSSING
@@ -58,7 +59,7 @@ def main() -> None:
     features: dict[str, list[np.ndarray]] = {}
     width, log, distance, span, own = [], [], [], [], []
     with torch.no_grad():
-        for start in range(0, len(frames), 4):
+        for start in tqdm(range(0, len(frames), 4), desc="probe", unit="batch"):
             inputs, targets, keys = collate([data[int(i)] for i in frames[start : start + 4]])
             out = model(inputs)[-1]
             fpn, n = captured["fpn"], inputs.K.shape[1]

@@ -115,7 +115,7 @@ def main() -> None:
                     checkpoint_every=args.steps,
                     **train_extra,
                 )
-                runs = {f"{variant}_seed{seed}": model, f"{variant}_no_images_seed{seed}": replace(model, images=False)}
+                runs = {f"{variant}_seed{seed}": model, f"{variant}_no_images_seed{seed}": model.without_images()}
                 train_pairs = (args.train_world or world) / "pairs" / "train"
                 train_side_by_side(train_pairs, args.out, runs, training, True, world / "pairs" / "val")
     curves = {run.name: validation_curve(run) for run in sorted(p.parent for p in args.out.glob("*/metrics.jsonl"))}

@@ -14,6 +14,7 @@ from av2.geometry.camera.pinhole_camera import PinholeCamera
 from exelmap.data.cameras import RING_CAMERAS
 from exelmap.data.change import DETECTED, Change
 from exelmap.errors import UsageError
+from exelmap.model.bev_encoder import CameraAttention
 from exelmap.model.config import PRESETS, ModelConfig
 from exelmap.model.decoder import distinct_top
 from exelmap.model.geometry import (
@@ -183,6 +184,8 @@ def test_projection_matches_av2_for_every_ring_camera(fixtures: Path) -> None:
         K = torch.tensor(cam.intrinsics.K, dtype=torch.float64)[None, None]
         pose = torch.tensor(cam.ego_SE3_cam.transform_matrix, dtype=torch.float64)[None, None]
         ours, valid = project_to_cameras(torch.tensor(points)[:, None], K, pose, size)
+        per_frame = project_to_cameras(torch.tensor(points)[None, :, None], K, pose, size)  # (B, Q, Z, 3) points
+        assert torch.equal(per_frame[0], ours) and torch.equal(per_frame[1], valid)
         uv, _, ok = cam.project_ego_to_img(points)
         ours_px = ours[0, 0, :, 0].numpy() * [cam.width_px, cam.height_px]
         inside = ok & (uv[:, 0] >= 0) & (uv[:, 0] <= cam.width_px) & (uv[:, 1] >= 0) & (uv[:, 1] <= cam.height_px)
@@ -768,3 +771,72 @@ def test_perspective_supervision_trains_the_camera_features() -> None:
     # Off by default: no head, so older checkpoints load unchanged; and none at inference.
     assert model.eval()(batch)[0].get("perspective") is None
     assert not any(name.startswith("perspective") for name, _ in build_model(TINY).named_parameters())
+
+
+def test_camera_attention_averages_over_the_cameras_that_see_each_query() -> None:
+    torch.manual_seed(0)
+    attn = CameraAttention(8, 2, 1, 2, 2).eval()
+    with torch.no_grad():  # attention weights that depend on the query, so that the rebatching is checked
+        attn.weights.weight.normal_()
+    b, n, q = 1, 3, 4
+    feats = [torch.randn(b * n, 8, 6, 10)]
+    query = torch.randn(b, q, 8)
+    ref = torch.rand(b, n, q, 2, 2)
+    valid = torch.zeros(b, n, q, 2, dtype=torch.bool)
+    valid[0, 0, 1] = True  # query 1: camera 0 only
+    valid[0, 1, 2, 0] = valid[0, 2, 2, 1] = True  # query 2: one point in camera 1, the other in camera 2
+    # query 0 and 3: no camera sees them
+    out = attn.cameras(query, feats, ref, valid)
+    scale = torch.tensor([[1 / 10, 1 / 6]])
+
+    def alone(cam: int, k: int) -> torch.Tensor:
+        return attn(
+            query[:, k : k + 1], [feats[0][cam : cam + 1]], ref[:, cam, k : k + 1], scale, valid[:, cam, k : k + 1]
+        )
+
+    assert torch.equal(out[0, 0], torch.zeros(8)) and torch.equal(out[0, 3], torch.zeros(8))
+    assert torch.allclose(out[0, 1], alone(0, 1)[0, 0], atol=1e-6)
+    assert torch.allclose(out[0, 2], (alone(1, 2) + alone(2, 2))[0, 0] / 2, atol=1e-6)
+
+
+def test_decoder_image_attention_reads_the_pixels_at_the_queries_points() -> None:
+    # No BEV encoder layer: the decoder's image attention is then the only path from the pixels to the outputs.
+    cfg = replace(TINY, decoder_image_points=2, encoder_layers=0)
+    with pytest.raises(ValueError, match="decoder_image_points"):
+        replace(cfg, images=False).validate()
+    for with_images in (True, False):
+        torch.manual_seed(0)
+        model = build_model(cfg if with_images else replace(cfg, decoder_image_points=0)).eval()
+        batch = inputs(cfg)
+        batch.images.requires_grad_(True)
+        outputs = model(batch)
+        check_outputs(outputs, cfg, 2)
+        outputs[-1]["logits"].sum().backward()
+        grad = batch.images.grad
+        assert (grad is not None and grad.abs().sum() > 0) == with_images
+    # A frame whose cameras are all absent gets the same outputs as with no image attention at all.
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    batch = inputs(cfg, b=1)
+    blind = ModelInputs(**{**batch.__dict__, "cam_mask": torch.zeros(1, 7, dtype=torch.bool)})
+    with torch.no_grad():
+        seen, unseen = model(batch)[-1]["logits"], model(blind)[-1]["logits"]
+        for layer in model.decoder.layers:
+            layer.image_attn = None
+        plain = model(blind)[-1]["logits"]
+    assert not torch.allclose(seen, unseen)
+    # With no camera the attention adds zero, and the (initial) layer norm of the layer-normed queries is the identity.
+    assert torch.allclose(unseen, plain, atol=1e-4)
+
+
+def test_the_no_image_control_is_the_image_network_without_its_camera_branch() -> None:
+    cfg = replace(TINY, w_perspective=1.0, decoder_image_points=2)
+    control = cfg.without_images()
+    control.validate()
+    assert (control.images, control.w_perspective, control.decoder_image_points) == (False, 0.0, 0)
+    assert control == replace(TINY, images=False)
+    torch.manual_seed(0)
+    ours = build_model(control).state_dict()
+    torch.manual_seed(0)
+    plain = build_model(replace(TINY, images=False)).state_dict()
+    assert ours.keys() == plain.keys() and all(torch.equal(ours[k], plain[k]) for k in ours)

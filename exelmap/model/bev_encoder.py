@@ -44,12 +44,54 @@ class PriorCrossAttention(nn.Module):
         return self.norm(x + out)
 
 
+class CameraAttention(DeformableAttention):
+    """Deformable attention of queries to the camera features around their reference points' projections,
+    averaged over the cameras that see the query (BEVFormer's spatial cross-attention). Computed only for the
+    (camera, query) pairs where one of the query's points is seen (BEVFormer's rebatching)."""
+
+    def cameras(self, query: Tensor, feats: list[Tensor], cam_ref: Tensor, cam_valid: Tensor) -> Tensor:
+        """Attend.
+
+        Args:
+            query: `(B, Q, D)`.
+            feats: per FPN level `(B·N, D, H_l, W_l)` camera features.
+            cam_ref: `(B, N, Q, R, 2)` the reference points in every camera, normalised `[0, 1]`.
+            cam_valid: `(B, N, Q, R)` the points a present camera sees.
+
+        Returns:
+            `(B, Q, D)` (before the residual connection; zero for a query no camera sees).
+        """
+        b, q, d = query.shape
+        n = cam_ref.shape[1]
+        seen = cam_valid.any(-1)  # (B, N, Q)
+        count = seen.sum(-1)  # (B, N)
+        q_max = max(int(count.max()), 1)
+        order = torch.argsort((~seen).to(torch.int8), dim=-1, stable=True)[..., :q_max]  # seen queries first
+        slot_ok = torch.arange(q_max, device=query.device) < count[..., None]  # (B, N, q_max)
+        gathered = torch.gather(query[:, None].expand(b, n, q, d), 2, order[..., None].expand(-1, -1, -1, d))
+        r = cam_ref.shape[3]
+        ref = torch.gather(cam_ref, 2, order[..., None, None].expand(-1, -1, -1, r, 2))
+        ref_ok = torch.gather(cam_valid, 2, order[..., None].expand(-1, -1, -1, r)) & slot_ok[..., None]
+        levels = [f.shape[-2:] for f in feats]
+        scale = query.new_tensor([[1.0 / lw, 1.0 / lh] for lh, lw in levels])
+        out = self(
+            gathered.reshape(b * n, q_max, d),
+            feats,
+            ref.reshape(b * n, q_max, r, 2),
+            scale,
+            ref_ok.reshape(b * n, q_max, r),
+        )
+        out = out.reshape(b, n, q_max, d) * slot_ok[..., None]
+        total = query.new_zeros(b, n, q, d).scatter_add_(2, order[..., None].expand(-1, -1, -1, d), out).sum(1)
+        return total / seen.sum(1).clamp(min=1)[..., None]
+
+
 class BEVEncoderLayer(nn.Module):
     def __init__(self, config: ModelConfig, with_prior: bool) -> None:
         super().__init__()
         d = config.dim
         self.self_attn = DeformableAttention(d, config.heads, 1, config.bev_self_points, 1, config.dropout)
-        self.sca = DeformableAttention(
+        self.sca = CameraAttention(
             d, config.heads, config.fpn_levels, config.sca_points, len(config.pillar_heights), config.dropout
         )
         self.prior = PriorCrossAttention(config) if with_prior else None
@@ -73,36 +115,10 @@ class BEVEncoderLayer(nn.Module):
         cell = bev.new_tensor([[1.0 / w, 1.0 / h]])
         bev = self.norm1(bev + self.self_attn(bev + pos, [bev_map], bev_ref.expand(b, -1, -1, -1), cell))
         if feats is not None:
-            bev = self.norm2(bev + self._spatial(bev + pos, feats, cam_ref, cam_valid))
+            bev = self.norm2(bev + self.sca.cameras(bev + pos, feats, cam_ref, cam_valid))
         if self.prior is not None and prior is not None:
             bev = self.prior(bev, pos, *prior)
         return self.norm3(bev + self.ffn(bev))
-
-    def _spatial(self, query: Tensor, feats: list[Tensor], cam_ref: Tensor, cam_valid: Tensor) -> Tensor:
-        """Spatial cross-attention, computed only for the (camera, cell) pairs where the cell is seen."""
-        b, q, d = query.shape
-        n = cam_ref.shape[1]
-        seen = cam_valid.any(-1)  # (B, N, Q)
-        count = seen.sum(-1)  # (B, N)
-        q_max = max(int(count.max()), 1)
-        order = torch.argsort((~seen).to(torch.int8), dim=-1, stable=True)[..., :q_max]  # seen cells first
-        slot_ok = torch.arange(q_max, device=query.device) < count[..., None]  # (B, N, q_max)
-        gathered = torch.gather(query[:, None].expand(b, n, q, d), 2, order[..., None].expand(-1, -1, -1, d))
-        z = cam_ref.shape[3]
-        ref = torch.gather(cam_ref, 2, order[..., None, None].expand(-1, -1, -1, z, 2))
-        ref_ok = torch.gather(cam_valid, 2, order[..., None].expand(-1, -1, -1, z)) & slot_ok[..., None]
-        levels = [f.shape[-2:] for f in feats]
-        scale = query.new_tensor([[1.0 / lw, 1.0 / lh] for lh, lw in levels])
-        out = self.sca(
-            gathered.reshape(b * n, q_max, d),
-            feats,
-            ref.reshape(b * n, q_max, z, 2),
-            scale,
-            ref_ok.reshape(b * n, q_max, z),
-        )
-        out = out.reshape(b, n, q_max, d) * slot_ok[..., None]
-        total = query.new_zeros(b, n, q, d).scatter_add_(2, order[..., None].expand(-1, -1, -1, d), out).sum(1)
-        return total / seen.sum(1).clamp(min=1)[..., None]
 
 
 class BEVEncoder(nn.Module):

@@ -68,6 +68,13 @@ class ModelConfig:
             (non-maximum suppression, so that one element does not take several selected queries). 0: the plain
             top cells.
         lane_ref_points: reference points per boundary for lane attention.
+        decoder_image_points: > 0: each decoder layer also attends to the camera features directly, after its
+            lane attention on the BEV: its lane reference points, at their own heights, are projected into every
+            camera, and this many points per reference point, level and head are sampled around them
+            (deformable attention on every FPN level, averaged over the cameras that see the query), as DETR3D's
+            and Sparse4D's decoders sample the images. The BEV's cells are 2 m for `tiny`; this path reads
+            where the query's own edges lie in the pixels. Needs images.
+            0: the decoder reads only the BEV (LaneSegNet, ExelMap).
         lane_points_per_ref: sampling points per reference point and head (LaneSegNet: 16 refs × 2 = 32).
         num_points: points per polyline.
         num_classes: element classes (lane, ped_crossing).
@@ -131,6 +138,7 @@ class ModelConfig:
     cell_nms_m: float = 0.0
     lane_ref_points: int = 8
     lane_points_per_ref: int = 2
+    decoder_image_points: int = 0
     num_points: int = 10
     num_classes: int = 2
     num_boundary_types: int = len(BOUNDARY_TYPES)
@@ -181,6 +189,12 @@ class ModelConfig:
         config.validate()
         return config
 
+    def without_images(self) -> ModelConfig:
+        """The no-image control of this network: the same config without its camera branch (`images` false and
+        the options that read or supervise the cameras off), so that it builds the same modules in the same
+        order as the image network minus those that see the cameras."""
+        return replace(self, images=False, w_perspective=0.0, decoder_image_points=0)
+
     def validate(self) -> None:
         if self.prior_mode not in ("none", "cross_attention", "queries"):
             raise ValueError(f"prior_mode must be none, cross_attention or queries, got {self.prior_mode!r}")
@@ -204,6 +218,8 @@ class ModelConfig:
             raise ValueError(f"w_mask must be >= 0, got {self.w_mask}")
         if self.w_perspective < 0 or (self.w_perspective and not self.images):
             raise ValueError(f"w_perspective must be >= 0 and needs images, got {self.w_perspective}")
+        if self.decoder_image_points < 0 or (self.decoder_image_points and not self.images):
+            raise ValueError(f"decoder_image_points must be >= 0 and needs images, got {self.decoder_image_points}")
         if self.cell_nms_m < 0 or (self.cell_nms_m and not self.cell_geometry):
             raise ValueError(f"cell_nms_m must be >= 0 and needs cell_geometry, got {self.cell_nms_m}")
         for change in DETECTED:

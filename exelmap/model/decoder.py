@@ -1,8 +1,10 @@
 """LaneSegNet-style map decoder with prior cross-attention ("double cross-attention") and the output heads.
 
 `num_queries` learnable lane-segment queries. Each layer: self-attention; lane attention (deformable attention on the
-BEV around reference points on the current left and right boundaries, `lane_ref_points` each); cross-attention to
-the stale map (with `double_cross_attention`); feed-forward. After each layer the heads read the queries:
+BEV around reference points on the current left and right boundaries, `lane_ref_points` each); with
+`decoder_image_points`, image attention (the same reference points, at their heights, projected into the cameras
+and sampled there on every FPN level); cross-attention to the stale map (with `double_cross_attention`);
+feed-forward. After each layer the heads read the queries:
 
 - class logits (lane, ped_crossing);
 - geometry by iterative refinement: the centerline (10 points × xyz, normalised, refined in inverse-sigmoid space
@@ -33,9 +35,16 @@ from torch import Tensor, nn
 
 from exelmap.data.change import DETECTED
 from exelmap.model.attention import DeformableAttention
-from exelmap.model.bev_encoder import FeedForward, PriorCrossAttention
+from exelmap.model.bev_encoder import CameraAttention, FeedForward, PriorCrossAttention
 from exelmap.model.config import ModelConfig
-from exelmap.model.geometry import bev_cell_centers, bev_location, cells_covered, denormalize, normalize
+from exelmap.model.geometry import (
+    bev_cell_centers,
+    bev_location,
+    cells_covered,
+    denormalize,
+    normalize,
+    project_to_cameras,
+)
 
 
 def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
@@ -122,6 +131,17 @@ class DecoderLayer(nn.Module):
         self.prior = PriorCrossAttention(config) if with_prior else None
         self.ffn = FeedForward(d, config.ffn_dim, config.dropout)
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+        self.image_attn = self.norm_image = None
+        if config.decoder_image_points:
+            self.image_attn = CameraAttention(
+                d,
+                config.heads,
+                config.fpn_levels,
+                config.decoder_image_points,
+                2 * config.lane_ref_points,
+                config.dropout,
+            )
+            self.norm_image = nn.LayerNorm(d)
 
     def forward(
         self,
@@ -132,10 +152,15 @@ class DecoderLayer(nn.Module):
         prior: tuple[Tensor, Tensor] | None,
         cell: Tensor,
         padding: Tensor | None = None,
+        image: tuple[list[Tensor], Tensor, Tensor] | None = None,
     ) -> Tensor:
+        """One layer; `image` is `(feats, cam_ref (B, N, Q, 2R, 2), cam_valid (B, N, Q, 2R))` for the image
+        attention (`ModelConfig.decoder_image_points`), the lane reference points in every camera."""
         q = x + pos
         x = self.norm1(x + self.self_attn(q, q, x, key_padding_mask=padding, need_weights=False)[0])
         x = self.norm2(x + self.lane_attn(x + pos, [bev_map], ref, cell))
+        if self.image_attn is not None and image is not None:
+            x = self.norm_image(x + self.image_attn.cameras(x + pos, *image))
         if self.prior is not None and prior is not None:
             x = self.prior(x, pos, *prior)
         return self.norm3(x + self.ffn(x))
@@ -171,6 +196,7 @@ class MapDecoder(nn.Module):
         prior_points: Tensor | None = None,
         prior_mask: Tensor | None = None,
         prior_kind: Tensor | None = None,
+        cameras: tuple[list[Tensor], Tensor, Tensor, Tensor] | None = None,
     ) -> list[dict[str, Tensor]]:
         """Decode.
 
@@ -179,6 +205,8 @@ class MapDecoder(nn.Module):
             prior: `(tokens (B, M+1, D), valid (B, M+1))` for the prior cross-attention, or None.
             prior_points, prior_mask, prior_kind: `(B, M, 3, P, 3)`, `(B, M)` and `(B, M)`: for
                 `prior_mode = "queries"` only.
+            cameras: `(feats, K, ego_SE3_cam, cam_mask)` as the BEV encoder takes them, for the decoder's image
+                attention (`decoder_image_points`); None without it.
 
         Returns:
             One dict per layer: `logits (B, Q, C)`, `points (B, Q, 3, P, 3)` (centerline, left, right; metres),
@@ -214,7 +242,7 @@ class MapDecoder(nn.Module):
                 aux_x, aux_center, aux_offset = self._selected_queries(
                     bev, cells, cell_points, None, repeated(x), repeated(center)
                 )
-                aux = self._decode(aux_x, repeated(pos), aux_center, aux_offset, bev_map, cross, None, True)
+                aux = self._decode(aux_x, repeated(pos), aux_center, aux_offset, bev_map, cross, None, True, cameras)
             covered = None
             if cfg.prior_mode == "queries" and prior_points is not None and prior_points.shape[1]:
                 covered = torch.stack(
@@ -231,7 +259,7 @@ class MapDecoder(nn.Module):
             padding = torch.zeros(b, cfg.num_queries, dtype=torch.bool, device=bev.device)
             padding[:, : cfg.max_prior_elements] = True
             padding[:, : prior_mask.shape[1]] = ~prior_mask
-        outputs = self._decode(x, pos, center, offset, bev_map, cross, padding, False)
+        outputs = self._decode(x, pos, center, offset, bev_map, cross, padding, False, cameras)
         if cells is not None:
             outputs[0]["cells"] = cells
         if cell_points is not None:
@@ -250,6 +278,7 @@ class MapDecoder(nn.Module):
         cross: tuple[Tensor, Tensor] | None,
         padding: Tensor | None,
         detection_only: bool,
+        cameras: tuple[list[Tensor], Tensor, Tensor, Tensor] | None,
     ) -> list[dict[str, Tensor]]:
         """Run the layers on queries `x`, `pos` `(B, Q, D)` with reference `center` `(B, Q, P, 3)` (normalised) and
         `offset` (metres); per layer the heads' outputs (only class, geometry and types if `detection_only`)."""
@@ -259,8 +288,14 @@ class MapDecoder(nn.Module):
         valid = torch.ones(b, x.shape[1], dtype=torch.bool, device=x.device) if padding is None else ~padding
         outputs = []
         for layer, heads in zip(self.layers, self.heads, strict=True):
-            ref = self._boundary_refs(center, offset)
-            x = layer(x, pos, bev_map, ref, cross, cell, padding)
+            points = self._boundary_points(center, offset)  # (B, Q, 2R, 3) metres, ego frame
+            image = None
+            if cameras is not None and layer.image_attn is not None:
+                feats, K, ego_SE3_cam, cam_mask = cameras
+                cam_ref, cam_valid = project_to_cameras(points.detach(), K, ego_SE3_cam, cfg.image_size)
+                image = (feats, cam_ref, cam_valid & cam_mask[:, :, None, None])
+            ref = bev_location(points[..., :2], cfg).clamp(0, 1)
+            x = layer(x, pos, bev_map, ref, cross, cell, padding, image)
             reg = heads.reg(x).view(b, -1, 2, cfg.num_points, 3)
             center = (inverse_sigmoid(center.detach()) + reg[:, :, 0]).sigmoid()
             offset = offset + reg[:, :, 1]  # metres
@@ -329,12 +364,12 @@ class MapDecoder(nn.Module):
         moved = torch.cat([xy_moved, center[..., 2:]], -1)
         return x, moved.clamp(0, 1), torch.zeros_like(moved)
 
-    def _boundary_refs(self, center: Tensor, offset: Tensor) -> Tensor:
-        """`(B, Q, 2R, 2)` BEV reference locations on the left and right boundaries."""
+    def _boundary_points(self, center: Tensor, offset: Tensor) -> Tensor:
+        """`(B, Q, 2R, 3)` the lane attention's reference points on the left and right boundaries (metres)."""
         c = denormalize(center, self.config)
-        left = resample_polyline(c + offset, self.config.lane_ref_points)[..., :2]
-        right = resample_polyline(c - offset, self.config.lane_ref_points)[..., :2]
-        return bev_location(torch.cat([left, right], 2), self.config).clamp(0, 1)
+        left = resample_polyline(c + offset, self.config.lane_ref_points)
+        right = resample_polyline(c - offset, self.config.lane_ref_points)
+        return torch.cat([left, right], 2)
 
     def _prior_queries(
         self,

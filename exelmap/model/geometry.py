@@ -130,7 +130,8 @@ def project_to_cameras(
     """Project ego-frame points into every camera.
 
     Args:
-        points: `(Q, Z, 3)` ego-frame points (e.g. BEV pillars: Z heights per cell).
+        points: `(Q, Z, 3)` ego-frame points shared by the batch (e.g. BEV pillars: Z heights per cell), or
+            `(B, Q, Z, 3)` per frame (e.g. the decoder queries' reference points).
         K: `(B, N, 3, 3)` intrinsics in pixels of the `image_size` images.
         ego_SE3_cam: `(B, N, 4, 4)` camera poses.
         image_size: `(height, width)`.
@@ -140,15 +141,18 @@ def project_to_cameras(
         (in front of the camera, inside the image).
     """
     cam_SE3_ego = torch.linalg.inv(ego_SE3_cam)
-    p = points.reshape(-1, 3)
-    p_cam = torch.einsum("bnij,qj->bnqi", cam_SE3_ego[..., :3, :3], p) + cam_SE3_ego[..., None, :3, 3]
+    if points.dim() == 3:
+        p_cam = torch.einsum("bnij,qj->bnqi", cam_SE3_ego[..., :3, :3], points.reshape(-1, 3))
+    else:
+        p_cam = torch.einsum("bnij,bqj->bnqi", cam_SE3_ego[..., :3, :3], points.flatten(1, 2))
+    p_cam = p_cam + cam_SE3_ego[..., None, :3, 3]
     depth = p_cam[..., 2]
     uvw = torch.einsum("bnij,bnqj->bnqi", K, p_cam)
     uv = uvw[..., :2] / depth.clamp(min=1e-5)[..., None]
     h, w = image_size
     norm = uv / uv.new_tensor([w, h])
     valid = (depth > 0.1) & (norm >= 0).all(-1) & (norm <= 1).all(-1)
-    shape = (*K.shape[:2], *points.shape[:2])
+    shape = (*K.shape[:2], *points.shape[-3:-1])
     return norm.reshape(*shape, 2), valid.reshape(shape)
 
 

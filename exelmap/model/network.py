@@ -85,7 +85,10 @@ class ExelMap(nn.Module):
             prior = self.prior_encoder(inputs.prior_points, inputs.prior_types, inputs.prior_mask)
         bev_prior = prior if self.config.prior_mode == "cross_attention" else None
         bev = self.bev_encoder(feats, inputs.K, inputs.ego_SE3_cam, inputs.cam_mask, bev_prior)
-        outputs = self.decoder(bev, prior, inputs.prior_points, inputs.prior_mask, inputs.prior_kind)
+        cameras = None
+        if self.config.decoder_image_points and feats is not None:
+            cameras = (feats, inputs.K, inputs.ego_SE3_cam, inputs.cam_mask)
+        outputs = self.decoder(bev, prior, inputs.prior_points, inputs.prior_mask, inputs.prior_kind, cameras)
         if self.perspective is not None and self.training and feats is not None:
             logits = self.perspective(feats[0])  # (B·N, C, h, w)
             outputs[0]["perspective"] = logits.view(*inputs.images.shape[:2], *logits.shape[1:])

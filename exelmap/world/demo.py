@@ -212,7 +212,7 @@ def run_demo(
     with _spawn_pool(2) as pool:
         image_run = pool.submit(train, train_pairs, out / RUNS["model"], model, training, progress=progress, threads=1)
         _make_data(out, summary, sizes, ("val", "test"), *data, max(1, workers - 1), progress=False)
-        control = replace(model, images=False)
+        control = model.without_images()
         control_run = pool.submit(
             train, train_pairs, out / RUNS["no-image model"], control, training, progress=False, threads=1
         )

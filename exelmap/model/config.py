@@ -68,14 +68,15 @@ class ModelConfig:
             (non-maximum suppression, so that one element does not take several selected queries). 0: the plain
             top cells.
         lane_ref_points: reference points per boundary for lane attention.
+        lane_points_per_ref: sampling points per reference point and head (LaneSegNet: 16 refs × 2 = 32).
         decoder_image_points: > 0: each decoder layer also attends to the camera features directly, after its
             lane attention on the BEV: its lane reference points, at their own heights, are projected into every
             camera, and this many points per reference point, level and head are sampled around them
             (deformable attention on every FPN level, averaged over the cameras that see the query), as DETR3D's
-            and Sparse4D's decoders sample the images. The BEV's cells are 2 m for `tiny`; this path reads
-            where the query's own edges lie in the pixels. Needs images.
-            0: the decoder reads only the BEV (LaneSegNet, ExelMap).
-        lane_points_per_ref: sampling points per reference point and head (LaneSegNet: 16 refs × 2 = 32).
+            and Sparse4D's decoders sample the images, so that each query sees the pixels at its own edges
+            rather than the BEV's cells (2 m for `tiny`). On the demo world's hour variant it removed most false
+            deletions but placed crossings no closer (docs/benchmarks.md, "The decoder reads the cameras at its
+            own points"). Needs images. 0: the decoder reads only the BEV (LaneSegNet, ExelMap).
         num_points: points per polyline.
         num_classes: element classes (lane, ped_crossing).
         num_boundary_types: boundary types (none, solid, dashed).

@@ -76,7 +76,8 @@ class ModelConfig:
             and Sparse4D's decoders sample the images, so that each query sees the pixels at its own edges
             rather than the BEV's cells (2 m for `tiny`). On the demo world's hour variant it removed most false
             deletions but placed crossings no closer (docs/benchmarks.md, "The decoder reads the cameras at its
-            own points"). Needs images. 0: the decoder reads only the BEV (LaneSegNet, ExelMap).
+            own points"); at the demo's 96 × 128 images and 2000 steps it did not help, so the demo keeps 0.
+            Needs images. 0: the decoder reads only the BEV (LaneSegNet, ExelMap).
         num_points: points per polyline.
         num_classes: element classes (lane, ped_crossing).
         num_boundary_types: boundary types (none, solid, dashed).

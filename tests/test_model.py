@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -37,6 +38,7 @@ from exelmap.model.losses import (
 )
 from exelmap.model.network import ModelInputs, build_model, load_model, outputs_to_elements, save_model
 from exelmap.model.prior_encoder import PriorEncoder
+from exelmap.model.refine import EDGE_RANGE_M, EDGE_SAMPLES, EdgeRefiner
 from tests.helpers import CALIBRATED_LOG
 
 TINY = PRESETS["tiny"]
@@ -829,11 +831,131 @@ def test_decoder_image_attention_reads_the_pixels_at_the_queries_points() -> Non
     assert torch.allclose(unseen, plain, atol=1e-4)
 
 
+def ground_image(cfg: ModelConfig, paint: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> tuple[torch.Tensor, ...]:
+    """One forward camera 1.6 m over flat ground (z = 0), and its `(3, H, W)` image: `paint(x, y)` of each pixel's
+    ground point in every channel (0 above the horizon); with its K and pose as `rig` makes them."""
+    K, poses = rig(1, 1, cfg.image_size)
+    h, w = cfg.image_size
+    v, u = np.mgrid[0:h, 0:w] + 0.5  # pixel centres, as grid_sample reads them
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K[0, 0].numpy()).T @ poses[0, 0, :3, :3].numpy().T
+    down = rays[..., 2] < -1e-6
+    t = np.where(down, 1.6 / np.where(down, -rays[..., 2], 1.0), 0.0)
+    value = np.where(down, paint(t * rays[..., 0], t * rays[..., 1]), 0.0)
+    return torch.tensor(value, dtype=torch.float32).expand(3, h, w), K, poses
+
+
+def crossing_points(x: torch.Tensor, half_width: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
+    """`(len(x), 3, P, 3)` crossings from ego y −3 to +3 m at ego x `x` (centerline direction +y, so left is at
+    −x), `half_width` either side along x, on the ground."""
+    y = torch.linspace(-3, 3, cfg.num_points)
+    center = torch.stack([x[:, None].expand(-1, len(y)), y.expand(len(x), -1), torch.zeros(len(x), len(y))], -1)
+    o = torch.stack([-half_width, torch.zeros_like(x), torch.zeros_like(x)], -1)[:, None]
+    return torch.stack([center, center + o, center - o], 1)
+
+
+def test_edge_refiner_reads_the_pixels_across_each_boundary() -> None:
+    cfg = replace(TINY, edge_refine_points=4)
+    with pytest.raises(ValueError, match="edge_refine_points"):
+        replace(cfg, images=False).validate()
+    image, K, poses = ground_image(cfg, lambda x, y: x)  # every pixel holds its ground point's x
+    refiner = EdgeRefiner(cfg)
+    points = crossing_points(torch.tensor([10.0]), torch.tensor([1.5]), cfg)[None]  # left edge at x 8.5, right 11.5
+    # A second camera, absent, with another image: never read, but counted as present cameras are.
+    images = torch.stack([image, torch.full_like(image, 100.0)])[None]
+    mask = torch.tensor([[True, False]])
+    features, normal = refiner.profiles(points, images, K.expand(1, 2, 3, 3), poses.expand(1, 2, 4, 4), mask)
+    assert features.shape == (1, 1, 2, 4, EDGE_SAMPLES, 4)
+    assert torch.allclose(normal, torch.tensor([-1.0, 0.0, 0.0]).expand_as(normal))
+    steps = torch.linspace(-EDGE_RANGE_M, EDGE_RANGE_M, EDGE_SAMPLES)
+    # From inside to outside: the left profile runs towards −x from 8.5, the right one towards +x from 11.5.
+    assert torch.allclose(features[0, 0, 0, :, :, 0], (8.5 - steps).expand(4, -1), atol=0.1)
+    assert torch.allclose(features[0, 0, 1, :, :, 0], (11.5 + steps).expand(4, -1), atol=0.1)
+    assert torch.equal(features[..., 3], torch.full_like(features[..., 3], 0.5))  # one of the two cameras
+    # At initialisation the shift is zero: the refined geometry is the decoder's.
+    output = {"points": points, "logits": torch.zeros(1, 1, cfg.num_classes)}
+    refined = refiner(output, images, K.expand(1, 2, 3, 3), poses.expand(1, 2, 4, 4), mask)
+    assert torch.equal(refined["points"], points) and refined["coarse_points"] is points
+
+
+def test_edge_refiner_learns_to_move_the_boundaries_onto_the_paint() -> None:
+    """A painted band on the road (2–4 m wide, 8–14 m ahead) and crossings whose edges are up to 1 m off: trained on
+    the geometry loss alone, the refiner puts the edges within a fraction of that."""
+    cfg = replace(TINY, edge_refine_points=4)
+    torch.manual_seed(0)
+    refiner = EdgeRefiner(cfg)
+    optimizer = torch.optim.Adam(refiner.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(0)
+
+    def batch(n: int) -> tuple[torch.Tensor, ...]:
+        x0, half = 8 + 6 * torch.rand(n, generator=g), 1 + torch.rand(n, generator=g)
+        images, K, poses = [], None, None
+        for a, b in zip((x0 - half).tolist(), (x0 + half).tolist(), strict=True):
+            image, K, poses = ground_image(cfg, lambda x, y, a=a, b=b: np.where((x > a) & (x < b), 1.0, -1.0))
+            images.append(image + 0.2 * torch.randn(image.shape, generator=g))
+        truth = crossing_points(x0, half, cfg)
+        err = 2 * torch.rand(n, 2, generator=g) - 1  # metres along x, each edge
+        coarse = crossing_points(x0 + (err[:, 1] - err[:, 0]) / 2, half - (err[:, 0] + err[:, 1]) / 2, cfg)
+        # One camera per frame, each its own sample: (n, 1, ...) frames of one query.
+        return (
+            coarse[:, None],
+            truth[:, None],
+            torch.stack(images)[:, None],
+            K.expand(n, 1, 3, 3),
+            poses.expand(n, 1, 4, 4),
+        )
+
+    def edge_error(points: torch.Tensor, truth: torch.Tensor) -> float:
+        return float((points[:, :, 1:] - truth[:, :, 1:]).abs()[..., 0].mean())
+
+    for _ in range(150):
+        coarse, truth, images, K, poses = batch(8)
+        output = {"points": coarse, "logits": torch.zeros(8, 1, cfg.num_classes)}
+        refined = refiner(output, images, K, poses, torch.ones(8, 1, dtype=torch.bool))["points"]
+        loss = (refined - truth).abs().mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    coarse, truth, images, K, poses = batch(32)
+    with torch.no_grad():
+        output = {"points": coarse, "logits": torch.zeros(32, 1, cfg.num_classes)}
+        refined = refiner(output, images, K, poses, torch.ones(32, 1, dtype=torch.bool))["points"]
+    before, after = edge_error(coarse, truth), edge_error(refined, truth)
+    assert before > 0.4 and after < 0.5 * before, (before, after)
+    assert torch.allclose(refined[:, :, 0], (refined[:, :, 1] + refined[:, :, 2]) / 2)
+
+
+def test_edge_refiner_leaves_the_prior_elements_and_trains_the_decoder_apart() -> None:
+    cfg = replace(TINY, prior_mode="queries", num_queries=40, selected_queries=10, edge_refine_points=4)
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    with torch.no_grad():
+        model.refiner.shift.bias.fill_(1.0)  # a shift everywhere
+    batch = inputs(cfg)
+    batch.prior_mask[1] = False  # frame 1: no prior element, so its targets are matched to the refined queries
+    outputs = model(batch)
+    last = outputs[-1]
+    moved = (last["points"] - last["coarse_points"]).abs().flatten(2).amax(-1)  # (B, Q)
+    assert torch.equal(moved[:, : cfg.max_prior_elements], torch.zeros_like(moved[:, : cfg.max_prior_elements]))
+    assert (moved[:, cfg.max_prior_elements :] > 0.1).all()
+    terms = layer_losses(last, targets(), cfg)
+    assert {"reg", "coarse"} <= set(terms) and terms["reg"] != terms["coarse"]  # matched on the refined geometry
+    # The refined geometry's loss reaches the refiner only; the decoder learns from the unrefined geometry.
+    refined_only = layer_losses({k: v for k, v in last.items() if k != "coarse_points"}, targets(), cfg)["reg"]
+    refined_only.backward()
+    assert model.refiner.shift.weight.grad.abs().sum() > 0
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in model.decoder.parameters())
+
+
 def test_the_no_image_control_is_the_image_network_without_its_camera_branch() -> None:
-    cfg = replace(TINY, w_perspective=1.0, decoder_image_points=2)
+    cfg = replace(TINY, w_perspective=1.0, decoder_image_points=2, edge_refine_points=4)
     control = cfg.without_images()
     control.validate()
-    assert (control.images, control.w_perspective, control.decoder_image_points) == (False, 0.0, 0)
+    assert (control.images, control.w_perspective, control.decoder_image_points, control.edge_refine_points) == (
+        False,
+        0.0,
+        0,
+        0,
+    )
     assert control == replace(TINY, images=False)
     torch.manual_seed(0)
     ours = build_model(control).state_dict()

@@ -78,6 +78,11 @@ class ModelConfig:
             deletions but placed crossings no closer (docs/benchmarks.md, "The decoder reads the cameras at its
             own points"); at the demo's 96 × 128 images and 2000 steps it did not help, so the demo keeps 0.
             Needs images. 0: the decoder reads only the BEV (LaneSegNet, ExelMap).
+        edge_refine_points: > 0: the last decoder layer's detections are refined from the camera pixels: at this
+            many points along each boundary, a profile of pixels along the boundary's normal on the road is read
+            in every camera, and an MLP shifts each boundary along its normal to where the paint's edge lies
+            (`exelmap.model.refine`), trained by the geometry loss while the decoder keeps its own on the
+            unrefined geometry. Needs images. 0: the decoder's geometry is the prediction.
         num_points: points per polyline.
         num_classes: element classes (lane, ped_crossing).
         num_boundary_types: boundary types (none, solid, dashed).
@@ -141,6 +146,7 @@ class ModelConfig:
     lane_ref_points: int = 8
     lane_points_per_ref: int = 2
     decoder_image_points: int = 0
+    edge_refine_points: int = 0
     num_points: int = 10
     num_classes: int = 2
     num_boundary_types: int = len(BOUNDARY_TYPES)
@@ -195,7 +201,7 @@ class ModelConfig:
         """The no-image control of this network: the same config without its camera branch (`images` false and
         the options that read or supervise the cameras off), so that it builds the same modules in the same
         order as the image network minus those that see the cameras."""
-        return replace(self, images=False, w_perspective=0.0, decoder_image_points=0)
+        return replace(self, images=False, w_perspective=0.0, decoder_image_points=0, edge_refine_points=0)
 
     def validate(self) -> None:
         if self.prior_mode not in ("none", "cross_attention", "queries"):
@@ -222,6 +228,8 @@ class ModelConfig:
             raise ValueError(f"w_perspective must be >= 0 and needs images, got {self.w_perspective}")
         if self.decoder_image_points < 0 or (self.decoder_image_points and not self.images):
             raise ValueError(f"decoder_image_points must be >= 0 and needs images, got {self.decoder_image_points}")
+        if self.edge_refine_points < 0 or (self.edge_refine_points and not self.images):
+            raise ValueError(f"edge_refine_points must be >= 0 and needs images, got {self.edge_refine_points}")
         if self.cell_nms_m < 0 or (self.cell_nms_m and not self.cell_geometry):
             raise ValueError(f"cell_nms_m must be >= 0 and needs cell_geometry, got {self.cell_nms_m}")
         for change in DETECTED:

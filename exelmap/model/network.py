@@ -4,6 +4,9 @@
     K, ego_SE3_cam ────────┼─ BEVEncoder (spatial cross-attn → prior cross-attn) ─ MapDecoder (lane attn →
     prior ─ PriorEncoder ──┘                                                        prior cross-attn) ─ heads
 
+With `edge_refine_points`, an `EdgeRefiner` then moves the last layer's detected boundaries onto the paint that the
+pixels show (`exelmap.model.refine`).
+
 `build_model(config)` is the one builder; `save_model` / `load_model` write and read checkpoints of weights and
 config only (loaded with `torch.load(weights_only=True)`: nothing is unpickled).
 """
@@ -28,6 +31,7 @@ from exelmap.model.bev_encoder import BEVEncoder
 from exelmap.model.config import ModelConfig
 from exelmap.model.decoder import MapDecoder
 from exelmap.model.prior_encoder import PriorEncoder
+from exelmap.model.refine import EdgeRefiner
 
 
 @dataclass
@@ -70,6 +74,7 @@ class ExelMap(nn.Module):
         self.bev_encoder = BEVEncoder(config)
         self.prior_encoder = PriorEncoder(config) if config.prior_mode != "none" else None
         self.decoder = MapDecoder(config)
+        self.refiner = EdgeRefiner(config) if config.edge_refine_points else None
         self.perspective = None
         if config.w_perspective:  # the finest FPN level → class logits at half its stride (training only)
             self.perspective = nn.Sequential(
@@ -89,6 +94,8 @@ class ExelMap(nn.Module):
         if self.config.decoder_image_points and feats is not None:
             cameras = (feats, inputs.K, inputs.ego_SE3_cam, inputs.cam_mask)
         outputs = self.decoder(bev, prior, inputs.prior_points, inputs.prior_mask, inputs.prior_kind, cameras)
+        if self.refiner is not None:
+            outputs[-1] = self.refiner(outputs[-1], inputs.images, inputs.K, inputs.ego_SE3_cam, inputs.cam_mask)
         if self.perspective is not None and self.training and feats is not None:
             logits = self.perspective(feats[0])  # (B·N, C, h, w)
             outputs[0]["perspective"] = logits.view(*inputs.images.shape[:2], *logits.shape[1:])

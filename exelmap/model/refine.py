@@ -1,0 +1,112 @@
+"""Edge refinement from the camera pixels (`ModelConfig.edge_refine_points`).
+
+The decoder places an element from the BEV, whose `tiny` cells are 2 m: a crossing's painted edges (its left and
+right boundaries, which run across the road) come out half a metre to a metre off along the road, although the
+pixels show them (docs/benchmarks.md, "Where the width is lost, probed"). This module reads the pixels themselves:
+
+- at `edge_refine_points` points evenly along each of a query's two boundaries (the last decoder layer's, ego
+  frame, metres), a profile of `EDGE_SAMPLES` road points from `-EDGE_RANGE_M` to `+EDGE_RANGE_M` along the
+  boundary's outward normal in the ground plane (the centerline's left-hand normal for the left boundary, its
+  negative for the right), at the boundary point's height;
+- each profile point is projected into every present camera (`project_to_cameras`) and the normalised image is
+  sampled there (bilinear); the cameras that see it are averaged, and a fourth channel holds the share that do;
+- a small MLP, shared by both sides, reads the side's profiles `(points × samples × 4)` and the query's class
+  probabilities and returns an outward shift `EDGE_RANGE_M · tanh(·)` (zero at initialisation);
+- the boundary moves by its shift along its normal, the centerline by the mean of both: the element keeps its shape
+  and its length across the road, and its width and position along the road follow the paint.
+
+Only queries that detect (with `prior_mode = "queries"`, not the prior elements' slots, whose geometry is the
+stale map's) are moved. The sampling positions are detached: the shift learns from the pixels, the decoder from its
+own loss on the unrefined geometry (`coarse_points`, `exelmap.model.losses`).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from exelmap.model.config import ModelConfig
+from exelmap.model.decoder import resample_polyline
+from exelmap.model.geometry import project_to_cameras
+
+EDGE_RANGE_M = 2.0  # a profile reaches this far either side of the boundary, and so does a shift
+EDGE_SAMPLES = 17  # road points per profile (0.25 m apart)
+HIDDEN = 64
+
+
+class EdgeRefiner(nn.Module):
+    """See module docstring."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.register_buffer("steps", torch.linspace(-EDGE_RANGE_M, EDGE_RANGE_M, EDGE_SAMPLES), persistent=False)
+        width = config.edge_refine_points * EDGE_SAMPLES * 4 + config.num_classes
+        self.mlp = nn.Sequential(
+            nn.Linear(width, HIDDEN), nn.ReLU(inplace=True), nn.Linear(HIDDEN, HIDDEN), nn.ReLU(inplace=True)
+        )
+        self.shift = nn.Linear(HIDDEN, 1)
+        nn.init.zeros_(self.shift.weight)
+        nn.init.zeros_(self.shift.bias)
+
+    def first_query(self) -> int:
+        """The first query that is refined: after the prior elements' slots with `prior_mode = "queries"`."""
+        return self.config.max_prior_elements if self.config.prior_mode == "queries" else 0
+
+    def profiles(
+        self, points: Tensor, images: Tensor, K: Tensor, ego_SE3_cam: Tensor, cam_mask: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """The pixel profiles across both boundaries of elements `points` `(B, Q, 3, P, 3)` (ego frame, metres).
+
+        Returns:
+            `(B, Q, 2, R, S, 4)` per side (left, right), point along the boundary and sample (from inside to
+            outside): the mean normalised RGB of the cameras that see the profile point and the share of the
+            present cameras that do (0 and 0 where none does); and `(B, Q, P, 3)` the left boundary's outward
+            normal (unit, in the ground plane, the centerline's left-hand normal; the right's is its negative).
+        """
+        cfg = self.config
+        b, q = points.shape[:2]
+        center, left, right = points.unbind(2)
+        # Left lies at +normal of the centerline's direction (AV2's left boundary, and the crossings' canonical
+        # orientation): the left-hand normal of the centerline's tangent, so that a zero width has one too.
+        c = center[..., :2]
+        tangent = torch.cat([c[:, :, 1:2] - c[:, :, :1], c[:, :, 2:] - c[:, :, :-2], c[:, :, -1:] - c[:, :, -2:-1]], 2)
+        normal = torch.stack([-tangent[..., 1], tangent[..., 0], torch.zeros_like(tangent[..., 0])], -1)
+        normal = normal / normal.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+        r = cfg.edge_refine_points
+        base = torch.stack([resample_polyline(left, r), resample_polyline(right, r)], 2)  # (B, Q, 2, R, 3)
+        outward = resample_polyline(normal, r)
+        outward = torch.stack([outward, -outward], 2)
+        profile = base[..., None, :] + self.steps[:, None] * outward[..., None, :]  # (B, Q, 2, R, S, 3)
+        uv, valid = project_to_cameras(profile.reshape(b, q * 2 * r, EDGE_SAMPLES, 3), K, ego_SE3_cam, cfg.image_size)
+        n = images.shape[1]
+        pixels = F.grid_sample(images.flatten(0, 1), (2 * uv - 1).flatten(0, 1), align_corners=False)
+        pixels = pixels.view(b, n, 3, q * 2 * r, EDGE_SAMPLES)  # (B, N, 3, Q·2R, S)
+        seen = (valid & cam_mask[:, :, None, None]).to(pixels.dtype)[:, :, None]
+        count = seen.sum(1)
+        mean = (pixels * seen).sum(1) / count.clamp(min=1)
+        features = torch.cat([mean, count / max(n, 1)], 1).view(b, 4, q, 2, r, EDGE_SAMPLES)
+        return features.permute(0, 2, 3, 4, 5, 1), normal
+
+    def forward(
+        self, output: dict[str, Tensor], images: Tensor, K: Tensor, ego_SE3_cam: Tensor, cam_mask: Tensor
+    ) -> dict[str, Tensor]:
+        """The last decoder layer's `output` with `points` refined and the unrefined ones as `coarse_points`.
+
+        Args:
+            output: one layer's outputs (`MapDecoder.forward`): `points (B, Q, 3, P, 3)`, `logits (B, Q, C)`.
+            images: `(B, N, 3, H, W)` normalised images at `image_size`; K, ego_SE3_cam, cam_mask as
+                `ModelInputs`.
+        """
+        points = output["points"]
+        q0 = self.first_query()
+        moved = points[:, q0:].detach()  # (B, Q', 3, P, 3)
+        features, normal = self.profiles(moved, images, K, ego_SE3_cam, cam_mask)
+        probs = output["logits"][:, q0:].detach().sigmoid()[:, :, None].expand(-1, -1, 2, -1)  # (B, Q', 2, C)
+        shift = EDGE_RANGE_M * torch.tanh(self.shift(self.mlp(torch.cat([features.flatten(3), probs], -1))))
+        left = moved[:, :, 1] + shift[:, :, 0, None] * normal  # shift (B, Q', 2, 1): outward, metres
+        right = moved[:, :, 2] - shift[:, :, 1, None] * normal
+        refined = torch.stack([(left + right) / 2, left, right], 2)
+        # The refined output trains only the shift; `coarse_points` trains the decoder, as without refinement.
+        return output | {"points": torch.cat([points[:, :q0].detach(), refined], 1), "coarse_points": points}

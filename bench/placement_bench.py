@@ -6,7 +6,8 @@ starts from (its boundary reference points, read with a forward pre-hook) and ea
 own frame (u along its edges, n across them, which is along the road), the error of one output is the mean over its
 two edges of |offset along n − the truth's|, the edges paired either way; the width is the distance between its
 edges along n. Prints per stage the median error, the share under 0.25 m and the width's error and correlation with
-the truth's width (a width that ignores the truth regresses to the mean: correlation near 0).
+the truth's width (a width that ignores the truth regresses to the mean: correlation near 0). With the edge refiner
+(`ModelConfig.edge_refine_points`) the last layer is shown before it ("layer K, unrefined") and after it.
 
     python bench/placement_bench.py --checkpoint RUN/model.pt --pairs PAIRS [--frames N]
 """
@@ -81,6 +82,8 @@ def main() -> None:
                     continue
                 q = int(candidates[int(np.argmin(distance))])
                 stages = [start[q]] + [o["points"][0, q, 1:, :, :2].numpy() for o in outputs]
+                if "coarse_points" in last:
+                    stages.insert(-1, last["coarse_points"][0, q, 1:, :, :2].numpy())
                 measured = [edge_error(edges, truth[1:, :, :2]) for edges in stages]
                 rows.append([e for e, _ in measured] + [w for _, w in measured])
                 widths.append(edge_error(truth[1:, :, :2], truth[1:, :, :2])[1])
@@ -89,9 +92,12 @@ def main() -> None:
     header = ["stage", "edge error median, m", "under 0.25 m", "width error median, m", "width's correlation"]
     print("\n| " + " | ".join(header) + " |\n" + "|---" * len(header) + "|")
     stages = len(r[0]) // 2 if len(r) else 0
+    names = ["start"] + [f"layer {k + 1}" for k in range(cfg.decoder_layers)]
+    if stages > len(names):
+        names.insert(-1, f"layer {cfg.decoder_layers}, unrefined")
     for s in range(stages):
         error, width = r[:, s], r[:, stages + s]
-        name = "start" if s == 0 else f"layer {s}"
+        name = names[s]
         corr = np.corrcoef(truth_width, width)[0, 1] if width.std() > 0 else float("nan")
         print(
             f"| {name} | {np.median(error):.2f} | {np.mean(error < 0.25):.2f} | "

@@ -944,6 +944,17 @@ def test_edge_refiner_leaves_the_prior_elements_and_trains_the_decoder_apart() -
     refined_only.backward()
     assert model.refiner.shift.weight.grad.abs().sum() > 0
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in model.decoder.parameters())
+    # Denoising: in training every query, the prior's too, is refined from its geometry moved by the noise.
+    noisy = build_model(replace(cfg, edge_refine_noise_m=1.0))
+    assert "denoised_points" not in noisy.eval()(batch)[-1]
+    last = noisy.train()(batch)[-1]
+    moved = (last["denoised_points"] - last["coarse_points"]).abs().flatten(2).amax(-1)
+    assert (moved > 0).all() and (moved < 2 * 1.0 + 1e-4).all()  # the refiner starts at zero shift
+    terms = layer_losses(last, targets(), replace(cfg, edge_refine_noise_m=1.0))
+    assert terms["denoise"] > terms["reg"]
+    terms["denoise"].backward()
+    assert noisy.refiner.shift.weight.grad.abs().sum() > 0
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in noisy.decoder.parameters())
 
 
 def test_the_no_image_control_is_the_image_network_without_its_camera_branch() -> None:

@@ -83,6 +83,10 @@ class ModelConfig:
             in every camera, and an MLP shifts each boundary along its normal to where the paint's edge lies
             (`exelmap.model.refine`), trained by the geometry loss while the decoder keeps its own on the
             unrefined geometry. Needs images. 0: the decoder's geometry is the prediction.
+        edge_refine_noise_m: with `edge_refine_points`, training also refines every query (the prior's too) from
+            its unrefined geometry with each boundary moved along its normal by a uniform draw within ± this many
+            metres, learnt on the same matches (denoising, as DN-DETR), so that every matched element teaches the
+            refiner, not only the few detections. 0: off.
         num_points: points per polyline.
         num_classes: element classes (lane, ped_crossing).
         num_boundary_types: boundary types (none, solid, dashed).
@@ -147,6 +151,7 @@ class ModelConfig:
     lane_points_per_ref: int = 2
     decoder_image_points: int = 0
     edge_refine_points: int = 0
+    edge_refine_noise_m: float = 0.0
     num_points: int = 10
     num_classes: int = 2
     num_boundary_types: int = len(BOUNDARY_TYPES)
@@ -201,7 +206,9 @@ class ModelConfig:
         """The no-image control of this network: the same config without its camera branch (`images` false and
         the options that read or supervise the cameras off), so that it builds the same modules in the same
         order as the image network minus those that see the cameras."""
-        return replace(self, images=False, w_perspective=0.0, decoder_image_points=0, edge_refine_points=0)
+        return replace(
+            self, images=False, w_perspective=0.0, decoder_image_points=0, edge_refine_points=0, edge_refine_noise_m=0.0
+        )
 
     def validate(self) -> None:
         if self.prior_mode not in ("none", "cross_attention", "queries"):
@@ -230,6 +237,10 @@ class ModelConfig:
             raise ValueError(f"decoder_image_points must be >= 0 and needs images, got {self.decoder_image_points}")
         if self.edge_refine_points < 0 or (self.edge_refine_points and not self.images):
             raise ValueError(f"edge_refine_points must be >= 0 and needs images, got {self.edge_refine_points}")
+        if self.edge_refine_noise_m < 0 or (self.edge_refine_noise_m and not self.edge_refine_points):
+            raise ValueError(
+                f"edge_refine_noise_m must be >= 0 and needs edge_refine_points, got {self.edge_refine_noise_m}"
+            )
         if self.cell_nms_m < 0 or (self.cell_nms_m and not self.cell_geometry):
             raise ValueError(f"cell_nms_m must be >= 0 and needs cell_geometry, got {self.cell_nms_m}")
         for change in DETECTED:

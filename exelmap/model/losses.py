@@ -9,7 +9,8 @@ Losses, for every decoder layer (auxiliary outputs) and summed:
 - class: sigmoid focal loss (α 0.25, γ 2) over all queries and classes, summed and divided by max(1, matched);
 - geometry: L1 over the 90 values of matched queries / max(1, matched); with `edge_refine_points` the last
   layer's refined geometry (`points`, whose loss reaches only the edge refiner) and, as `coarse`, its unrefined
-  `coarse_points` (which trains the decoder), both matched on the refined geometry;
+  `coarse_points` (which trains the decoder), both matched on the refined geometry; with `edge_refine_noise_m`,
+  as `denoise`, the refiner's output from the unrefined geometry with noise (`denoised_points`), on the same matches;
 - boundary types: cross-entropy of left and right types of matched queries (each weighted `w_type`);
 - topology: sigmoid focal loss on the successor logits between matched queries, averaged over those pairs;
 - instance masks (models with `w_mask`): per matched query of an element that is not deleted (the cameras see
@@ -128,7 +129,7 @@ def layer_losses(
     cls_target = torch.zeros(b, q, c, device=device)
     change_target = torch.zeros(b, q, len(DETECTED), device=device)
     detected = torch.as_tensor([int(c) for c in DETECTED], device=device)
-    reg, coarse, types, topo, masks = [], [], [], [], []
+    reg, coarse, denoised, types, topo, masks = [], [], [], [], [], []
     num_matched = 0
     for i, t in enumerate(targets):
         rows, cols = match(out["logits"][i], out["points"][i], t, cfg, out["valid"][i] if "valid" in out else None)
@@ -141,6 +142,8 @@ def layer_losses(
         reg.append((out["points"][i, r] - t.points[k]).abs().sum())
         if "coarse_points" in out:
             coarse.append((out["coarse_points"][i, r] - t.points[k]).abs().sum())
+        if "denoised_points" in out:
+            denoised.append((out["denoised_points"][i, r] - t.points[k]).abs().sum())
         types.append(
             F.cross_entropy(
                 out["types"][i, r].reshape(-1, cfg.num_boundary_types), t.types[k].reshape(-1), reduction="sum"
@@ -161,9 +164,10 @@ def layer_losses(
         "reg": cfg.w_reg * (torch.stack(reg).sum() if reg else zero) / norm,
         "types": cfg.w_type * (torch.stack(types).sum() if types else zero) / norm,
     }
-    if "coarse_points" in out:
-        unmatched = zero + out["coarse_points"].sum() * 0
-        terms["coarse"] = cfg.w_reg * (torch.stack(coarse).sum() if coarse else unmatched) / norm
+    for name, key, values in (("coarse", "coarse_points", coarse), ("denoise", "denoised_points", denoised)):
+        if key in out:
+            unmatched = zero + out[key].sum() * 0
+            terms[name] = cfg.w_reg * (torch.stack(values).sum() if values else unmatched) / norm
     if masks:
         terms["mask"] = cfg.w_mask * torch.stack(masks).sum() / norm
     elif "masks" in out:

@@ -35,6 +35,16 @@ EDGE_SAMPLES = 17  # road points per profile (0.25 m apart)
 HIDDEN = 64
 
 
+def left_normal(points: Tensor) -> Tensor:
+    """`(B, Q, P, 3)` unit normals in the ground plane of elements `(B, Q, 3, P, 3)`: the left-hand normal of the
+    centerline's tangent. The left boundary lies on that side (AV2's left, and the crossings' canonical
+    orientation), and a zero width has a normal too."""
+    c = points[:, :, 0, :, :2]
+    tangent = torch.cat([c[:, :, 1:2] - c[:, :, :1], c[:, :, 2:] - c[:, :, :-2], c[:, :, -1:] - c[:, :, -2:-1]], 2)
+    normal = torch.stack([-tangent[..., 1], tangent[..., 0], torch.zeros_like(tangent[..., 0])], -1)
+    return normal / normal.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+
+
 class EdgeRefiner(nn.Module):
     """See module docstring."""
 
@@ -67,13 +77,8 @@ class EdgeRefiner(nn.Module):
         """
         cfg = self.config
         b, q = points.shape[:2]
-        center, left, right = points.unbind(2)
-        # Left lies at +normal of the centerline's direction (AV2's left boundary, and the crossings' canonical
-        # orientation): the left-hand normal of the centerline's tangent, so that a zero width has one too.
-        c = center[..., :2]
-        tangent = torch.cat([c[:, :, 1:2] - c[:, :, :1], c[:, :, 2:] - c[:, :, :-2], c[:, :, -1:] - c[:, :, -2:-1]], 2)
-        normal = torch.stack([-tangent[..., 1], tangent[..., 0], torch.zeros_like(tangent[..., 0])], -1)
-        normal = normal / normal.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+        _, left, right = points.unbind(2)
+        normal = left_normal(points)
         r = cfg.edge_refine_points
         base = torch.stack([resample_polyline(left, r), resample_polyline(right, r)], 2)  # (B, Q, 2, R, 3)
         outward = resample_polyline(normal, r)
@@ -89,24 +94,40 @@ class EdgeRefiner(nn.Module):
         features = torch.cat([mean, count / max(n, 1)], 1).view(b, 4, q, 2, r, EDGE_SAMPLES)
         return features.permute(0, 2, 3, 4, 5, 1), normal
 
+    def refine(self, points: Tensor, logits: Tensor, cameras: tuple[Tensor, Tensor, Tensor, Tensor]) -> Tensor:
+        """`(B, Q, 3, P, 3)` elements `points` with both boundaries shifted along their normals (see module doc);
+        `logits` `(B, Q, C)` their class logits; `cameras` `(images, K, ego_SE3_cam, cam_mask)`."""
+        features, normal = self.profiles(points, *cameras)
+        probs = logits.detach().sigmoid()[:, :, None].expand(-1, -1, 2, -1)  # (B, Q, 2, C)
+        shift = EDGE_RANGE_M * torch.tanh(self.shift(self.mlp(torch.cat([features.flatten(3), probs], -1))))
+        left = points[:, :, 1] + shift[:, :, 0, None] * normal  # shift (B, Q, 2, 1): outward, metres
+        right = points[:, :, 2] - shift[:, :, 1, None] * normal
+        return torch.stack([(left + right) / 2, left, right], 2)
+
     def forward(
         self, output: dict[str, Tensor], images: Tensor, K: Tensor, ego_SE3_cam: Tensor, cam_mask: Tensor
     ) -> dict[str, Tensor]:
-        """The last decoder layer's `output` with `points` refined and the unrefined ones as `coarse_points`.
+        """The last decoder layer's `output` with `points` refined and the unrefined ones as `coarse_points`; in
+        training with `edge_refine_noise_m`, also `denoised_points`: every query refined from its unrefined
+        geometry with each boundary moved along its normal by a uniform draw within ±`edge_refine_noise_m`.
 
         Args:
             output: one layer's outputs (`MapDecoder.forward`): `points (B, Q, 3, P, 3)`, `logits (B, Q, C)`.
             images: `(B, N, 3, H, W)` normalised images at `image_size`; K, ego_SE3_cam, cam_mask as
                 `ModelInputs`.
         """
-        points = output["points"]
+        points, logits = output["points"], output["logits"]
+        cameras = (images, K, ego_SE3_cam, cam_mask)
         q0 = self.first_query()
-        moved = points[:, q0:].detach()  # (B, Q', 3, P, 3)
-        features, normal = self.profiles(moved, images, K, ego_SE3_cam, cam_mask)
-        probs = output["logits"][:, q0:].detach().sigmoid()[:, :, None].expand(-1, -1, 2, -1)  # (B, Q', 2, C)
-        shift = EDGE_RANGE_M * torch.tanh(self.shift(self.mlp(torch.cat([features.flatten(3), probs], -1))))
-        left = moved[:, :, 1] + shift[:, :, 0, None] * normal  # shift (B, Q', 2, 1): outward, metres
-        right = moved[:, :, 2] - shift[:, :, 1, None] * normal
-        refined = torch.stack([(left + right) / 2, left, right], 2)
+        refined = self.refine(points[:, q0:].detach(), logits[:, q0:], cameras)
         # The refined output trains only the shift; `coarse_points` trains the decoder, as without refinement.
-        return output | {"points": torch.cat([points[:, :q0].detach(), refined], 1), "coarse_points": points}
+        out = output | {"points": torch.cat([points[:, :q0].detach(), refined], 1), "coarse_points": points}
+        noise = self.config.edge_refine_noise_m
+        if self.training and noise:
+            coarse = points.detach()
+            normal = left_normal(coarse)
+            draw = noise * (2 * torch.rand(*coarse.shape[:2], 2, 1, 1, device=coarse.device) - 1)
+            left, right = coarse[:, :, 1] + draw[:, :, 0] * normal, coarse[:, :, 2] - draw[:, :, 1] * normal
+            noisy = torch.stack([(left + right) / 2, left, right], 2)
+            out["denoised_points"] = self.refine(noisy, logits, cameras)
+        return out

@@ -45,6 +45,14 @@ def left_normal(points: Tensor) -> Tensor:
     return normal / normal.norm(dim=-1, keepdim=True).clamp(min=1e-6)
 
 
+def moved_apart(points: Tensor, normal: Tensor, shift: Tensor) -> Tensor:
+    """Elements `(B, Q, 3, P, 3)` with the left boundary moved `shift[..., 0]` metres along `normal` `(B, Q, P, 3)`
+    and the right `shift[..., 1]` against it (`shift` `(B, Q, 2)`: outward), the centerline between them."""
+    left = points[:, :, 1] + shift[:, :, 0, None, None] * normal
+    right = points[:, :, 2] - shift[:, :, 1, None, None] * normal
+    return torch.stack([(left + right) / 2, left, right], 2)
+
+
 class EdgeRefiner(nn.Module):
     """See module docstring."""
 
@@ -100,9 +108,7 @@ class EdgeRefiner(nn.Module):
         features, normal = self.profiles(points, *cameras)
         probs = logits.detach().sigmoid()[:, :, None].expand(-1, -1, 2, -1)  # (B, Q, 2, C)
         shift = EDGE_RANGE_M * torch.tanh(self.shift(self.mlp(torch.cat([features.flatten(3), probs], -1))))
-        left = points[:, :, 1] + shift[:, :, 0, None] * normal  # shift (B, Q, 2, 1): outward, metres
-        right = points[:, :, 2] - shift[:, :, 1, None] * normal
-        return torch.stack([(left + right) / 2, left, right], 2)
+        return moved_apart(points, normal, shift[..., 0])
 
     def forward(
         self, output: dict[str, Tensor], images: Tensor, K: Tensor, ego_SE3_cam: Tensor, cam_mask: Tensor
@@ -125,9 +131,6 @@ class EdgeRefiner(nn.Module):
         noise = self.config.edge_refine_noise_m
         if self.training and noise:
             coarse = points.detach()
-            normal = left_normal(coarse)
-            draw = noise * (2 * torch.rand(*coarse.shape[:2], 2, 1, 1, device=coarse.device) - 1)
-            left, right = coarse[:, :, 1] + draw[:, :, 0] * normal, coarse[:, :, 2] - draw[:, :, 1] * normal
-            noisy = torch.stack([(left + right) / 2, left, right], 2)
-            out["denoised_points"] = self.refine(noisy, logits, cameras)
+            draw = noise * (2 * torch.rand(*coarse.shape[:2], 2, device=coarse.device) - 1)
+            out["denoised_points"] = self.refine(moved_apart(coarse, left_normal(coarse), draw), logits, cameras)
         return out

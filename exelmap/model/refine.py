@@ -17,7 +17,9 @@ pixels show them (docs/benchmarks.md, "Where the width is lost, probed"). This m
 
 Only queries that detect (with `prior_mode = "queries"`, not the prior elements' slots, whose geometry is the
 stale map's) are moved. The sampling positions are detached: the shift learns from the pixels, the decoder from its
-own loss on the unrefined geometry (`coarse_points`, `exelmap.model.losses`).
+own loss on the unrefined geometry (`coarse_points`, `exelmap.model.losses`). With `edge_refine_noise_m`, training
+also refines every query from its unrefined geometry with its boundaries moved by noise (`denoised_points`), so
+that every matched element teaches the shift.
 """
 
 from __future__ import annotations

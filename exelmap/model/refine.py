@@ -62,9 +62,9 @@ class EdgeRefiner(nn.Module):
         super().__init__()
         self.config = config
         self.register_buffer("steps", torch.linspace(-EDGE_RANGE_M, EDGE_RANGE_M, EDGE_SAMPLES), persistent=False)
-        width = config.edge_refine_points * EDGE_SAMPLES * 4 + config.num_classes
+        inputs = config.edge_refine_points * EDGE_SAMPLES * 4 + config.num_classes  # one side's profiles, classes
         self.mlp = nn.Sequential(
-            nn.Linear(width, HIDDEN), nn.ReLU(inplace=True), nn.Linear(HIDDEN, HIDDEN), nn.ReLU(inplace=True)
+            nn.Linear(inputs, HIDDEN), nn.ReLU(inplace=True), nn.Linear(HIDDEN, HIDDEN), nn.ReLU(inplace=True)
         )
         self.shift = nn.Linear(HIDDEN, 1)
         nn.init.zeros_(self.shift.weight)

@@ -279,3 +279,37 @@ def test_demo_sizes_make_a_train_only_world_and_bad_sizes_are_refused(tmp_path: 
         with pytest.raises(UsageError, match="needs ≥ 1 train drive"):
             run_demo(tmp_path / "bad", sizes=sizes)
     assert not (tmp_path / "bad").exists()
+
+
+def _placement_limit():  # bench/placement_limit.py, a script outside the package
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("placement_limit", REPO / "bench" / "placement_limit.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_placement_reference_fits_a_crossings_edges_where_the_pixels_put_them() -> None:
+    """Known answers for `bench/placement_limit.fit_edges`: grey values painted on the bars of a 3 m wide crossing,
+    seen by pixels whose ground points are 0.1 m or 1 m apart across it, with noise."""
+    fit_edges = _placement_limit().fit_edges
+    from exelmap.world.render import ZEBRA_BAR_M, ZEBRA_GAP_M, ZEBRA_START_M
+
+    rng = np.random.default_rng(0)
+    length, width = 7.0, 3.0
+    corners = np.array([[0.0, 0.0], [length, 0.0], [length, width], [0.0, width]])  # edge1 on y = 0, edge2 on y = 3
+    for step_v, tolerance in ((0.1, 0.05), (1.0, 0.5)):
+        u, v = np.meshgrid(np.arange(0.05, length, 0.1), np.arange(-2.45, width + 2.5, step_v) + 0.03)
+        xy = np.stack([u.ravel(), v.ravel()], 1)
+        starts = np.arange(ZEBRA_START_M, length - ZEBRA_BAR_M, ZEBRA_BAR_M + ZEBRA_GAP_M)
+        bar = ((xy[:, :1] >= starts) & (xy[:, :1] <= starts + ZEBRA_BAR_M)).any(1)
+        for d1, d2 in ((0.0, 0.0), (0.4, -0.7)):  # the template's edges off by d1 (edge1) and d2 (edge2), metres
+            painted = bar & (xy[:, 1] >= d1) & (xy[:, 1] <= width + d2)
+            grey = np.where(painted, 200.0, 70.0) + rng.normal(0, 8, len(xy))
+            got = fit_edges(grey, xy, corners)
+            assert got is not None
+            assert abs(got[0] - d1) <= tolerance and abs(got[1] - d2) <= tolerance, (step_v, d1, d2, got)
+    # A crossing of which one edge is not seen is not fitted.
+    seen = xy[:, 1] < 1.0
+    assert fit_edges(grey[seen], xy[seen], corners) is None

@@ -28,6 +28,7 @@ WHITE = (228, 228, 222)
 YELLOW = (222, 178, 48)
 SKY_TOP, SKY_HORIZON = (110, 150, 205), (200, 210, 222)
 DASH_M, GAP_M, LINE_M = 3.0, 6.0, 0.15
+ZEBRA_BAR_M, ZEBRA_GAP_M, ZEBRA_START_M = 0.6, 0.6, 0.3  # a crossing's bars, along its edges
 
 
 @dataclass
@@ -104,16 +105,17 @@ def _dashes(line: NDArray[np.float64]) -> list[NDArray[np.float64]]:
     return pieces
 
 
-def _zebra_bars(e1: NDArray[np.float64], e2: NDArray[np.float64], bar: float = 0.6, gap: float = 0.6) -> list:
-    """Bars between the two edges, `bar` wide, repeating along the walking direction (the edges' direction)."""
+def _zebra_bars(e1: NDArray[np.float64], e2: NDArray[np.float64]) -> list:
+    """Bars between the two edges, `ZEBRA_BAR_M` wide, `ZEBRA_GAP_M` apart, the first `ZEBRA_START_M` from edge1's
+    first point, repeating along the walking direction (the edges' direction)."""
     a0, a1 = e1[0, :2], e1[-1, :2]
     b0, b1 = e2[0, :2], e2[-1, :2]
     if np.dot(a1 - a0, b1 - b0) < 0:
         b0, b1 = b1, b0
     length = np.linalg.norm(a1 - a0)
     bars = []
-    for s in np.arange(0.3, length - bar, bar + gap):
-        u0, u1 = s / length, (s + bar) / length
+    for s in np.arange(ZEBRA_START_M, length - ZEBRA_BAR_M, ZEBRA_BAR_M + ZEBRA_GAP_M):
+        u0, u1 = s / length, (s + ZEBRA_BAR_M) / length
         bars.append(np.array([a0 + u0 * (a1 - a0), a0 + u1 * (a1 - a0), b0 + u1 * (b1 - b0), b0 + u0 * (b1 - b0)]))
     return bars
 
@@ -146,6 +148,31 @@ def camera_rays(K: NDArray[np.float64], size: tuple[int, int]) -> NDArray[np.flo
     return (np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T).astype(np.float32)
 
 
+def ground_hits(
+    ground: object, city_SE3_cam: NDArray[np.float64], rays: NDArray[np.float32]
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+    """Where the pixels' rays meet the ground within `MAX_RANGE_M`: the flat indices `(M,)` of the pixels that see
+    it, their ray lengths `(M,)` and their ground points `(M, 2)` (city frame). The ray is intersected with the
+    plane at the ground height below the camera, then with the plane at the height found there.
+
+    Args:
+        ground: av2 `GroundHeightLayer` of the log (`get_ground_height_at_xy`).
+        city_SE3_cam: `(4, 4)` camera pose in the city frame.
+        rays: `camera_rays` of the image.
+    """
+    dirs = (rays.reshape(-1, 3) @ city_SE3_cam[:3, :3].T.astype(np.float32)).astype(np.float64)
+    origin = city_SE3_cam[:3, 3]
+    down = np.nonzero(dirs[:, 2] < -1e-4)[0]
+    d = dirs[down]
+    z = np.full(len(d), float(ground.get_ground_height_at_xy(origin[None, :2])[0]))
+    t = (z - origin[2]) / d[:, 2]
+    zz = ground.get_ground_height_at_xy(origin[:2] + t[:, None] * d[:, :2])
+    t = (np.where(np.isfinite(zz), zz, z) - origin[2]) / d[:, 2]
+    near = (t > 0) & (t < MAX_RANGE_M)
+    idx, t = down[near], t[near]
+    return idx, t, origin[:2] + t[:, None] * dirs[idx, :2]
+
+
 def render_image(
     texture: Texture,
     ground: object,
@@ -165,22 +192,12 @@ def render_image(
         rng: per-image randomness (blur, noise).
     """
     h, w = rays.shape[:2]
-    dirs = (rays.reshape(-1, 3) @ city_SE3_cam[:3, :3].T.astype(np.float32)).astype(np.float64)
-    origin = city_SE3_cam[:3, 3]
     v = np.repeat(np.arange(h) + 0.5, w)
     sky_mix = np.clip(v / h * 1.6, 0, 1)[:, None]
     colour = (1 - sky_mix) * np.array(SKY_TOP) + sky_mix * np.array(SKY_HORIZON)
-    down = np.nonzero(dirs[:, 2] < -1e-4)[0]
-    d = dirs[down]
-    # Onto the ground surface: intersect the plane at the height below the camera, then at the height found there.
-    z = np.full(len(d), float(ground.get_ground_height_at_xy(origin[None, :2])[0]))
-    t = (z - origin[2]) / d[:, 2]
-    zz = ground.get_ground_height_at_xy(origin[:2] + t[:, None] * d[:, :2])
-    t = (np.where(np.isfinite(zz), zz, z) - origin[2]) / d[:, 2]
-    near = (t > 0) & (t < MAX_RANGE_M)
-    idx, t = down[near], t[near]
+    idx, t, xy = ground_hits(ground, city_SE3_cam, rays)
     fog = (t / MAX_RANGE_M)[:, None]
-    paint = texture.sample(origin[:2] + t[:, None] * dirs[idx, :2]).astype(np.float64)
+    paint = texture.sample(xy).astype(np.float64)
     colour[idx] = (1 - 0.5 * fog) * paint + 0.5 * fog * np.array(SKY_HORIZON)
     colour = ((colour - 128) * look.contrast + 128) * look.brightness * np.array(look.tint)
     img = Image.fromarray(np.clip(colour, 0, 255).astype(np.uint8).reshape(h, w, 3))

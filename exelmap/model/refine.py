@@ -10,8 +10,13 @@ pixels show them (docs/benchmarks.md, "Where the width is lost, probed"). This m
   negative for the right), at the boundary point's height;
 - each profile point is projected into every present camera (`project_to_cameras`) and the normalised image is
   sampled there (bilinear); the cameras that see it are averaged, and a fourth channel holds the share that do;
-- a small MLP, shared by both sides, reads the side's profiles `(points × samples × 4)` and the query's class
-  probabilities and returns an outward shift `EDGE_RANGE_M · tanh(·)` (zero at initialisation);
+- a small 1-D convolution over each profile (`evidence`), shared by both sides and every point, reads the samples'
+  four channels and the query's class probabilities and scores each sample as the place of the boundary; a side's
+  scores are summed over its points (those on the gaps between a crossing's bars add about the same to every
+  sample), and its outward shift is their soft-argmax over the samples' offsets, within ±`EDGE_RANGE_M` by
+  construction and zero at initialisation (equal scores). So the head finds a step in the profile wherever it
+  lies, as a keypoint head does, where the multilayer perceptron it replaced had to learn every offset apart
+  (docs/benchmarks.md, "The edge refiner's head");
 - the boundary moves by its shift along its normal, the centerline by the mean of both: the element keeps its shape
   and its length across the road, and its width and position along the road follow the paint.
 
@@ -34,7 +39,7 @@ from exelmap.model.geometry import project_to_cameras
 
 EDGE_RANGE_M = 2.0  # a profile reaches this far either side of the boundary, and so does a shift
 EDGE_SAMPLES = 17  # road points per profile (0.25 m apart)
-HIDDEN = 64
+HIDDEN = 32
 
 
 def left_normal(points: Tensor) -> Tensor:
@@ -62,13 +67,15 @@ class EdgeRefiner(nn.Module):
         super().__init__()
         self.config = config
         self.register_buffer("steps", torch.linspace(-EDGE_RANGE_M, EDGE_RANGE_M, EDGE_SAMPLES), persistent=False)
-        inputs = config.edge_refine_points * EDGE_SAMPLES * 4 + config.num_classes  # one side's profiles, classes
-        self.mlp = nn.Sequential(
-            nn.Linear(inputs, HIDDEN), nn.ReLU(inplace=True), nn.Linear(HIDDEN, HIDDEN), nn.ReLU(inplace=True)
+        self.evidence = nn.Sequential(  # (N, 4 + C, S) -> (N, 1, S): a score per sample, from 11 samples around it
+            nn.Conv1d(4 + config.num_classes, HIDDEN, 5, padding=2),
+            nn.ReLU(inplace=True),
+            nn.Conv1d(HIDDEN, HIDDEN, 5, padding=2),
+            nn.ReLU(inplace=True),
+            nn.Conv1d(HIDDEN, 1, 3, padding=1),
         )
-        self.shift = nn.Linear(HIDDEN, 1)
-        nn.init.zeros_(self.shift.weight)
-        nn.init.zeros_(self.shift.bias)
+        nn.init.zeros_(self.evidence[-1].weight)
+        nn.init.zeros_(self.evidence[-1].bias)
 
     def first_query(self) -> int:
         """The first query that is refined: after the prior elements' slots with `prior_mode = "queries"`."""
@@ -107,10 +114,12 @@ class EdgeRefiner(nn.Module):
     def refine(self, points: Tensor, logits: Tensor, cameras: tuple[Tensor, Tensor, Tensor, Tensor]) -> Tensor:
         """`(B, Q, 3, P, 3)` elements `points` with both boundaries shifted along their normals (see module doc);
         `logits` `(B, Q, C)` their class logits; `cameras` `(images, K, ego_SE3_cam, cam_mask)`."""
-        features, normal = self.profiles(points, *cameras)
-        probs = logits.detach().sigmoid()[:, :, None].expand(-1, -1, 2, -1)  # (B, Q, 2, C)
-        shift = EDGE_RANGE_M * torch.tanh(self.shift(self.mlp(torch.cat([features.flatten(3), probs], -1))))
-        return moved_apart(points, normal, shift[..., 0])
+        features, normal = self.profiles(points, *cameras)  # (B, Q, 2, R, S, 4)
+        b, q, _, r, s, _ = features.shape
+        probs = logits.detach().sigmoid()[:, :, None, None, None].expand(-1, -1, 2, r, s, -1)  # (B, Q, 2, R, S, C)
+        x = torch.cat([features, probs], -1).reshape(b * q * 2 * r, s, -1).transpose(1, 2)
+        score = self.evidence(x).view(b, q, 2, r, s).sum(3)  # (B, Q, 2, S)
+        return moved_apart(points, normal, (score.softmax(-1) * self.steps).sum(-1))
 
     def forward(
         self, output: dict[str, Tensor], images: Tensor, K: Tensor, ego_SE3_cam: Tensor, cam_mask: Tensor

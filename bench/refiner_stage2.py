@@ -1,0 +1,112 @@
+"""Train only an edge refiner on a trained, frozen model (a second stage), and see where it places the insertions.
+
+The checkpoint's network (trained without `edge_refine_points`) gets an `EdgeRefiner` (`exelmap.model.refine`,
+`edge_refine_points` 8, denoising `edge_refine_noise_m`); everything else is frozen and kept in eval mode. The
+refiner learns for `--steps` steps of 2 training frames (AdamW 1e-3, 50 warm-up steps, cosine) from its two terms,
+the refined geometry's L1 and the denoising L1 (`exelmap.model.losses.layer_losses`). Then, on the val pairs,
+for every inserted crossing its nearest last-layer crossing (scored ≥ 0.3, centre within 3 m) gives the edges'
+error along the road before and after the refiner (`bench/placement_bench.edge_error`), by distance ahead; and
+the run's `model.pt` is written, to score with `bench/fused_bench.py --runs OUT`.
+
+    python bench/refiner_stage2.py --checkpoint RUN/model.pt --train PAIRS --val PAIRS --out OUT [--steps 1500]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from dataclasses import replace
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+import torch
+from common import cpu_name
+from placement_bench import edge_error
+
+from exelmap.data.change import Change
+from exelmap.data.elements import PED_CROSSING
+from exelmap.model.data import FrameDataset, collate
+from exelmap.model.losses import layer_losses
+from exelmap.model.network import build_model, load_model, save_model
+
+BANDS = ((0, 10), (10, 15), (15, 26))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", type=Path, required=True)
+    parser.add_argument("--train", type=Path, required=True)
+    parser.add_argument("--val", type=Path, required=True)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--steps", type=int, default=1500)
+    parser.add_argument("--noise", type=float, default=1.0, help="edge_refine_noise_m")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    base, _ = load_model(args.checkpoint)
+    if base.config.edge_refine_points:
+        raise SystemExit(f"{args.checkpoint}: already has an edge refiner")
+    cfg = replace(base.config, edge_refine_points=8, edge_refine_noise_m=args.noise)
+    model = build_model(cfg)
+    missing, unexpected = model.load_state_dict(base.state_dict(), strict=False)
+    assert not unexpected and all(k.startswith("refiner.") for k in missing), (missing, unexpected)
+    for name, p in model.named_parameters():
+        p.requires_grad = name.startswith("refiner.")
+    optimizer = torch.optim.AdamW(model.refiner.parameters(), lr=1e-3, weight_decay=0.01)
+    schedule = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: min(1.0, (s + 1) / 50) * 0.5 * (1 + math.cos(math.pi * s / args.steps))
+    )
+    train = FrameDataset(args.train, cfg)
+    rng = np.random.default_rng(0)
+    model.eval()
+    model.refiner.train()
+    start = time.time()
+    for _ in range(args.steps):
+        inputs, targets, _ = collate([train[int(i)] for i in rng.choice(len(train), 2, replace=False)])
+        terms = layer_losses(model(inputs)[-1], targets, cfg)
+        optimizer.zero_grad(set_to_none=True)
+        (terms["reg"] + terms["denoise"]).backward()
+        optimizer.step()
+        schedule.step()
+    seconds = time.time() - start
+    model.eval()
+    save_model(args.out / "model.pt", model, {"stage2_of": str(args.checkpoint), "stage2_steps": args.steps})
+    val = FrameDataset(args.val, cfg)
+    rows = []
+    with torch.no_grad():
+        for i in range(len(val)):
+            inputs, targets, _ = collate([val[i]])
+            t = targets[0]
+            inserted = torch.nonzero((t.change == int(Change.INSERTED)) & (t.kind == PED_CROSSING))[:, 0]
+            if len(inserted) == 0:
+                continue
+            last = model(inputs)[-1]
+            found = torch.nonzero(last["logits"][0, :, PED_CROSSING].sigmoid() >= 0.3)[:, 0].numpy()
+            for k in inserted.tolist():
+                truth = t.points[k].numpy()
+                if len(found) == 0:
+                    continue
+                d = np.linalg.norm(last["points"][0, found, 0, :, :2].mean(1).numpy() - truth[0, :, :2].mean(0), axis=1)
+                if d.min() > 3:
+                    continue
+                q = int(found[d.argmin()])
+                before, _ = edge_error(last["coarse_points"][0, q, 1:, :, :2].numpy(), truth[1:, :, :2])
+                after, _ = edge_error(last["points"][0, q, 1:, :, :2].numpy(), truth[1:, :, :2])
+                rows.append((abs(float(truth[0, :, 0].mean())), before, after))
+    print(f"{date.today()}, {cpu_name()}, {args.checkpoint} + refiner, {args.steps} steps in {seconds / 60:.1f} min")
+    print("\n| \\|x\\| m | inserted pieces | edge error, unrefined → refined, median m | within 0.25 m | 0.5 m |")
+    print("|---|---|---|---|---|")
+    r = np.array(rows).reshape(-1, 3)
+    for lo, hi in BANDS:
+        s = r[(r[:, 0] >= lo) & (r[:, 0] < hi)]
+        if len(s):
+            print(
+                f"| {lo}–{hi} | {len(s)} | {np.median(s[:, 1]):.2f} → {np.median(s[:, 2]):.2f} | "
+                f"{np.mean(s[:, 2] < 0.25):.2f} | {np.mean(s[:, 2] < 0.5):.2f} |"
+            )
+
+
+if __name__ == "__main__":
+    main()

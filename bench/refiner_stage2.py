@@ -6,9 +6,12 @@ refiner learns for `--steps` steps of 2 training frames (AdamW 1e-3, 50 warm-up 
 the refined geometry's L1 and the denoising L1 (`exelmap.model.losses.layer_losses`). Then, on the val pairs,
 for every inserted crossing its nearest last-layer crossing (scored ≥ 0.3, centre within 3 m) gives the edges'
 error along the road before and after the refiner (`bench/placement_bench.edge_error`), by distance ahead; and
-the run's `model.pt` is written, to score with `bench/fused_bench.py --runs OUT`.
+the run's `model.pt` is written, to score with `bench/fused_bench.py --runs OUT`. With `--steps 0` a checkpoint
+that has a refiner is evaluated as it is; `--passes N` refines N times at evaluation, each pass from the last's
+geometry (a detection that starts farther off than a profile reaches can come closer in steps).
 
     python bench/refiner_stage2.py --checkpoint RUN/model.pt --train PAIRS --val PAIRS --out OUT [--steps 1500]
+    python bench/refiner_stage2.py --checkpoint OUT/model.pt --val PAIRS --steps 0 --passes 2   (evaluate only)
 """
 
 from __future__ import annotations
@@ -29,25 +32,13 @@ from exelmap.data.change import Change
 from exelmap.data.elements import PED_CROSSING
 from exelmap.model.data import FrameDataset, collate
 from exelmap.model.losses import layer_losses
-from exelmap.model.network import build_model, load_model, save_model
+from exelmap.model.network import ExelMap, build_model, load_model, save_model
 
 BANDS = ((0, 10), (10, 15), (15, 26))
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--checkpoint", type=Path, required=True)
-    parser.add_argument("--train", type=Path, required=True)
-    parser.add_argument("--val", type=Path, required=True)
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--steps", type=int, default=1500)
-    parser.add_argument("--noise", type=float, default=1.0, help="edge_refine_noise_m")
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    base, _ = load_model(args.checkpoint)
-    if base.config.edge_refine_points:
-        raise SystemExit(f"{args.checkpoint}: already has an edge refiner")
+def train_refiner(base: ExelMap, args: argparse.Namespace) -> tuple[ExelMap, float]:
+    """`base` with a refiner trained on `args.train` (the rest frozen), written to `args.out/model.pt`."""
     cfg = replace(base.config, edge_refine_points=8, edge_refine_noise_m=args.noise)
     model = build_model(cfg)
     missing, unexpected = model.load_state_dict(base.state_dict(), strict=False)
@@ -70,9 +61,31 @@ def main() -> None:
         (terms["reg"] + terms["denoise"]).backward()
         optimizer.step()
         schedule.step()
-    seconds = time.time() - start
     model.eval()
     save_model(args.out / "model.pt", model, {"stage2_of": str(args.checkpoint), "stage2_steps": args.steps})
+    return model, time.time() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", type=Path, required=True)
+    parser.add_argument("--train", type=Path)
+    parser.add_argument("--val", type=Path, required=True)
+    parser.add_argument("--out", type=Path)
+    parser.add_argument("--steps", type=int, default=1500)
+    parser.add_argument("--noise", type=float, default=1.0, help="edge_refine_noise_m")
+    parser.add_argument(
+        "--passes", type=int, default=1, help="refine this many times at evaluation, each from the last"
+    )
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    base, _ = load_model(args.checkpoint)
+    if bool(base.config.edge_refine_points) != (args.steps == 0):
+        raise SystemExit(f"{args.checkpoint}: train a refiner on a checkpoint without one, or give --steps 0")
+    model, seconds = (base, 0.0) if args.steps == 0 else train_refiner(base, args)
+    cfg = model.config
+    model.eval()
     val = FrameDataset(args.val, cfg)
     rows = []
     with torch.no_grad():
@@ -83,6 +96,11 @@ def main() -> None:
             if len(inserted) == 0:
                 continue
             last = model(inputs)[-1]
+            cameras = (inputs.images, inputs.K, inputs.ego_SE3_cam, inputs.cam_mask)
+            q0 = model.refiner.first_query()
+            for _ in range(args.passes - 1):
+                again = model.refiner.refine(last["points"][:, q0:], last["logits"][:, q0:], cameras)
+                last["points"] = torch.cat([last["points"][:, :q0], again], 1)
             found = torch.nonzero(last["logits"][0, :, PED_CROSSING].sigmoid() >= 0.3)[:, 0].numpy()
             for k in inserted.tolist():
                 truth = t.points[k].numpy()
@@ -95,7 +113,8 @@ def main() -> None:
                 before, _ = edge_error(last["coarse_points"][0, q, 1:, :, :2].numpy(), truth[1:, :, :2])
                 after, _ = edge_error(last["points"][0, q, 1:, :, :2].numpy(), truth[1:, :, :2])
                 rows.append((abs(float(truth[0, :, 0].mean())), before, after))
-    print(f"{date.today()}, {cpu_name()}, {args.checkpoint} + refiner, {args.steps} steps in {seconds / 60:.1f} min")
+    trained = f"{args.steps} steps in {seconds / 60:.1f} min"
+    print(f"{date.today()}, {cpu_name()}, {args.checkpoint} + refiner ({trained}), {args.passes} pass(es)")
     print("\n| \\|x\\| m | inserted pieces | edge error, unrefined → refined, median m | within 0.25 m | 0.5 m |")
     print("|---|---|---|---|---|")
     r = np.array(rows).reshape(-1, 3)

@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 from exelmap.data.change import Change
 from exelmap.data.elements import PED_CROSSING
 from exelmap.model.data import FrameDataset, collate
+from exelmap.model.losses import Target
 from exelmap.model.network import load_model
 
 
@@ -38,6 +39,21 @@ def edge_error(edges: NDArray[np.float64], truth: NDArray[np.float64]) -> tuple[
     pl, pr = edges[0].mean(0) @ n, edges[1].mean(0) @ n
     error = min(abs(pl - tl) + abs(pr - tr), abs(pl - tr) + abs(pr - tl)) / 2
     return float(error), float(abs(pl - pr))
+
+
+def inserted_crossings(target: Target) -> list[int]:
+    """Indices of a frame's inserted crossings among its target elements."""
+    return torch.nonzero((target.change == int(Change.INSERTED)) & (target.kind == PED_CROSSING))[:, 0].tolist()
+
+
+def nearest_detection(last: dict[str, torch.Tensor], truth: NDArray[np.float64], score: float) -> int | None:
+    """The query of a one-frame layer output `last` that scores ≥ `score` as a crossing with its centre nearest the
+    centre of `truth` `(3, P, 3)`, within 3 m; None without one."""
+    found = torch.nonzero(last["logits"][0, :, PED_CROSSING].sigmoid() >= score)[:, 0].numpy()
+    if len(found) == 0:
+        return None
+    distance = np.linalg.norm(last["points"][0, found, 0, :, :2].mean(1).numpy() - truth[0, :, :2].mean(0), axis=1)
+    return int(found[int(np.argmin(distance))]) if distance.min() <= 3.0 else None
 
 
 def main() -> None:
@@ -62,8 +78,8 @@ def main() -> None:
         for i in frames.tolist():
             inputs, targets, _ = collate([dataset[i]])
             t = targets[0]
-            inserted = torch.nonzero((t.change == int(Change.INSERTED)) & (t.kind == PED_CROSSING))[:, 0]
-            if len(inserted) == 0:
+            inserted = inserted_crossings(t)
+            if not inserted:
                 continue
             starts.clear()
             outputs = model(inputs)
@@ -71,16 +87,11 @@ def main() -> None:
             start = torch.stack([ref[..., 1] * 2 * cfg.fov_x - cfg.fov_x, ref[..., 0] * 2 * cfg.fov_y - cfg.fov_y], -1)
             start = start.view(len(start), 2, -1, 2).numpy()  # (Q, 2, R, 2) left, right
             last = outputs[-1]
-            candidates = torch.nonzero(last["logits"][0, :, PED_CROSSING].sigmoid() >= args.score)[:, 0].numpy()
-            for k in inserted.tolist():
+            for k in inserted:
                 truth = t.points[k].numpy()
-                if len(candidates) == 0:
+                q = nearest_detection(last, truth, args.score)
+                if q is None:
                     continue
-                centres = last["points"][0, candidates, 0, :, :2].mean(1).numpy()
-                distance = np.linalg.norm(centres - truth[0, :, :2].mean(0), axis=1)
-                if distance.min() > 3.0:
-                    continue
-                q = int(candidates[int(np.argmin(distance))])
                 stages = [start[q]] + [o["points"][0, q, 1:, :, :2].numpy() for o in outputs]
                 if "coarse_points" in last:
                     stages.insert(-1, last["coarse_points"][0, q, 1:, :, :2].numpy())

@@ -12,9 +12,10 @@ from the truth is its error. Ties (shifts that move no pixel centre across an ed
 This is the estimate a fit with the right model makes (the best-fit two-level template, least squares), so it
 shows what the pixels hold; a learnt detector that reads them well can approach it, not beat it by much.
 
-    python bench/placement_limit.py --seeds 10 11 12 13 --scales 0.125 0.25 --out DIR [--every 4]
+    python bench/placement_limit.py --seeds 10 11 12 13 --scales 0.125 0.25 [--every 4]
 
-The logs are written under `DIR/scale_<s>/` (`exelmap.world.town.generate_log`, the demo's val settings).
+Each log is generated in a temporary folder (`exelmap.world.town.generate_log`, the demo's val settings) and removed
+after its fit.
 """
 
 from __future__ import annotations
@@ -22,12 +23,14 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import tempfile
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 from PIL import Image
+from tqdm import tqdm
 
 from exelmap.data.cameras import read_rig
 from exelmap.data.poses import interpolate_poses, read_poses
@@ -45,13 +48,17 @@ def painted_crossings(log_dir: Path) -> list[NDArray[np.float64]]:
     changes = json.loads((log_dir / "map_changes.json").read_text())["events"]
     gone = {tuple(np.round(e["polygon"], 1).ravel()) for e in changes if e["change_type"] == "delete_crosswalk"}
     archive = json.loads(next((log_dir / "map").glob("log_map_archive_*.json")).read_text())
-    out = []
+    out, removed = [], 0
     for c in archive["pedestrian_crossings"].values():
         e1 = np.array([[p["x"], p["y"]] for p in c["edge1"]])
         e2 = np.array([[p["x"], p["y"]] for p in c["edge2"]])
         corners = np.array([e1[0], e1[-1], e2[-1], e2[0]])
-        if tuple(np.round(corners, 1).ravel()) not in gone:
+        if tuple(np.round(corners, 1).ravel()) in gone:
+            removed += 1
+        else:
             out.append(corners)
+    if removed != len(gone):  # an unpainted crossing fitted to bare road would pass for a poor fit
+        raise SystemExit(f"{log_dir / 'map_changes.json'}: a deleted crossing matches none of the map's")
     out += [np.array(e["polygon"]) for e in changes if e["change_type"] == "insert_crosswalk"]
     return out
 
@@ -108,6 +115,7 @@ def log_errors(log_dir: Path, every: int) -> list[tuple[float, float, float]]:
     pose_ns, city_SE3_ego = read_poses(log_dir)
     crossings = painted_crossings(log_dir)
     heights = [ground.get_ground_height_at_xy(c) for c in crossings]
+    centres = np.array([np.append(c.mean(0), [z.mean(), 1.0]) for c, z in zip(crossings, heights, strict=True)])
     rows = []
     for cam in read_rig(log_dir):
         paths = sorted((log_dir / "sensors" / "cameras" / cam.name).glob("*.jpg"))[::every]
@@ -121,13 +129,12 @@ def log_errors(log_dir: Path, every: int) -> list[tuple[float, float, float]]:
             city_SE3_cam = ego @ cam.ego_SE3_cam
             idx, _, xy = ground_hits(ground, city_SE3_cam, rays)
             grey = np.asarray(Image.open(path), dtype=np.float64).reshape(-1, 3).mean(1)[idx]
-            for corners, z in zip(crossings, heights, strict=True):
-                centre_ego = np.linalg.inv(ego) @ np.append(corners.mean(0), [z.mean(), 1.0])
-                if abs(centre_ego[0]) >= BANDS[-1] or abs(centre_ego[1]) >= BANDS[-1]:
-                    continue
-                fit = fit_edges(grey, xy, corners)
+            centres_ego = centres @ np.linalg.inv(ego).T  # (K, 4) the crossings' centres in the ego frame
+            near = np.nonzero(np.abs(centres_ego[:, :2]).max(1) < BANDS[-1])[0]
+            for k in near.tolist():
+                fit = fit_edges(grey, xy, crossings[k])
                 if fit is not None:
-                    rows.append((abs(float(centre_ego[0])), abs(fit[0]), abs(fit[1])))
+                    rows.append((abs(float(centres_ego[k, 0])), abs(fit[0]), abs(fit[1])))
     return rows
 
 
@@ -136,19 +143,18 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", required=True, help="drive seeds (the demo's: seed·100003 + i)")
     parser.add_argument("--scales", type=float, nargs="+", default=[0.125, 0.25])
     parser.add_argument("--every", type=int, default=4, help="fit every this many images of each camera")
-    parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     print("| scale | \\|x\\| m | views | edge error median, m | both edges within 0.25 m | 0.5 m | 1.0 m |")
     print("|---|---|---|---|---|---|---|")
+    bar = tqdm(total=len(args.scales) * len(args.seeds), desc="render and fit", unit="log")
     for scale in args.scales:
         rows = []
         for seed in args.seeds:
             world = replace(WorldConfig(render=True, real_changes=1), image_scale=scale)
-            folder = args.out / f"scale_{scale}" / f"seed_{seed}"
-            existing = sorted(folder.glob("*/map_changes.json"))
-            log_dir = existing[0].parent if existing else generate_log(folder, seed, world)
-            rows += log_errors(log_dir, args.every)
-        r = np.array(rows)
+            with tempfile.TemporaryDirectory() as folder:
+                rows += log_errors(generate_log(Path(folder), seed, world), args.every)
+            bar.update()
+        r = np.array(rows).reshape(-1, 3)
         for lo, hi in itertools.pairwise(BANDS):
             s = r[(r[:, 0] >= lo) & (r[:, 0] < hi)]
             if not len(s):

@@ -26,10 +26,9 @@ from pathlib import Path
 import numpy as np
 import torch
 from common import cpu_name
-from placement_bench import edge_error
+from placement_bench import edge_error, inserted_crossings, nearest_detection
+from tqdm import tqdm
 
-from exelmap.data.change import Change
-from exelmap.data.elements import PED_CROSSING
 from exelmap.model.data import FrameDataset, collate
 from exelmap.model.losses import layer_losses
 from exelmap.model.network import ExelMap, build_model, load_model, save_model
@@ -54,7 +53,7 @@ def train_refiner(base: ExelMap, args: argparse.Namespace) -> tuple[ExelMap, flo
     model.eval()
     model.refiner.train()
     start = time.time()
-    for _ in range(args.steps):
+    for _ in tqdm(range(args.steps), desc="refiner", unit="step"):
         inputs, targets, _ = collate([train[int(i)] for i in rng.choice(len(train), 2, replace=False)])
         terms = layer_losses(model(inputs)[-1], targets, cfg)
         optimizer.zero_grad(set_to_none=True)
@@ -92,8 +91,8 @@ def main() -> None:
         for i in range(len(val)):
             inputs, targets, _ = collate([val[i]])
             t = targets[0]
-            inserted = torch.nonzero((t.change == int(Change.INSERTED)) & (t.kind == PED_CROSSING))[:, 0]
-            if len(inserted) == 0:
+            inserted = inserted_crossings(t)
+            if not inserted:
                 continue
             last = model(inputs)[-1]
             cameras = (inputs.images, inputs.K, inputs.ego_SE3_cam, inputs.cam_mask)
@@ -101,15 +100,11 @@ def main() -> None:
             for _ in range(args.passes - 1):
                 again = model.refiner.refine(last["points"][:, q0:], last["logits"][:, q0:], cameras)
                 last["points"] = torch.cat([last["points"][:, :q0], again], 1)
-            found = torch.nonzero(last["logits"][0, :, PED_CROSSING].sigmoid() >= 0.3)[:, 0].numpy()
-            for k in inserted.tolist():
+            for k in inserted:
                 truth = t.points[k].numpy()
-                if len(found) == 0:
+                q = nearest_detection(last, truth, 0.3)
+                if q is None:
                     continue
-                d = np.linalg.norm(last["points"][0, found, 0, :, :2].mean(1).numpy() - truth[0, :, :2].mean(0), axis=1)
-                if d.min() > 3:
-                    continue
-                q = int(found[d.argmin()])
                 before, _ = edge_error(last["coarse_points"][0, q, 1:, :, :2].numpy(), truth[1:, :, :2])
                 after, _ = edge_error(last["points"][0, q, 1:, :, :2].numpy(), truth[1:, :, :2])
                 rows.append((abs(float(truth[0, :, 0].mean())), before, after))

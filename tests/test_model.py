@@ -950,6 +950,9 @@ def test_edge_refiner_leaves_the_prior_elements_and_trains_the_decoder_apart() -
     last = noisy.train()(batch)[-1]
     moved = (last["denoised_points"] - last["coarse_points"]).abs().flatten(2).amax(-1)
     assert (moved > 0).all() and (moved < 2 * 1.0 + 1e-4).all()  # the refiner starts at zero shift
+    # So each boundary is the unrefined one moved rigidly along its normal, by at most the noise.
+    length = (last["denoised_points"] - last["coarse_points"])[:, :, 1:].norm(dim=-1)  # (B, Q, 2, P)
+    assert torch.allclose(length, length[..., :1].expand_as(length), atol=1e-4) and (length <= 1.0 + 1e-4).all()
     terms = layer_losses(last, targets(), replace(cfg, edge_refine_noise_m=1.0))
     assert terms["denoise"] != terms["reg"]  # learnt on the noised geometry
     terms["denoise"].backward()

@@ -1,8 +1,9 @@
 """How well each decoder layer places the inserted crossings: the edges' error along the road, layer by layer.
 
-For every inserted crossing of the pairs, the query of the last layer that scores it as a crossing (≥ `--score`)
-with its centre nearest the crossing's (within 3 m) is followed through the decoder: the reference the first layer
-starts from (its boundary reference points, read with a forward pre-hook) and each layer's output. In the truth's
+For every inserted crossing of the pairs, the detecting query of the last layer (not one of the prior's slots, which
+hold the stale map's geometry) that scores it as a crossing (≥ `--score`) with its centre nearest the crossing's
+(within 3 m) is followed through the decoder: the reference the first layer starts from (its boundary reference
+points, read with a forward pre-hook) and each layer's output. In the truth's
 own frame (u along its edges, n across them, which is along the road), the error of one output is the mean over its
 two edges of |offset along n − the truth's|, the edges paired either way; the width is the distance between its
 edges along n. Prints per stage the median error, the share under 0.25 m and the width's error and correlation with
@@ -46,10 +47,13 @@ def inserted_crossings(target: Target) -> list[int]:
     return torch.nonzero((target.change == int(Change.INSERTED)) & (target.kind == PED_CROSSING))[:, 0].tolist()
 
 
-def nearest_detection(last: dict[str, torch.Tensor], truth: NDArray[np.float64], score: float) -> int | None:
-    """The query of a one-frame layer output `last` that scores ≥ `score` as a crossing with its centre nearest the
-    centre of `truth` `(3, P, 3)`, within 3 m; None without one."""
-    found = torch.nonzero(last["logits"][0, :, PED_CROSSING].sigmoid() >= score)[:, 0].numpy()
+def nearest_detection(
+    last: dict[str, torch.Tensor], truth: NDArray[np.float64], score: float, first: int
+) -> int | None:
+    """The detecting query (from slot `first` on, `ModelConfig.prior_slots`: the prior's own slots hold the stale
+    map's geometry, never an inserted crossing's detection) of a one-frame layer output `last` that scores ≥ `score`
+    as a crossing with its centre nearest the centre of `truth` `(3, P, 3)`, within 3 m; None without one."""
+    found = first + torch.nonzero(last["logits"][0, first:, PED_CROSSING].sigmoid() >= score)[:, 0].numpy()
     if len(found) == 0:
         return None
     distance = np.linalg.norm(last["points"][0, found, 0, :, :2].mean(1).numpy() - truth[0, :, :2].mean(0), axis=1)
@@ -89,7 +93,7 @@ def main() -> None:
             last = outputs[-1]
             for k in inserted:
                 truth = t.points[k].numpy()
-                q = nearest_detection(last, truth, args.score)
+                q = nearest_detection(last, truth, args.score, cfg.prior_slots)
                 if q is None:
                     continue
                 stages = [start[q]] + [o["points"][0, q, 1:, :, :2].numpy() for o in outputs]

@@ -3,12 +3,13 @@
 The checkpoint's network (trained without `edge_refine_points`) gets an `EdgeRefiner` (`exelmap.model.refine`,
 `edge_refine_points` 8, denoising `edge_refine_noise_m`); everything else is frozen and kept in eval mode. The
 refiner learns for `--steps` steps of 2 training frames (AdamW 1e-3, 50 warm-up steps, cosine) from its two terms,
-the refined geometry's L1 and the denoising L1 (`exelmap.model.losses.layer_losses`). Then, on the val pairs,
-for every inserted crossing its nearest last-layer crossing (scored ≥ 0.3, centre within 3 m) gives the edges'
-error along the road before and after the refiner (`bench/placement_bench.edge_error`), by distance ahead; and
-the run's `model.pt` is written, to score with `bench/fused_bench.py --runs OUT`. With `--steps 0` a checkpoint
-that has a refiner is evaluated as it is; `--passes N` refines N times at evaluation, each pass from the last's
-geometry (a detection that starts farther off than a profile reaches can come closer in steps).
+the refined geometry's L1 and the denoising L1 (`exelmap.model.losses.layer_losses`); with `--ends` the refiner
+moves the crossings' ends too (`edge_refine_ends`). Then, on the val pairs, for every inserted crossing its nearest
+detecting last-layer crossing (scored ≥ 0.3, centre within 3 m) gives the edges' error along the road before
+and after the refiner (`bench/placement_bench.edge_error`), by distance ahead; and the run's `model.pt` is written,
+to score with `bench/fused_bench.py --runs OUT`. With `--steps 0` a checkpoint that has a refiner is evaluated as
+it is; `--passes N` refines N times at evaluation, each pass from the last's geometry (a detection that starts
+farther off than a profile reaches can come closer in steps).
 
     python bench/refiner_stage2.py --checkpoint RUN/model.pt --train PAIRS --val PAIRS --out OUT [--steps 1500]
     python bench/refiner_stage2.py --checkpoint OUT/model.pt --val PAIRS --steps 0 --passes 2   (evaluate only)
@@ -38,7 +39,7 @@ BANDS = ((0, 10), (10, 15), (15, 26))
 
 def train_refiner(base: ExelMap, args: argparse.Namespace) -> tuple[ExelMap, float]:
     """`base` with a refiner trained on `args.train` (the rest frozen), written to `args.out/model.pt`."""
-    cfg = replace(base.config, edge_refine_points=8, edge_refine_noise_m=args.noise)
+    cfg = replace(base.config, edge_refine_points=8, edge_refine_noise_m=args.noise, edge_refine_ends=args.ends)
     model = build_model(cfg)
     missing, unexpected = model.load_state_dict(base.state_dict(), strict=False)
     assert not unexpected and all(k.startswith("refiner.") for k in missing), (missing, unexpected)
@@ -73,6 +74,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path)
     parser.add_argument("--steps", type=int, default=1500)
     parser.add_argument("--noise", type=float, default=1.0, help="edge_refine_noise_m")
+    parser.add_argument("--ends", action="store_true", help="edge_refine_ends: refine the crossings' ends too")
     parser.add_argument(
         "--passes", type=int, default=1, help="refine this many times at evaluation, each from the last"
     )
@@ -96,13 +98,13 @@ def main() -> None:
                 continue
             last = model(inputs)[-1]
             cameras = (inputs.images, inputs.K, inputs.ego_SE3_cam, inputs.cam_mask)
-            q0 = model.refiner.first_query()
+            q0 = cfg.prior_slots
             for _ in range(args.passes - 1):
                 again = model.refiner.refine(last["points"][:, q0:], last["logits"][:, q0:], cameras)
                 last["points"] = torch.cat([last["points"][:, :q0], again], 1)
             for k in inserted:
                 truth = t.points[k].numpy()
-                q = nearest_detection(last, truth, 0.3)
+                q = nearest_detection(last, truth, 0.3, q0)
                 if q is None:
                     continue
                 before, _ = edge_error(last["coarse_points"][0, q, 1:, :, :2].numpy(), truth[1:, :, :2])

@@ -38,7 +38,7 @@ from exelmap.model.losses import (
 )
 from exelmap.model.network import ModelInputs, build_model, load_model, outputs_to_elements, save_model
 from exelmap.model.prior_encoder import PriorEncoder
-from exelmap.model.refine import EDGE_RANGE_M, EDGE_SAMPLES, EdgeRefiner
+from exelmap.model.refine import EDGE_RANGE_M, EDGE_SAMPLES, END_RANGE_M, END_SAMPLES, EdgeRefiner
 from tests.helpers import CALIBRATED_LOG
 
 TINY = PRESETS["tiny"]
@@ -844,11 +844,16 @@ def ground_image(cfg: ModelConfig, paint: Callable[[np.ndarray, np.ndarray], np.
     return torch.tensor(value, dtype=torch.float32).expand(3, h, w), K, poses
 
 
-def crossing_points(x: torch.Tensor, half_width: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
-    """`(len(x), 3, P, 3)` crossings from ego y −3 to +3 m at ego x `x` (centerline direction +y, so left is at
-    −x), `half_width` either side along x, on the ground."""
-    y = torch.linspace(-3, 3, cfg.num_points)
-    center = torch.stack([x[:, None].expand(-1, len(y)), y.expand(len(x), -1), torch.zeros(len(x), len(y))], -1)
+def crossing_points(
+    x: torch.Tensor, half_width: torch.Tensor, cfg: ModelConfig, ends: torch.Tensor | None = None
+) -> torch.Tensor:
+    """`(len(x), 3, P, 3)` crossings from ego y `ends[:, 0]` to `ends[:, 1]` (default −3 to +3 m) at ego x `x`
+    (centerline direction +y, so left is at −x), `half_width` either side along x, on the ground."""
+    if ends is None:
+        ends = torch.tensor([-3.0, 3.0]).expand(len(x), 2)
+    t = torch.linspace(0, 1, cfg.num_points)
+    y = ends[:, :1] * (1 - t) + ends[:, 1:] * t  # (len(x), P)
+    center = torch.stack([x[:, None].expand_as(y), y, torch.zeros_like(y)], -1)
     o = torch.stack([-half_width, torch.zeros_like(x), torch.zeros_like(x)], -1)[:, None]
     return torch.stack([center, center + o, center - o], 1)
 
@@ -922,6 +927,92 @@ def test_edge_refiner_learns_to_move_the_boundaries_onto_the_paint() -> None:
     before, after = edge_error(coarse, truth), edge_error(refined, truth)
     assert before > 0.4 and after < 0.5 * before, (before, after)
     assert torch.allclose(refined[:, :, 0], (refined[:, :, 1] + refined[:, :, 2]) / 2)
+
+
+def test_edge_refiner_reads_and_moves_the_crossings_ends_only() -> None:
+    cfg = replace(TINY, edge_refine_points=4, edge_refine_ends=True)
+    with pytest.raises(ValueError, match="edge_refine_ends"):
+        replace(cfg, edge_refine_points=0).validate()
+    assert not cfg.without_images().edge_refine_ends
+    image, K, poses = ground_image(cfg, lambda x, y: y)  # every pixel holds its ground point's y
+    refiner = EdgeRefiner(cfg)
+    points = crossing_points(torch.tensor([16.0]), torch.tensor([1.5]), cfg)[None]  # ends at y −3 and +3
+    cameras = (image[None, None], K, poses, torch.ones(1, 1, dtype=torch.bool))
+    features, along = refiner.end_profiles(points, *cameras)
+    assert torch.equal(features[..., 3], torch.ones_like(features[..., 3]))  # the camera sees every sample
+    assert features.shape == (1, 1, 2, 4, END_SAMPLES, 4)
+    assert torch.allclose(along, torch.tensor([0.0, 1.0, 0.0]).expand_as(along))
+    steps = torch.linspace(-END_RANGE_M, END_RANGE_M, END_SAMPLES)
+    # From inside to outside: the first end's profile runs towards −y from −3, the last one's towards +y from +3.
+    assert torch.allclose(features[0, 0, 0, :, :, 0], (-3 - steps).expand(4, -1), atol=0.1)
+    assert torch.allclose(features[0, 0, 1, :, :, 0], (3 + steps).expand(4, -1), atol=0.1)
+    # Scores peaked at the outer sample: a crossing's ends move out by the range, a lane's stay, and both keep their
+    # boundaries (the boundary head is still at zero shift) and their width.
+    refiner.end_evidence.register_forward_hook(lambda m, i, o: o + torch.linspace(-30.0, 30.0, END_SAMPLES))
+    both = torch.cat([points, points], 1)
+    logits = torch.tensor([[[-20.0, 20.0], [20.0, -20.0]]])  # query 0 a crossing, query 1 a lane
+    cameras = (image.expand(1, 1, 3, *cfg.image_size), K, poses, torch.ones(1, 1, dtype=torch.bool))
+    refined = refiner({"points": both, "logits": logits}, *cameras)["points"]
+    y = refined[0, :, :, :, 1]  # (Q, 3, P)
+    assert torch.allclose(y[0, :, 0], torch.full((3,), -3 - END_RANGE_M), atol=1e-3)
+    assert torch.allclose(y[0, :, -1], torch.full((3,), 3 + END_RANGE_M), atol=1e-3)
+    assert torch.allclose(refined[0, 1], points[0, 0], atol=1e-4)
+    assert torch.allclose(refined[0, :, :, :, 0], both[0, :, :, :, 0])  # along the road: unmoved
+    # Denoising moves the ends of the queries scored as crossings only, by at most the noise's share of the range.
+    noisy = EdgeRefiner(replace(cfg, edge_refine_noise_m=1.0)).train()
+    moved = (
+        noisy({"points": both, "logits": logits}, *cameras)["denoised_points"][0, :, :, [0, -1], 1]
+        - both[0, :, :, [0, -1], 1]
+    )  # (Q, 3, 2): the ends' shift along y
+    assert (moved[0].abs() > 0).all() and (moved[0].abs() <= END_RANGE_M / EDGE_RANGE_M + 1e-4).all()
+    assert torch.equal(moved[1], torch.zeros_like(moved[1]))
+
+
+def test_edge_refiner_learns_to_move_the_crossings_ends_onto_the_paint() -> None:
+    """A painted crossing (1.5 m either side of 10–13 m ahead, its ends 1 m either side of ±2 m) and crossings whose
+    ends are up to 1 m off: trained on the geometry loss alone, the refiner puts the ends within a fraction of that."""
+    cfg = replace(TINY, edge_refine_points=4, edge_refine_ends=True)
+    torch.manual_seed(0)
+    refiner = EdgeRefiner(cfg)
+    optimizer = torch.optim.Adam(refiner.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(0)
+
+    def batch(n: int) -> tuple[torch.Tensor, ...]:
+        x0, half = 10 + 3 * torch.rand(n, generator=g), torch.full((n,), 1.5)
+        ends = torch.stack([-2 - torch.rand(n, generator=g), 2 + torch.rand(n, generator=g)], 1)
+        images, K, poses = [], None, None
+        for xa, xb, ya, yb in zip((x0 - half).tolist(), (x0 + half).tolist(), *ends.T.tolist(), strict=True):
+            inside = lambda x, y, xa=xa, xb=xb, ya=ya, yb=yb: (x > xa) & (x < xb) & (y > ya) & (y < yb)  # noqa: E731
+            image, K, poses = ground_image(cfg, lambda x, y, inside=inside: np.where(inside(x, y), 1.0, -1.0))
+            images.append(image + 0.2 * torch.randn(image.shape, generator=g))
+        truth = crossing_points(x0, half, cfg, ends)
+        coarse = crossing_points(x0, half, cfg, ends + 2 * torch.rand(n, 2, generator=g) - 1)
+        return (
+            coarse[:, None],
+            truth[:, None],
+            torch.stack(images)[:, None],
+            K.expand(n, 1, 3, 3),
+            poses.expand(n, 1, 4, 4),
+        )
+
+    def end_error(points: torch.Tensor, truth: torch.Tensor) -> float:
+        return float((points[..., [0, -1], 1] - truth[..., [0, -1], 1]).abs().mean())
+
+    logits = torch.tensor([-20.0, 20.0])  # crossings
+    for _ in range(150):
+        coarse, truth, images, K, poses = batch(8)
+        output = {"points": coarse, "logits": logits.expand(8, 1, 2)}
+        refined = refiner(output, images, K, poses, torch.ones(8, 1, dtype=torch.bool))["points"]
+        loss = (refined - truth).abs().mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    coarse, truth, images, K, poses = batch(32)
+    with torch.no_grad():
+        output = {"points": coarse, "logits": logits.expand(32, 1, 2)}
+        refined = refiner(output, images, K, poses, torch.ones(32, 1, dtype=torch.bool))["points"]
+    before, after = end_error(coarse, truth), end_error(refined, truth)
+    assert before > 0.3 and after < 0.5 * before, (before, after)
 
 
 def test_edge_refiner_leaves_the_prior_elements_and_trains_the_decoder_apart() -> None:

@@ -90,6 +90,13 @@ class ModelConfig:
             its unrefined geometry with each boundary moved along its normal by a uniform draw within ± this many
             metres, learnt on the same matches (denoising, as DN-DETR), so that every matched element teaches the
             refiner, not only the few detections. 0: off.
+        edge_refine_ends: with `edge_refine_points`, the refiner also moves each crossing's two ends along its
+            direction (its length across the road, where the bars end) from profiles through them, weighed by the
+            query's crossing probability (a lane's ends are connectivity breakpoints, not paint); its denoising
+            moves the ends of the queries scored as crossings too. On the hour variant's val it moved the found
+            insertions' ends closer (median 1.23 → 0.93 and 1.44 → 0.96 m) and raised seed 2's frame-level AP (i)
+            but not seed 0's (docs/benchmarks.md, "The crossings' ends"), so no preset or variant uses it. False:
+            the ends stay the decoder's.
         num_points: points per polyline.
         num_classes: element classes (lane, ped_crossing).
         num_boundary_types: boundary types (none, solid, dashed).
@@ -155,6 +162,7 @@ class ModelConfig:
     decoder_image_points: int = 0
     edge_refine_points: int = 0
     edge_refine_noise_m: float = 0.0
+    edge_refine_ends: bool = False
     num_points: int = 10
     num_classes: int = 2
     num_boundary_types: int = len(BOUNDARY_TYPES)
@@ -205,12 +213,24 @@ class ModelConfig:
         config.validate()
         return config
 
+    @property
+    def prior_slots(self) -> int:
+        """The leading query slots that hold the prior's elements (`prior_mode = "queries"`: the stale map's own
+        geometry, judged but not detected), else 0; the detecting queries follow."""
+        return self.max_prior_elements if self.prior_mode == "queries" else 0
+
     def without_images(self) -> ModelConfig:
         """The no-image control of this network: the same config without its camera branch (`images` false and
         the options that read or supervise the cameras off), so that it builds the same modules in the same
         order as the image network minus those that see the cameras."""
         return replace(
-            self, images=False, w_perspective=0.0, decoder_image_points=0, edge_refine_points=0, edge_refine_noise_m=0.0
+            self,
+            images=False,
+            w_perspective=0.0,
+            decoder_image_points=0,
+            edge_refine_points=0,
+            edge_refine_noise_m=0.0,
+            edge_refine_ends=False,
         )
 
     def validate(self) -> None:
@@ -244,6 +264,8 @@ class ModelConfig:
             raise ValueError(
                 f"edge_refine_noise_m must be >= 0 and needs edge_refine_points, got {self.edge_refine_noise_m}"
             )
+        if self.edge_refine_ends and not self.edge_refine_points:
+            raise ValueError("edge_refine_ends needs edge_refine_points")
         if self.cell_nms_m < 0 or (self.cell_nms_m and not self.cell_geometry):
             raise ValueError(f"cell_nms_m must be >= 0 and needs cell_geometry, got {self.cell_nms_m}")
         for change in DETECTED:

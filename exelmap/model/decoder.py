@@ -257,7 +257,7 @@ class MapDecoder(nn.Module):
         padding = None  # prior slots without a prior element: not queries (no attention, never a detection)
         if cfg.prior_mode == "queries" and prior_mask is not None:
             padding = torch.zeros(b, cfg.num_queries, dtype=torch.bool, device=bev.device)
-            padding[:, : cfg.max_prior_elements] = True
+            padding[:, : cfg.prior_slots] = True
             padding[:, : prior_mask.shape[1]] = ~prior_mask
         outputs = self._decode(x, pos, center, offset, bev_map, cross, padding, False, cameras)
         if cells is not None:

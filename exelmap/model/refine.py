@@ -18,13 +18,22 @@ pixels show them (docs/benchmarks.md, "Where the width is lost, probed"). This m
   lies, as a keypoint head does, where the multilayer perceptron it replaced had to learn every offset apart
   (docs/benchmarks.md, "The edge refiner's head");
 - the boundary moves by its shift along its normal, the centerline by the mean of both: the element keeps its shape
-  and its length across the road, and its width and position along the road follow the paint.
+  and its length across the road, and its width and position along the road follow the paint;
+- with `edge_refine_ends`, then the ends: at `edge_refine_points` points across each end (from the left boundary's
+  end to the right's), profiles of `END_SAMPLES` points within ±`END_RANGE_M` along the element's direction
+  (`direction`, outward at either end) are read the same way and scored by a head of their own
+  (`end_evidence`); each end moves along the direction by its soft-argmax, weighed by the query's crossing
+  probability (a lane's ends are connectivity breakpoints, not paint), the points between in proportion
+  (`stretched`): the crossing's length across the road follows where its bars end. On the demo world's val,
+  setting the found inserted crossings' ends to the truth puts as many under 0.5 m as setting their edges does
+  (docs/benchmarks.md, "The crossings' ends").
 
-Only queries that detect (with `prior_mode = "queries"`, not the prior elements' slots, whose geometry is the
-stale map's) are moved. The sampling positions are detached: the shift learns from the pixels, the decoder from its
+Only queries that detect (after `ModelConfig.prior_slots`, the prior elements' slots, whose geometry is the stale
+map's) are moved. The sampling positions are detached: the shift learns from the pixels, the decoder from its
 own loss on the unrefined geometry (`coarse_points`, `exelmap.model.losses`). With `edge_refine_noise_m`, training
-also refines every query from its unrefined geometry with its boundaries moved by noise (`denoised_points`), so
-that every matched element teaches the shift.
+also refines every query from its unrefined geometry with its boundaries (and, with `edge_refine_ends`, the ends of
+the queries scored as crossings) moved by noise (`denoised_points`), so that every matched element teaches the
+shift.
 """
 
 from __future__ import annotations
@@ -33,12 +42,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from exelmap.data.elements import PED_CROSSING
 from exelmap.model.config import ModelConfig
 from exelmap.model.decoder import resample_polyline
 from exelmap.model.geometry import project_to_cameras
 
 EDGE_RANGE_M = 2.0  # a profile reaches this far either side of the boundary, and so does a shift
 EDGE_SAMPLES = 17  # road points per profile (0.25 m apart)
+END_RANGE_M = 4.0  # the same through a crossing's ends, whose detections lie farther off (a quarter over 2 m)
+END_SAMPLES = 33
 HIDDEN = 32
 
 
@@ -60,6 +72,37 @@ def moved_apart(points: Tensor, normal: Tensor, shift: Tensor) -> Tensor:
     return torch.stack([(left + right) / 2, left, right], 2)
 
 
+def direction(points: Tensor) -> Tensor:
+    """`(B, Q, 3)` unit directions in the ground plane of elements `(B, Q, 3, P, 3)`: from the centerline's first
+    point to its last (across the road for a crossing)."""
+    d = points[:, :, 0, -1] - points[:, :, 0, 0]
+    d = torch.cat([d[..., :2], torch.zeros_like(d[..., 2:])], -1)
+    return d / d.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+
+
+def stretched(points: Tensor, along: Tensor, shift: Tensor) -> Tensor:
+    """Elements `(B, Q, 3, P, 3)` with their first points moved `shift[..., 0]` metres against `along` `(B, Q, 3)`
+    and their last `shift[..., 1]` along it (`shift` `(B, Q, 2)`: outward), the points between in proportion to
+    their index (the model's polylines are evenly spaced)."""
+    t = torch.linspace(0, 1, points.shape[3], device=points.device, dtype=points.dtype)
+    move = shift[..., 1, None] * t - shift[..., 0, None] * (1 - t)  # (B, Q, P)
+    return points + move[:, :, None, :, None] * along[:, :, None, None, :]
+
+
+def _evidence(config: ModelConfig) -> nn.Sequential:
+    """`(N, 4 + C, S) -> (N, 1, S)`: a score per profile sample, from the 11 samples around it; zero at first."""
+    layers = nn.Sequential(
+        nn.Conv1d(4 + config.num_classes, HIDDEN, 5, padding=2),
+        nn.ReLU(inplace=True),
+        nn.Conv1d(HIDDEN, HIDDEN, 5, padding=2),
+        nn.ReLU(inplace=True),
+        nn.Conv1d(HIDDEN, 1, 3, padding=1),
+    )
+    nn.init.zeros_(layers[-1].weight)
+    nn.init.zeros_(layers[-1].bias)
+    return layers
+
+
 class EdgeRefiner(nn.Module):
     """See module docstring."""
 
@@ -67,19 +110,36 @@ class EdgeRefiner(nn.Module):
         super().__init__()
         self.config = config
         self.register_buffer("steps", torch.linspace(-EDGE_RANGE_M, EDGE_RANGE_M, EDGE_SAMPLES), persistent=False)
-        self.evidence = nn.Sequential(  # (N, 4 + C, S) -> (N, 1, S): a score per sample, from 11 samples around it
-            nn.Conv1d(4 + config.num_classes, HIDDEN, 5, padding=2),
-            nn.ReLU(inplace=True),
-            nn.Conv1d(HIDDEN, HIDDEN, 5, padding=2),
-            nn.ReLU(inplace=True),
-            nn.Conv1d(HIDDEN, 1, 3, padding=1),
-        )
-        nn.init.zeros_(self.evidence[-1].weight)
-        nn.init.zeros_(self.evidence[-1].bias)
+        self.register_buffer("end_steps", torch.linspace(-END_RANGE_M, END_RANGE_M, END_SAMPLES), persistent=False)
+        self.evidence = _evidence(config)  # across the boundaries
+        self.end_evidence = _evidence(config) if config.edge_refine_ends else None  # along them, at the ends
 
-    def first_query(self) -> int:
-        """The first query that is refined: after the prior elements' slots with `prior_mode = "queries"`."""
-        return self.config.max_prior_elements if self.config.prior_mode == "queries" else 0
+    def _sample(
+        self,
+        base: Tensor,
+        outward: Tensor,
+        steps: Tensor,
+        images: Tensor,
+        K: Tensor,
+        ego_SE3_cam: Tensor,
+        cam_mask: Tensor,
+    ) -> Tensor:
+        """`(B, Q, K, R, S, 4)` pixel profiles through road points `base` `(B, Q, K, R, 3)` (ego frame, metres) along
+        unit directions `outward` `(B, Q, K, R, 3)`: per sample (from inside to outside) the mean normalised RGB of
+        the cameras that see the profile point and the share of the present cameras that do (0 and 0 where none
+        does)."""
+        b, q, sides, r = base.shape[:4]
+        s = len(steps)
+        profile = base[..., None, :] + steps[:, None] * outward[..., None, :]  # (B, Q, K, R, S, 3)
+        uv, valid = project_to_cameras(profile.reshape(b, q * sides * r, s, 3), K, ego_SE3_cam, self.config.image_size)
+        n = images.shape[1]
+        pixels = F.grid_sample(images.flatten(0, 1), (2 * uv - 1).flatten(0, 1), align_corners=False)
+        pixels = pixels.view(b, n, 3, q * sides * r, s)  # (B, N, 3, Q·K·R, S)
+        seen = (valid & cam_mask[:, :, None, None]).to(pixels.dtype)[:, :, None]
+        count = seen.sum(1)
+        mean = (pixels * seen).sum(1) / count.clamp(min=1)
+        features = torch.cat([mean, count / max(n, 1)], 1).view(b, 4, q, sides, r, s)
+        return features.permute(0, 2, 3, 4, 5, 1)
 
     def profiles(
         self, points: Tensor, images: Tensor, K: Tensor, ego_SE3_cam: Tensor, cam_mask: Tensor
@@ -87,39 +147,63 @@ class EdgeRefiner(nn.Module):
         """The pixel profiles across both boundaries of elements `points` `(B, Q, 3, P, 3)` (ego frame, metres).
 
         Returns:
-            `(B, Q, 2, R, S, 4)` per side (left, right), point along the boundary and sample (from inside to
-            outside): the mean normalised RGB of the cameras that see the profile point and the share of the
-            present cameras that do (0 and 0 where none does); and `(B, Q, P, 3)` the left boundary's outward
-            normal (unit, in the ground plane, the centerline's left-hand normal; the right's is its negative).
+            `(B, Q, 2, R, S, 4)` per side (left, right), point along the boundary and sample (`_sample`); and
+            `(B, Q, P, 3)` the left boundary's outward normal (unit, in the ground plane, the centerline's
+            left-hand normal; the right's is its negative).
         """
-        cfg = self.config
-        b, q = points.shape[:2]
         _, left, right = points.unbind(2)
         normal = left_normal(points)
-        r = cfg.edge_refine_points
+        r = self.config.edge_refine_points
         base = torch.stack([resample_polyline(left, r), resample_polyline(right, r)], 2)  # (B, Q, 2, R, 3)
         outward = resample_polyline(normal, r)
         outward = torch.stack([outward, -outward], 2)
-        profile = base[..., None, :] + self.steps[:, None] * outward[..., None, :]  # (B, Q, 2, R, S, 3)
-        uv, valid = project_to_cameras(profile.reshape(b, q * 2 * r, EDGE_SAMPLES, 3), K, ego_SE3_cam, cfg.image_size)
-        n = images.shape[1]
-        pixels = F.grid_sample(images.flatten(0, 1), (2 * uv - 1).flatten(0, 1), align_corners=False)
-        pixels = pixels.view(b, n, 3, q * 2 * r, EDGE_SAMPLES)  # (B, N, 3, Q·2R, S)
-        seen = (valid & cam_mask[:, :, None, None]).to(pixels.dtype)[:, :, None]
-        count = seen.sum(1)
-        mean = (pixels * seen).sum(1) / count.clamp(min=1)
-        features = torch.cat([mean, count / max(n, 1)], 1).view(b, 4, q, 2, r, EDGE_SAMPLES)
-        return features.permute(0, 2, 3, 4, 5, 1), normal
+        return self._sample(base, outward, self.steps, images, K, ego_SE3_cam, cam_mask), normal
 
-    def refine(self, points: Tensor, logits: Tensor, cameras: tuple[Tensor, Tensor, Tensor, Tensor]) -> Tensor:
-        """`(B, Q, 3, P, 3)` elements `points` with both boundaries shifted along their normals (see module doc);
-        `logits` `(B, Q, C)` their class logits; `cameras` `(images, K, ego_SE3_cam, cam_mask)`."""
-        features, normal = self.profiles(points, *cameras)  # (B, Q, 2, R, S, 4)
+    def end_profiles(
+        self, points: Tensor, images: Tensor, K: Tensor, ego_SE3_cam: Tensor, cam_mask: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """The pixel profiles through both ends of elements `points` `(B, Q, 3, P, 3)` (`edge_refine_ends`).
+
+        Returns:
+            `(B, Q, 2, R, S, 4)` per end (first, last), point across the end (`edge_refine_points` evenly from the
+            left boundary's end to the right's) and sample, along the end's outward direction (`_sample`); and
+            `(B, Q, 3)` the elements' direction (`direction`).
+        """
+        _, left, right = points.unbind(2)
+        along = direction(points)
+        r = self.config.edge_refine_points
+        t = torch.linspace(0, 1, r, device=points.device, dtype=points.dtype)[:, None]
+        ends = torch.stack([left[:, :, 0], right[:, :, 0], left[:, :, -1], right[:, :, -1]], 2)  # (B, Q, 4, 3)
+        base = torch.stack(
+            [
+                ends[:, :, 0, None] * (1 - t) + ends[:, :, 1, None] * t,
+                ends[:, :, 2, None] * (1 - t) + ends[:, :, 3, None] * t,
+            ],
+            2,
+        )  # (B, Q, 2, R, 3)
+        outward = torch.stack([-along, along], 2)[:, :, :, None].expand_as(base)
+        return self._sample(base, outward, self.end_steps, images, K, ego_SE3_cam, cam_mask), along
+
+    def _shift(self, evidence: nn.Module, features: Tensor, logits: Tensor, steps: Tensor) -> Tensor:
+        """`(B, Q, 2)` outward shifts of two sides from their profiles `features` `(B, Q, 2, R, S, 4)` and the
+        queries' class `logits` `(B, Q, C)`: the soft-argmax over the offsets of `evidence`'s scores summed over R."""
         b, q, _, r, s, _ = features.shape
         probs = logits.detach().sigmoid()[:, :, None, None, None].expand(-1, -1, 2, r, s, -1)  # (B, Q, 2, R, S, C)
         x = torch.cat([features, probs], -1).reshape(b * q * 2 * r, s, -1).transpose(1, 2)
-        score = self.evidence(x).view(b, q, 2, r, s).sum(3)  # (B, Q, 2, S)
-        return moved_apart(points, normal, (score.softmax(-1) * self.steps).sum(-1))
+        score = evidence(x).view(b, q, 2, r, s).sum(3)  # (B, Q, 2, S)
+        return (score.softmax(-1) * steps).sum(-1)
+
+    def refine(self, points: Tensor, logits: Tensor, cameras: tuple[Tensor, Tensor, Tensor, Tensor]) -> Tensor:
+        """`(B, Q, 3, P, 3)` elements `points` with both boundaries shifted along their normals and, with
+        `edge_refine_ends`, the crossings' ends along their direction (see module doc); `logits` `(B, Q, C)` their
+        class logits; `cameras` `(images, K, ego_SE3_cam, cam_mask)`."""
+        features, normal = self.profiles(points, *cameras)  # (B, Q, 2, R, S, 4)
+        refined = moved_apart(points, normal, self._shift(self.evidence, features, logits, self.steps))
+        if self.end_evidence is None:
+            return refined
+        features, along = self.end_profiles(refined, *cameras)
+        crossing = logits.detach().sigmoid()[..., PED_CROSSING, None]  # (B, Q, 1): a lane's ends are not paint
+        return stretched(refined, along, crossing * self._shift(self.end_evidence, features, logits, self.end_steps))
 
     def forward(
         self, output: dict[str, Tensor], images: Tensor, K: Tensor, ego_SE3_cam: Tensor, cam_mask: Tensor
@@ -135,13 +219,18 @@ class EdgeRefiner(nn.Module):
         """
         points, logits = output["points"], output["logits"]
         cameras = (images, K, ego_SE3_cam, cam_mask)
-        q0 = self.first_query()
+        q0 = self.config.prior_slots  # the prior's slots keep the stale map's geometry
         refined = self.refine(points[:, q0:].detach(), logits[:, q0:], cameras)
         # The refined output trains only the shift; `coarse_points` trains the decoder, as without refinement.
         out = output | {"points": torch.cat([points[:, :q0].detach(), refined], 1), "coarse_points": points}
         noise = self.config.edge_refine_noise_m
         if self.training and noise:
             coarse = points.detach()
-            draw = noise * (2 * torch.rand(*coarse.shape[:2], 2, device=coarse.device) - 1)
-            out["denoised_points"] = self.refine(moved_apart(coarse, left_normal(coarse), draw), logits, cameras)
+            draw = noise * (2 * torch.rand(*coarse.shape[:2], 4, device=coarse.device) - 1)
+            noisy = moved_apart(coarse, left_normal(coarse), draw[..., :2])
+            if self.end_evidence is not None:
+                crossing = (logits.detach().sigmoid()[..., PED_CROSSING, None] >= 0.5).to(draw)
+                # The same share of their wider range: ends move up to twice as far as boundaries.
+                noisy = stretched(noisy, direction(coarse), crossing * draw[..., 2:] * (END_RANGE_M / EDGE_RANGE_M))
+            out["denoised_points"] = self.refine(noisy, logits, cameras)
         return out

@@ -882,39 +882,33 @@ def test_edge_refiner_reads_the_pixels_across_each_boundary() -> None:
     assert torch.equal(refined["points"], points) and refined["coarse_points"] is points
 
 
-def test_edge_refiner_learns_to_move_the_boundaries_onto_the_paint() -> None:
-    """A painted band on the road (2–4 m wide, 8–14 m ahead) and crossings whose edges are up to 1 m off: trained on
-    the geometry loss alone, the refiner puts the edges within a fraction of that."""
-    cfg = replace(TINY, edge_refine_points=4)
+Frames = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+
+
+def painted_frames(
+    cfg: ModelConfig, paint: list[Callable[..., np.ndarray]], g: torch.Generator
+) -> tuple[torch.Tensor, ...]:
+    """`(images, K, poses)` of `len(paint)` frames `(n, 1, ...)`, each one camera over flat ground painted 1 where
+    `paint[i](x, y)` holds and −1 elsewhere, with noise."""
+    images, K, poses = [], None, None
+    for inside in paint:
+        image, K, poses = ground_image(cfg, lambda x, y, inside=inside: np.where(inside(x, y), 1.0, -1.0))
+        images.append(image + 0.2 * torch.randn(image.shape, generator=g))
+    n = len(paint)
+    return torch.stack(images)[:, None], K.expand(n, 1, 3, 3), poses.expand(n, 1, 4, 4)
+
+
+def trained_alone(
+    cfg: ModelConfig, batch: Callable[[int], Frames], logits: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """An `EdgeRefiner` trained alone for 150 steps of 8 frames on the geometry L1 (`logits` `(C,)` every query's),
+    then `(coarse, truth, refined)` on 32 new frames."""
     torch.manual_seed(0)
     refiner = EdgeRefiner(cfg)
     optimizer = torch.optim.Adam(refiner.parameters(), lr=3e-3)
-    g = torch.Generator().manual_seed(0)
-
-    def batch(n: int) -> tuple[torch.Tensor, ...]:
-        x0, half = 8 + 6 * torch.rand(n, generator=g), 1 + torch.rand(n, generator=g)
-        images, K, poses = [], None, None
-        for a, b in zip((x0 - half).tolist(), (x0 + half).tolist(), strict=True):
-            image, K, poses = ground_image(cfg, lambda x, y, a=a, b=b: np.where((x > a) & (x < b), 1.0, -1.0))
-            images.append(image + 0.2 * torch.randn(image.shape, generator=g))
-        truth = crossing_points(x0, half, cfg)
-        err = 2 * torch.rand(n, 2, generator=g) - 1  # metres along x, each edge
-        coarse = crossing_points(x0 + (err[:, 1] - err[:, 0]) / 2, half - (err[:, 0] + err[:, 1]) / 2, cfg)
-        # One camera per frame, each its own sample: (n, 1, ...) frames of one query.
-        return (
-            coarse[:, None],
-            truth[:, None],
-            torch.stack(images)[:, None],
-            K.expand(n, 1, 3, 3),
-            poses.expand(n, 1, 4, 4),
-        )
-
-    def edge_error(points: torch.Tensor, truth: torch.Tensor) -> float:
-        return float((points[:, :, 1:] - truth[:, :, 1:]).abs()[..., 0].mean())
-
     for _ in range(150):
         coarse, truth, images, K, poses = batch(8)
-        output = {"points": coarse, "logits": torch.zeros(8, 1, cfg.num_classes)}
+        output = {"points": coarse, "logits": logits.expand(8, 1, -1)}
         refined = refiner(output, images, K, poses, torch.ones(8, 1, dtype=torch.bool))["points"]
         loss = (refined - truth).abs().mean()
         optimizer.zero_grad()
@@ -922,9 +916,31 @@ def test_edge_refiner_learns_to_move_the_boundaries_onto_the_paint() -> None:
         optimizer.step()
     coarse, truth, images, K, poses = batch(32)
     with torch.no_grad():
-        output = {"points": coarse, "logits": torch.zeros(32, 1, cfg.num_classes)}
+        output = {"points": coarse, "logits": logits.expand(32, 1, -1)}
         refined = refiner(output, images, K, poses, torch.ones(32, 1, dtype=torch.bool))["points"]
-    before, after = edge_error(coarse, truth), edge_error(refined, truth)
+    return coarse, truth, refined
+
+
+def test_edge_refiner_learns_to_move_the_boundaries_onto_the_paint() -> None:
+    """A painted band on the road (2–4 m wide, 8–14 m ahead) and crossings whose edges are up to 1 m off: trained on
+    the geometry loss alone, the refiner puts the edges within a fraction of that."""
+    cfg = replace(TINY, edge_refine_points=4)
+    g = torch.Generator().manual_seed(0)
+
+    def batch(n: int) -> Frames:
+        x0, half = 8 + 6 * torch.rand(n, generator=g), 1 + torch.rand(n, generator=g)
+        paint = [
+            lambda x, y, a=a, b=b: (x > a) & (x < b)
+            for a, b in zip((x0 - half).tolist(), (x0 + half).tolist(), strict=True)
+        ]
+        images, K, poses = painted_frames(cfg, paint, g)
+        truth = crossing_points(x0, half, cfg)
+        err = 2 * torch.rand(n, 2, generator=g) - 1  # metres along x, each edge
+        coarse = crossing_points(x0 + (err[:, 1] - err[:, 0]) / 2, half - (err[:, 0] + err[:, 1]) / 2, cfg)
+        return coarse[:, None], truth[:, None], images, K, poses  # one query per frame
+
+    coarse, truth, refined = trained_alone(cfg, batch, torch.zeros(cfg.num_classes))
+    before, after = [float((p[:, :, 1:] - truth[:, :, 1:]).abs()[..., 0].mean()) for p in (coarse, refined)]
     assert before > 0.4 and after < 0.5 * before, (before, after)
     assert torch.allclose(refined[:, :, 0], (refined[:, :, 1] + refined[:, :, 2]) / 2)
 
@@ -972,46 +988,22 @@ def test_edge_refiner_learns_to_move_the_crossings_ends_onto_the_paint() -> None
     """A painted crossing (1.5 m either side of 10–13 m ahead, its ends 1 m either side of ±2 m) and crossings whose
     ends are up to 1 m off: trained on the geometry loss alone, the refiner puts the ends within a fraction of that."""
     cfg = replace(TINY, edge_refine_points=4, edge_refine_ends=True)
-    torch.manual_seed(0)
-    refiner = EdgeRefiner(cfg)
-    optimizer = torch.optim.Adam(refiner.parameters(), lr=3e-3)
     g = torch.Generator().manual_seed(0)
 
-    def batch(n: int) -> tuple[torch.Tensor, ...]:
+    def batch(n: int) -> Frames:
         x0, half = 10 + 3 * torch.rand(n, generator=g), torch.full((n,), 1.5)
         ends = torch.stack([-2 - torch.rand(n, generator=g), 2 + torch.rand(n, generator=g)], 1)
-        images, K, poses = [], None, None
-        for xa, xb, ya, yb in zip((x0 - half).tolist(), (x0 + half).tolist(), *ends.T.tolist(), strict=True):
-            inside = lambda x, y, xa=xa, xb=xb, ya=ya, yb=yb: (x > xa) & (x < xb) & (y > ya) & (y < yb)  # noqa: E731
-            image, K, poses = ground_image(cfg, lambda x, y, inside=inside: np.where(inside(x, y), 1.0, -1.0))
-            images.append(image + 0.2 * torch.randn(image.shape, generator=g))
+        paint = [
+            lambda x, y, xa=xa, xb=xb, ya=ya, yb=yb: (x > xa) & (x < xb) & (y > ya) & (y < yb)
+            for xa, xb, ya, yb in zip((x0 - half).tolist(), (x0 + half).tolist(), *ends.T.tolist(), strict=True)
+        ]
+        images, K, poses = painted_frames(cfg, paint, g)
         truth = crossing_points(x0, half, cfg, ends)
         coarse = crossing_points(x0, half, cfg, ends + 2 * torch.rand(n, 2, generator=g) - 1)
-        return (
-            coarse[:, None],
-            truth[:, None],
-            torch.stack(images)[:, None],
-            K.expand(n, 1, 3, 3),
-            poses.expand(n, 1, 4, 4),
-        )
+        return coarse[:, None], truth[:, None], images, K, poses
 
-    def end_error(points: torch.Tensor, truth: torch.Tensor) -> float:
-        return float((points[..., [0, -1], 1] - truth[..., [0, -1], 1]).abs().mean())
-
-    logits = torch.tensor([-20.0, 20.0])  # crossings
-    for _ in range(150):
-        coarse, truth, images, K, poses = batch(8)
-        output = {"points": coarse, "logits": logits.expand(8, 1, 2)}
-        refined = refiner(output, images, K, poses, torch.ones(8, 1, dtype=torch.bool))["points"]
-        loss = (refined - truth).abs().mean()
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-    coarse, truth, images, K, poses = batch(32)
-    with torch.no_grad():
-        output = {"points": coarse, "logits": logits.expand(32, 1, 2)}
-        refined = refiner(output, images, K, poses, torch.ones(32, 1, dtype=torch.bool))["points"]
-    before, after = end_error(coarse, truth), end_error(refined, truth)
+    coarse, truth, refined = trained_alone(cfg, batch, torch.tensor([-20.0, 20.0]))  # every query a crossing
+    before, after = [float((p[..., [0, -1], 1] - truth[..., [0, -1], 1]).abs().mean()) for p in (coarse, refined)]
     assert before > 0.3 and after < 0.5 * before, (before, after)
 
 

@@ -124,17 +124,17 @@ class EdgeRefiner(nn.Module):
         ego_SE3_cam: Tensor,
         cam_mask: Tensor,
     ) -> Tensor:
-        """`(B, Q, K, R, S, 4)` pixel profiles through road points `base` `(B, Q, K, R, 3)` (ego frame, metres) along
-        unit directions `outward` `(B, Q, K, R, 3)`: per sample (from inside to outside) the mean normalised RGB of
-        the cameras that see the profile point and the share of the present cameras that do (0 and 0 where none
-        does)."""
+        """`(B, Q, D, R, S, 4)` pixel profiles through road points `base` `(B, Q, D, R, 3)` (ego frame, metres; D
+        sides) along unit directions `outward` `(B, Q, D, R, 3)` at offsets `steps` `(S,)`: per sample (from inside
+        to outside) the mean normalised RGB of the cameras that see the profile point and the share of the present
+        cameras that do (0 and 0 where none does)."""
         b, q, sides, r = base.shape[:4]
         s = len(steps)
-        profile = base[..., None, :] + steps[:, None] * outward[..., None, :]  # (B, Q, K, R, S, 3)
+        profile = base[..., None, :] + steps[:, None] * outward[..., None, :]  # (B, Q, D, R, S, 3)
         uv, valid = project_to_cameras(profile.reshape(b, q * sides * r, s, 3), K, ego_SE3_cam, self.config.image_size)
         n = images.shape[1]
         pixels = F.grid_sample(images.flatten(0, 1), (2 * uv - 1).flatten(0, 1), align_corners=False)
-        pixels = pixels.view(b, n, 3, q * sides * r, s)  # (B, N, 3, Q·K·R, S)
+        pixels = pixels.view(b, n, 3, q * sides * r, s)  # (B, N, 3, Q·D·R, S)
         seen = (valid & cam_mask[:, :, None, None]).to(pixels.dtype)[:, :, None]
         count = seen.sum(1)
         mean = (pixels * seen).sum(1) / count.clamp(min=1)
@@ -173,14 +173,8 @@ class EdgeRefiner(nn.Module):
         along = direction(points)
         r = self.config.edge_refine_points
         t = torch.linspace(0, 1, r, device=points.device, dtype=points.dtype)[:, None]
-        ends = torch.stack([left[:, :, 0], right[:, :, 0], left[:, :, -1], right[:, :, -1]], 2)  # (B, Q, 4, 3)
-        base = torch.stack(
-            [
-                ends[:, :, 0, None] * (1 - t) + ends[:, :, 1, None] * t,
-                ends[:, :, 2, None] * (1 - t) + ends[:, :, 3, None] * t,
-            ],
-            2,
-        )  # (B, Q, 2, R, 3)
+        # (B, Q, 2, R, 3): per end, R points from the left boundary's end to the right's.
+        base = torch.stack([left[:, :, i, None] * (1 - t) + right[:, :, i, None] * t for i in (0, -1)], 2)
         outward = torch.stack([-along, along], 2)[:, :, :, None].expand_as(base)
         return self._sample(base, outward, self.end_steps, images, K, ego_SE3_cam, cam_mask), along
 

@@ -79,6 +79,8 @@ def main() -> None:
         "--passes", type=int, default=1, help="refine this many times at evaluation, each from the last"
     )
     args = parser.parse_args()
+    if args.steps and (args.train is None or args.out is None):
+        parser.error("training a refiner (--steps > 0) needs --train and --out")
     torch.set_num_threads(1)
     torch.manual_seed(0)
     base, _ = load_model(args.checkpoint)

@@ -8,6 +8,10 @@ prediction lies within that threshold. Beside it the crossing AP (i) of the pred
 recall each reaches at each threshold: the devkit's 11-point AP credits no tenth of recall above it. Last, what each
 loss costs: the AP (i) the predictions would reach with the deletion flags of the unchanged crossings' nearest
 predictions taken off, with the inserted crossings' nearest kept predictions moved onto their truth, and with both.
+Then, for the found inserted crossings (their nearest kept prediction within the loosest threshold), the median
+error of that prediction's edges (each boundary's mean offset across it, along the road) and ends (each boundary's
+extent along the truth's direction), and how many lie under the tightest threshold as predicted and with the edges,
+the ends or both set to the truth's (`with_parts`).
 
     python bench/updated_map_breakdown.py PAIRS PREDICTIONS
 """
@@ -19,15 +23,43 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
 from exelmap.data.change import Change
 from exelmap.data.dataset import load_pairs
 from exelmap.data.elements import PED_CROSSING
 from exelmap.data.predictions import read_predictions
 from exelmap.eval.ap import THRESHOLDS, recall_reached
+from exelmap.eval.distance import pair_distances
 from exelmap.eval.strategies import DetectionAP
 
 BANDS = (0.0, 10.0, 15.0, 20.0, 26.0)
+
+
+def with_parts(
+    pred: NDArray[np.floating], truth: NDArray[np.floating], edges: bool, ends: bool
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Crossings `pred` `(K, 3, P, 3)` with their edges and / or ends set to those of `truth` (same shape), in the
+    truth's frame (u along its left boundary, across the road; n its left normal, along the road): ends, each
+    boundary's extent along u stretched onto the truth's; edges, each boundary moved along n by its mean offset.
+    Returns the crossings, `(K, 2)` the edge offsets left to move after the ends, and `(K, 2, 2)` the end offsets
+    (boundary; first, last) of `pred`, metres."""
+    out, truth = pred.astype(np.float64), truth.astype(np.float64)
+    u = truth[:, 1, -1, :2] - truth[:, 1, 0, :2]
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    n = np.stack([-u[:, 1], u[:, 0]], -1)
+    s = np.einsum("kbpi,ki->kbp", out[:, 1:, :, :2], u)  # (K, 2, P) along u
+    t = np.einsum("kbpi,ki->kbp", truth[:, 1:, :, :2], u)
+    a0, a1, b0, b1 = s.min(2), s.max(2), t.min(2), t.max(2)  # (K, 2)
+    end_offsets = np.stack([a0 - b0, a1 - b1], -1)
+    if ends:
+        moved = b0[..., None] + (s - a0[..., None]) * ((b1 - b0) / np.maximum(a1 - a0, 1e-6))[..., None]
+        out[:, 1:, :, :2] += (moved - s)[..., None] * u[:, None, None]
+    offset = np.einsum("kbi,ki->kb", truth[:, 1:, :, :2].mean(2) - out[:, 1:, :, :2].mean(2), n)  # (K, 2)
+    if edges:
+        out[:, 1:, :, :2] += offset[..., None, None] * n[:, None, None]
+    out[:, 0] = (out[:, 1] + out[:, 2]) / 2
+    return out, offset, end_offsets
 
 
 def main() -> None:
@@ -91,6 +123,31 @@ def main() -> None:
                 f"| {label} | {BANDS[b]:.0f}–{BANDS[b + 1]:.0f} | {sel.sum()} | {(found & ~false_deleted).sum()} | "
                 f"{false_deleted.sum()} | {(sel & (nearest < 0)).sum()} |"
             )
+    # The found inserted crossings: their nearest kept prediction within the loosest threshold.
+    close_kept = close & kept[pred_idx[pairs.pred]]
+    gt_k, near_k = pairs.gt[close_kept], pred_idx[pairs.pred[close_kept]]
+    order = np.lexsort((pairs.distance[close_kept], gt_k))
+    first = np.unique(gt_k[order], return_index=True)[1]
+    g, p = gt_k[order][first], near_k[order][first]
+    g, p = g[inserted[g]], p[inserted[g]]
+    truth = target.points[gt_idx[g]]
+    _, edge_offsets, end_offsets = with_parts(pred.points[p], truth, False, False)
+    tight, frames = min(THRESHOLDS[PED_CROSSING]), np.arange(len(g))
+    print(
+        f"\n{len(g)} found inserted crossings: edge error median {np.median(np.abs(edge_offsets)):.2f} m, end error "
+        f"median {np.median(np.abs(end_offsets)):.2f} m\n\n| set to the truth | under {tight} m | distance median, m |"
+        "\n|---|---|---|"
+    )
+    for label, edges, ends in (
+        ("none", False, False),
+        ("edges", True, False),
+        ("ends", False, True),
+        ("both", True, True),
+    ):
+        moved = with_parts(pred.points[p], truth, edges, ends)[0]
+        d = pair_distances(truth, frames, moved, frames, lanes=False, max_threshold=np.inf)
+        d = d.distance[d.gt == d.pred]
+        print(f"| {label} | {(d < tight).sum()} | {np.median(d):.2f} |")
 
 
 if __name__ == "__main__":

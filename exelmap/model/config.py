@@ -94,7 +94,7 @@ class ModelConfig:
             direction (its length across the road, where the bars end) from profiles through them, weighed by the
             query's crossing probability (a lane's ends are connectivity breakpoints, not paint); its denoising
             moves the ends of the queries scored as crossings too. On the hour variant's val it moved the found
-            insertions' ends closer (median 1.23 → 0.93 and 1.44 → 0.96 m) and raised seed 2's frame-level AP (i)
+            insertions' ends closer (median 1.09 → 0.79 and 1.46 → 0.93 m) and raised seed 2's frame-level AP (i)
             but not seed 0's (docs/benchmarks.md, "The crossings' ends"), so no preset or variant uses it. False:
             the ends stay the decoder's.
         num_points: points per polyline.

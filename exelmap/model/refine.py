@@ -49,7 +49,7 @@ from exelmap.model.geometry import project_to_cameras
 
 EDGE_RANGE_M = 2.0  # a profile reaches this far either side of the boundary, and so does a shift
 EDGE_SAMPLES = 17  # road points per profile (0.25 m apart)
-END_RANGE_M = 4.0  # the same through a crossing's ends, whose detections lie farther off (a quarter over 2 m)
+END_RANGE_M = 4.0  # the same through a crossing's ends, whose detections lie farther off than their edges
 END_SAMPLES = 33
 HIDDEN = 32
 

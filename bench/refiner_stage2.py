@@ -6,10 +6,11 @@ refiner learns for `--steps` steps of 2 training frames (AdamW 1e-3, 50 warm-up 
 the refined geometry's L1 and the denoising L1 (`exelmap.model.losses.layer_losses`); with `--ends` the refiner
 moves the crossings' ends too (`edge_refine_ends`). Then, on the val pairs, for every inserted crossing its nearest
 detecting last-layer crossing (scored ≥ 0.3, centre within 3 m) gives the edges' error along the road before
-and after the refiner (`bench/placement_bench.edge_error`), by distance ahead; and the run's `model.pt` is written,
-to score with `bench/fused_bench.py --runs OUT`. With `--steps 0` a checkpoint that has a refiner is evaluated as
-it is; `--passes N` refines N times at evaluation, each pass from the last's geometry (a detection that starts
-farther off than a profile reaches can come closer in steps).
+and after the refiner (`bench/placement_bench.edge_error`), by distance ahead, with the mean height error of the
+detection's unrefined points and of the prior's ground under the truth (`exelmap.model.refine.on_ground`); and the
+run's `model.pt` is written, to score with `bench/fused_bench.py --runs OUT`. With `--steps 0` a checkpoint that
+has a refiner is evaluated as it is; `--passes N` refines N times at evaluation, each pass from the last's geometry
+(a detection that starts farther off than a profile reaches can come closer in steps).
 
     python bench/refiner_stage2.py --checkpoint RUN/model.pt --train PAIRS --val PAIRS --out OUT [--steps 1500]
     python bench/refiner_stage2.py --checkpoint OUT/model.pt --val PAIRS --steps 0 --passes 2   (evaluate only)
@@ -33,6 +34,7 @@ from tqdm import tqdm
 from exelmap.model.data import FrameDataset, collate
 from exelmap.model.losses import layer_losses
 from exelmap.model.network import ExelMap, build_model, load_model, save_model
+from exelmap.model.refine import on_ground
 
 BANDS = ((0, 10), (10, 15), (15, 26))
 
@@ -111,18 +113,25 @@ def main() -> None:
                     continue
                 before, _ = edge_error(last["coarse_points"][0, q, 1:, :, :2].numpy(), truth[1:, :, :2])
                 after, _ = edge_error(last["points"][0, q, 1:, :, :2].numpy(), truth[1:, :, :2])
-                rows.append((abs(float(truth[0, :, 0].mean())), before, after))
+                ground = on_ground(t.points[k][None, None], inputs.prior_points, inputs.prior_mask)[0, 0].numpy()
+                heights = (np.abs(last["coarse_points"][0, q, ..., 2].numpy() - truth[..., 2]).mean(),)
+                heights += (np.abs(ground[..., 2] - truth[..., 2]).mean(),)
+                rows.append((abs(float(truth[0, :, 0].mean())), before, after, *heights))
     trained = f"{args.steps} steps in {seconds / 60:.1f} min"
     print(f"{date.today()}, {cpu_name()}, {args.checkpoint} + refiner ({trained}), {args.passes} pass(es)")
-    print("\n| \\|x\\| m | inserted pieces | edge error, unrefined → refined, median m | within 0.25 m | 0.5 m |")
-    print("|---|---|---|---|---|")
-    r = np.array(rows).reshape(-1, 3)
+    print(
+        "\n| \\|x\\| m | inserted pieces | edge error, unrefined → refined, median m | within 0.25 m | 0.5 m "
+        "| height error, decoder / prior's ground, median m |"
+    )
+    print("|---|---|---|---|---|---|")
+    r = np.array(rows).reshape(-1, 5)
     for lo, hi in BANDS:
         s = r[(r[:, 0] >= lo) & (r[:, 0] < hi)]
         if len(s):
             print(
                 f"| {lo}–{hi} | {len(s)} | {np.median(s[:, 1]):.2f} → {np.median(s[:, 2]):.2f} | "
-                f"{np.mean(s[:, 2] < 0.25):.2f} | {np.mean(s[:, 2] < 0.5):.2f} |"
+                f"{np.mean(s[:, 2] < 0.25):.2f} | {np.mean(s[:, 2] < 0.5):.2f} | "
+                f"{np.median(s[:, 3]):.2f} / {np.median(s[:, 4]):.2f} |"
             )
 
 

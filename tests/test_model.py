@@ -38,7 +38,7 @@ from exelmap.model.losses import (
 )
 from exelmap.model.network import ModelInputs, build_model, load_model, outputs_to_elements, save_model
 from exelmap.model.prior_encoder import PriorEncoder
-from exelmap.model.refine import EDGE_RANGE_M, EDGE_SAMPLES, END_RANGE_M, END_SAMPLES, EdgeRefiner
+from exelmap.model.refine import EDGE_RANGE_M, EDGE_SAMPLES, END_RANGE_M, END_SAMPLES, EdgeRefiner, on_ground
 from tests.helpers import CALIBRATED_LOG
 
 TINY = PRESETS["tiny"]
@@ -882,6 +882,58 @@ def test_edge_refiner_reads_the_pixels_across_each_boundary() -> None:
     assert torch.equal(refined["points"], points) and refined["coarse_points"] is points
 
 
+def test_on_ground_takes_the_heights_from_the_present_prior_boundaries() -> None:
+    cfg = TINY
+
+    def road(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        return -1.6 + 0.02 * x - 0.01 * y  # a gently tilted road under the ego
+
+    # Three prior lanes along x (0–30 m) at y −4, 0, 4 on the road, and an absent element at +5 m where the query is.
+    lanes = crossing_points(
+        torch.tensor([-4.0, 0.0, 4.0]), torch.full((3,), 1.75), cfg, torch.tensor([[0.0, 30.0]] * 3)
+    )
+    lanes = lanes[..., [1, 0, 2]]  # crossing_points runs across x: swap to run along it
+    lanes[..., 2] = road(lanes[..., 0], lanes[..., 1])
+    ghost = crossing_points(torch.tensor([11.0]), torch.tensor([1.5]), cfg)
+    ghost[..., 2] = 5.0
+    prior = torch.cat([lanes, ghost])[None]
+    mask = torch.tensor([[True, True, True, False]])
+    points = crossing_points(torch.tensor([11.0, 55.0]), torch.tensor([1.5, 1.5]), cfg)[None]  # one far from all
+    points[..., 2] = 0.7  # the decoder's heights, wrong
+    grounded = on_ground(points, prior, mask)
+    assert torch.equal(grounded[..., :2], points[..., :2])
+    near = grounded[0, 0]
+    assert torch.allclose(near[..., 2], road(near[..., 0], near[..., 1]), atol=0.05)
+    assert torch.equal(grounded[0, 1], points[0, 1])  # no prior boundary within GROUND_RADIUS_M: its own height
+    assert torch.equal(on_ground(points, prior[:, :0], mask[:, :0]), points)  # an empty prior changes nothing
+
+
+def test_edge_refiner_reads_the_road_whatever_height_the_decoder_gives() -> None:
+    """With the prior map on flat ground (z 0), a crossing given 0.3 m above it is read and refined on the road."""
+    cfg = replace(TINY, edge_refine_points=4)
+    image, K, poses = ground_image(cfg, lambda x, y: x)  # every pixel holds its ground point's x
+    refiner = EdgeRefiner(cfg)
+    seen: list[torch.Tensor] = []
+    refiner.evidence.register_forward_hook(lambda m, i, o: seen.append(i[0]))
+    points = crossing_points(torch.tensor([10.0]), torch.tensor([1.5]), cfg)[None]  # left edge at x 8.5
+    lifted = points + torch.tensor([0.0, 0.0, 0.3])
+    lanes = crossing_points(torch.tensor([-3.0, 3.0]), torch.full((2,), 1.75), cfg, torch.tensor([[0.0, 30.0]] * 2))
+    prior = lanes[..., [1, 0, 2]][None]  # two lanes along x on the ground
+    cameras = (image[None, None], K, poses, torch.ones(1, 1, dtype=torch.bool))
+    output = {"points": lifted, "logits": torch.zeros(1, 1, cfg.num_classes)}
+    steps = torch.linspace(-EDGE_RANGE_M, EDGE_RANGE_M, EDGE_SAMPLES)
+    for prior_points, left_x_read in ((prior, 8.5 - steps), (None, None)):
+        seen.clear()
+        mask = None if prior_points is None else torch.ones(1, 2, dtype=torch.bool)
+        refined = refiner(output, *cameras, prior_points, mask)["points"]
+        read = seen[0][: cfg.edge_refine_points, 0]  # (R, S): the left side's profiles, channel 0 (ground x)
+        if left_x_read is None:  # above the road, the rays meet the ground farther: the profiles read beyond
+            assert (read > 8.5 - steps + 0.5).all() and torch.allclose(refined, lifted, atol=1e-6)
+        else:
+            assert torch.allclose(read, left_x_read.expand_as(read), atol=0.1)
+            assert torch.allclose(refined, points, atol=1e-6)  # on the ground, unmoved at initialisation
+
+
 Frames = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
 
 
@@ -1031,10 +1083,17 @@ def test_edge_refiner_leaves_the_prior_elements_and_trains_the_decoder_apart() -
     noisy = build_model(replace(cfg, edge_refine_noise_m=1.0))
     assert "denoised_points" not in noisy.eval()(batch)[-1]
     last = noisy.train()(batch)[-1]
-    moved = (last["denoised_points"] - last["coarse_points"]).abs().flatten(2).amax(-1)
+    # The boundaries are set on the prior's ground first (frame 1 has none: its heights stay), then moved in the
+    # ground plane; the centerline lies between them.
+    ground = on_ground(last["coarse_points"].detach(), batch.prior_points, batch.prior_mask)[:, :, 1:, :, 2]
+    assert torch.allclose(last["denoised_points"][:, :, 1:, :, 2], ground)
+    assert torch.equal(ground[1], last["coarse_points"][1, :, 1:, :, 2]) and not torch.allclose(
+        ground[0], last["coarse_points"][0, :, 1:, :, 2]
+    )
+    moved = (last["denoised_points"] - last["coarse_points"])[..., :2].abs().flatten(2).amax(-1)
     assert (moved > 0).all() and (moved < 2 * 1.0 + 1e-4).all()  # the refiner starts at zero shift
     # So each boundary is the unrefined one moved rigidly along its normal, by at most the noise.
-    length = (last["denoised_points"] - last["coarse_points"])[:, :, 1:].norm(dim=-1)  # (B, Q, 2, P)
+    length = (last["denoised_points"] - last["coarse_points"])[:, :, 1:, :, :2].norm(dim=-1)  # (B, Q, 2, P)
     assert torch.allclose(length, length[..., :1].expand_as(length), atol=1e-4) and (length <= 1.0 + 1e-4).all()
     terms = layer_losses(last, targets(), replace(cfg, edge_refine_noise_m=1.0))
     assert terms["denoise"] != terms["reg"]  # learnt on the noised geometry

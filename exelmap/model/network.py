@@ -95,7 +95,15 @@ class ExelMap(nn.Module):
             cameras = (feats, inputs.K, inputs.ego_SE3_cam, inputs.cam_mask)
         outputs = self.decoder(bev, prior, inputs.prior_points, inputs.prior_mask, inputs.prior_kind, cameras)
         if self.refiner is not None:
-            outputs[-1] = self.refiner(outputs[-1], inputs.images, inputs.K, inputs.ego_SE3_cam, inputs.cam_mask)
+            outputs[-1] = self.refiner(
+                outputs[-1],
+                inputs.images,
+                inputs.K,
+                inputs.ego_SE3_cam,
+                inputs.cam_mask,
+                inputs.prior_points,
+                inputs.prior_mask,
+            )
         if self.perspective is not None and self.training and feats is not None:
             logits = self.perspective(feats[0])  # (B·N, C, h, w)
             outputs[0]["perspective"] = logits.view(*inputs.images.shape[:2], *logits.shape[1:])

@@ -4,6 +4,11 @@ The decoder places an element from the BEV, whose `tiny` cells are 2 m: a crossi
 right boundaries, which run across the road) come out half a metre to a metre off along the road, although the
 pixels show them (docs/benchmarks.md, "Where the width is lost, probed"). This module reads the pixels themselves:
 
+- the geometry is first set on the road (`on_ground`): each point's height becomes the stale map's ground there,
+  interpolated from the prior elements' boundaries. On the demo world's val, the decoder's heights of the inserted
+  crossings it detects are 0.10–0.35 m off (median of each element's mean), and a camera 1.6 m over the road sees
+  a point 0.2 m above it at 15 m ahead where the road lies 2 m farther; the prior's ground under them is 0.01–0.02 m
+  off (docs/benchmarks.md, "The profiles read on the road");
 - at `edge_refine_points` points evenly along each of a query's two boundaries (the last decoder layer's, ego
   frame, metres), a profile of `EDGE_SAMPLES` road points from `-EDGE_RANGE_M` to `+EDGE_RANGE_M` along the
   boundary's outward normal in the ground plane (the centerline's left-hand normal for the left boundary, its
@@ -52,6 +57,8 @@ EDGE_SAMPLES = 17  # road points per profile (0.25 m apart)
 END_RANGE_M = 4.0  # the same through a crossing's ends, whose detections lie farther off than their edges
 END_SAMPLES = 33
 HIDDEN = 32
+GROUND_NEIGHBOURS = 4  # prior boundary points whose heights give the ground under a point
+GROUND_RADIUS_M = 10.0  # a point with no prior boundary point this near keeps its own height
 
 
 def left_normal(points: Tensor) -> Tensor:
@@ -62,6 +69,26 @@ def left_normal(points: Tensor) -> Tensor:
     tangent = torch.cat([c[:, :, 1:2] - c[:, :, :1], c[:, :, 2:] - c[:, :, :-2], c[:, :, -1:] - c[:, :, -2:-1]], 2)
     normal = torch.stack([-tangent[..., 1], tangent[..., 0], torch.zeros_like(tangent[..., 0])], -1)
     return normal / normal.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+
+
+def on_ground(points: Tensor, prior_points: Tensor, prior_mask: Tensor) -> Tensor:
+    """Elements `points` `(B, Q, 3, P, 3)` (ego frame, metres) with every point's height set to the stale map's
+    ground there: the inverse-distance-weighted height of the `GROUND_NEIGHBOURS` boundary points of the present
+    prior elements (`prior_points` `(B, M, 3, P', 3)`, present where `prior_mask` `(B, M)`) nearest to it in the
+    ground plane, of those within `GROUND_RADIUS_M`. A point with none keeps its own height."""
+    b = points.shape[0]
+    ref = prior_points[:, :, 1:].flatten(1, 3)  # (B, M·2·P', 3): the boundaries; each centerline lies between
+    if ref.shape[1] == 0:
+        return points
+    present = prior_mask[:, :, None, None].expand(prior_points[:, :, 1:].shape[:4]).flatten(1)  # (B, M·2·P')
+    query = points.reshape(b, -1, 3)  # (B, Q·3·P, 3)
+    d = torch.cdist(query[..., :2], ref[..., :2]).masked_fill(~present[:, None], torch.inf)
+    near, index = d.topk(min(GROUND_NEIGHBOURS, ref.shape[1]), -1, largest=False)  # (B, Q·3·P, k)
+    weight = torch.where(near <= GROUND_RADIUS_M, 1 / near.clamp(min=0.05), torch.zeros_like(near))
+    z = ref[..., 2].gather(1, index.flatten(1)).view_as(index)
+    total = weight.sum(-1)
+    height = torch.where(total > 0, (weight * z).sum(-1) / total.clamp(min=1e-9), query[..., 2])
+    return torch.cat([query[..., :2], height[..., None]], -1).view_as(points)
 
 
 def moved_apart(points: Tensor, normal: Tensor, shift: Tensor) -> Tensor:
@@ -200,26 +227,39 @@ class EdgeRefiner(nn.Module):
         return stretched(refined, along, crossing * self._shift(self.end_evidence, features, logits, self.end_steps))
 
     def forward(
-        self, output: dict[str, Tensor], images: Tensor, K: Tensor, ego_SE3_cam: Tensor, cam_mask: Tensor
+        self,
+        output: dict[str, Tensor],
+        images: Tensor,
+        K: Tensor,
+        ego_SE3_cam: Tensor,
+        cam_mask: Tensor,
+        prior_points: Tensor | None = None,
+        prior_mask: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """The last decoder layer's `output` with `points` refined and the unrefined ones as `coarse_points`; in
         training with `edge_refine_noise_m`, also `denoised_points`: every query refined from its unrefined
         geometry with each boundary moved along its normal by a uniform draw within ±`edge_refine_noise_m`.
+        With the prior map, the geometry is first set on its ground (`on_ground`) and the refined elements end on
+        it: the profiles are read on the road itself, whatever height the decoder gave.
 
         Args:
             output: one layer's outputs (`MapDecoder.forward`): `points (B, Q, 3, P, 3)`, `logits (B, Q, C)`.
-            images: `(B, N, 3, H, W)` normalised images at `image_size`; K, ego_SE3_cam, cam_mask as
-                `ModelInputs`.
+            images: `(B, N, 3, H, W)` normalised images at `image_size`; K, ego_SE3_cam, cam_mask, prior_points and
+                prior_mask as `ModelInputs`.
         """
         points, logits = output["points"], output["logits"]
         cameras = (images, K, ego_SE3_cam, cam_mask)
+
+        def grounded(x: Tensor) -> Tensor:
+            return x if prior_points is None or prior_mask is None else on_ground(x, prior_points, prior_mask)
+
         q0 = self.config.prior_slots  # the prior's slots keep the stale map's geometry
-        refined = self.refine(points[:, q0:].detach(), logits[:, q0:], cameras)
+        coarse = grounded(points.detach())
+        refined = grounded(self.refine(coarse[:, q0:], logits[:, q0:], cameras))
         # The refined output trains only the shift; `coarse_points` trains the decoder, as without refinement.
         out = output | {"points": torch.cat([points[:, :q0].detach(), refined], 1), "coarse_points": points}
         noise = self.config.edge_refine_noise_m
         if self.training and noise:
-            coarse = points.detach()
             draw = noise * (2 * torch.rand(*coarse.shape[:2], 4, device=coarse.device) - 1)
             noisy = moved_apart(coarse, left_normal(coarse), draw[..., :2])
             if self.end_evidence is not None:

@@ -79,13 +79,14 @@ class ModelConfig:
             own points"); at the demo's 96 × 128 images and 2000 steps it did not help, so the demo keeps 0.
             Needs images. 0: the decoder reads only the BEV (LaneSegNet, ExelMap).
         edge_refine_points: > 0: the last decoder layer's detections are refined from the camera pixels: at this
-            many points along each boundary, a profile of pixels along the boundary's normal on the road is read
-            in every camera, and a head that scores every sample shifts each boundary along its normal to their
-            soft-argmax, where the paint's edge lies (`exelmap.model.refine`), trained by the geometry loss while
-            the decoder keeps its own on the unrefined geometry. On the demo world's hour variant it moved the
-            inserted crossings' edges within 15 m closer but did not raise the frame-level AP (i)
-            (docs/benchmarks.md, "Edges moved onto the paint the pixels show", "The edge refiner's head"), so no
-            preset or variant uses it. Needs images. 0: the decoder's geometry is the prediction.
+            many points along each boundary, a profile of pixels along the boundary's normal on the road (at the
+            stale map's ground height, `exelmap.model.refine.on_ground`) is read in every camera, and a head that
+            scores every sample shifts each boundary along its normal to their soft-argmax, where the paint's edge
+            lies (`exelmap.model.refine`), trained by the geometry loss while the decoder keeps its own on the
+            unrefined geometry. On the demo world's hour variant it moved the inserted crossings' edges closer, to
+            a median 0.21–0.24 m with the ends, but its frame-level AP (i) cleared the bar of 15 over the no-image
+            control on one seed of three (docs/benchmarks.md, "The edge refiner's head", "The profiles read on the
+            road"), so no preset or variant uses it. Needs images. 0: the decoder's geometry is the prediction.
         edge_refine_noise_m: with `edge_refine_points`, training also refines every query (the prior's too) from
             its unrefined geometry with each boundary moved along its normal by a uniform draw within ± this many
             metres, learnt on the same matches (denoising, as DN-DETR), so that every matched element teaches the

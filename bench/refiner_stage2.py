@@ -114,9 +114,9 @@ def main() -> None:
                 before, _ = edge_error(last["coarse_points"][0, q, 1:, :, :2].numpy(), truth[1:, :, :2])
                 after, _ = edge_error(last["points"][0, q, 1:, :, :2].numpy(), truth[1:, :, :2])
                 ground = on_ground(t.points[k][None, None], inputs.prior_points, inputs.prior_mask)[0, 0].numpy()
-                heights = (np.abs(last["coarse_points"][0, q, ..., 2].numpy() - truth[..., 2]).mean(),)
-                heights += (np.abs(ground[..., 2] - truth[..., 2]).mean(),)
-                rows.append((abs(float(truth[0, :, 0].mean())), before, after, *heights))
+                decoder_dz = np.abs(last["coarse_points"][0, q, ..., 2].numpy() - truth[..., 2]).mean()
+                ground_dz = np.abs(ground[..., 2] - truth[..., 2]).mean()
+                rows.append((abs(float(truth[0, :, 0].mean())), before, after, decoder_dz, ground_dz))
     trained = f"{args.steps} steps in {seconds / 60:.1f} min"
     print(f"{date.today()}, {cpu_name()}, {args.checkpoint} + refiner ({trained}), {args.passes} pass(es)")
     print(

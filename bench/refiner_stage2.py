@@ -105,6 +105,7 @@ def main() -> None:
             q0 = cfg.prior_slots
             for _ in range(args.passes - 1):
                 again = model.refiner.refine(last["points"][:, q0:], last["logits"][:, q0:], cameras)
+                again = on_ground(again, inputs.prior_points, inputs.prior_mask)  # as the refiner's forward ends
                 last["points"] = torch.cat([last["points"][:, :q0], again], 1)
             for k in inserted:
                 truth = t.points[k].numpy()

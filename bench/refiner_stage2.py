@@ -9,11 +9,11 @@ detecting last-layer crossing (scored ≥ 0.3, centre within 3 m) gives the edge
 and after the refiner (`bench/placement_bench.edge_error`), by distance ahead, with the mean height error of the
 detection's unrefined points and of the prior's ground under the truth (`exelmap.model.refine.on_ground`); and the
 run's `model.pt` is written, to score with `bench/fused_bench.py --runs OUT`. With `--steps 0` a checkpoint that
-has a refiner is evaluated as it is; `--passes N` refines N times at evaluation, each pass from the last's geometry
-(a detection that starts farther off than a profile reaches can come closer in steps).
+has a refiner is evaluated as it is; `--passes N` evaluates it with `edge_refine_passes` N (each pass from the last's
+geometry) and, with `--out`, writes that checkpoint too.
 
     python bench/refiner_stage2.py --checkpoint RUN/model.pt --train PAIRS --val PAIRS --out OUT [--steps 1500]
-    python bench/refiner_stage2.py --checkpoint OUT/model.pt --val PAIRS --steps 0 --passes 2   (evaluate only)
+    python bench/refiner_stage2.py --checkpoint OUT/model.pt --val PAIRS --steps 0 --passes 2 [--out OUT2]
 """
 
 from __future__ import annotations
@@ -77,9 +77,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=1500)
     parser.add_argument("--noise", type=float, default=1.0, help="edge_refine_noise_m")
     parser.add_argument("--ends", action="store_true", help="edge_refine_ends: refine the crossings' ends too")
-    parser.add_argument(
-        "--passes", type=int, default=1, help="refine this many times at evaluation, each from the last"
-    )
+    parser.add_argument("--passes", type=int, help="edge_refine_passes at evaluation (default: the checkpoint's)")
     args = parser.parse_args()
     if args.steps and (args.train is None or args.out is None):
         parser.error("training a refiner (--steps > 0) needs --train and --out")
@@ -89,6 +87,12 @@ def main() -> None:
     if bool(base.config.edge_refine_points) != (args.steps == 0):
         raise SystemExit(f"{args.checkpoint}: train a refiner on a checkpoint without one, or give --steps 0")
     model, seconds = (base, 0.0) if args.steps == 0 else train_refiner(base, args)
+    if args.passes is not None and args.passes != model.config.edge_refine_passes:
+        passes = ExelMap(replace(model.config, edge_refine_passes=args.passes))
+        passes.load_state_dict(model.state_dict())
+        model = passes
+        if args.out is not None:
+            save_model(args.out / "model.pt", model, {"passes_of": str(args.checkpoint)})
     cfg = model.config
     model.eval()
     val = FrameDataset(args.val, cfg)
@@ -101,12 +105,7 @@ def main() -> None:
             if not inserted:
                 continue
             last = model(inputs)[-1]
-            cameras = (inputs.images, inputs.K, inputs.ego_SE3_cam, inputs.cam_mask)
             q0 = cfg.prior_slots
-            for _ in range(args.passes - 1):
-                again = model.refiner.refine(last["points"][:, q0:], last["logits"][:, q0:], cameras)
-                again = on_ground(again, inputs.prior_points, inputs.prior_mask)  # as the refiner's forward ends
-                last["points"] = torch.cat([last["points"][:, :q0], again], 1)
             for k in inserted:
                 truth = t.points[k].numpy()
                 q = nearest_detection(last, truth, 0.3, q0)
@@ -119,7 +118,7 @@ def main() -> None:
                 ground_dz = np.abs(ground[..., 2] - truth[..., 2]).mean()
                 rows.append((abs(float(truth[0, :, 0].mean())), before, after, decoder_dz, ground_dz))
     trained = f"{args.steps} steps in {seconds / 60:.1f} min"
-    print(f"{date.today()}, {cpu_name()}, {args.checkpoint} + refiner ({trained}), {args.passes} pass(es)")
+    print(f"{date.today()}, {cpu_name()}, {args.checkpoint} + refiner ({trained}), {cfg.edge_refine_passes} pass(es)")
     print(
         "\n| \\|x\\| m | inserted pieces | edge error, unrefined → refined, median m | within 0.25 m | 0.5 m "
         "| height error, decoder / prior's ground, median m |"

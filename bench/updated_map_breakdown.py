@@ -5,9 +5,12 @@ crossing (the devkit's crossing distance, within the loosest AP threshold) says 
 of (i) unless its nearest prediction is flagged deleted), falsely flagged deleted, or not found; rows are split by
 the crossing's distance ahead or behind (|x| of its centre, ego frame). Inserted crossings count as found only when a
 prediction lies within that threshold. Beside it the crossing AP (i) of the predictions and of the prior, with the
-recall each reaches at each threshold: the devkit's 11-point AP credits no tenth of recall above it. Last, what each
-loss costs: the AP (i) the predictions would reach with the deletion flags of the unchanged crossings' nearest
-predictions taken off, with the inserted crossings' nearest kept predictions moved onto their truth, and with both.
+recall each reaches at each threshold: the devkit's 11-point AP credits no tenth of recall above it, so the AP (i)
+that a precision of 1 would give at that recall is its ceiling. Last, what each loss costs: the AP (i) the
+predictions would reach with the deletion flags of the unchanged crossings' nearest predictions taken off, with the
+inserted crossings' nearest kept predictions moved onto their truth, with both, and with the deleted crossings' stale
+elements (kept predictions on their exact geometry) flagged deleted; with the scores and confidence ranks of those
+stale elements among the kept crossings.
 Then, for the found inserted crossings (their nearest kept prediction within the loosest threshold), the median
 error of that prediction's edges (each boundary's mean offset across it, along the road) and ends (each boundary's
 extent along the truth's direction), and how many lie under the tightest threshold as predicted and with the edges,
@@ -34,6 +37,7 @@ from exelmap.eval.distance import pair_distances
 from exelmap.eval.strategies import DetectionAP
 
 BANDS = (0.0, 10.0, 15.0, 20.0, 26.0)
+STALE_M = 0.01  # a kept prediction this near a deleted crossing is its stale element
 
 
 def with_parts(
@@ -62,6 +66,12 @@ def with_parts(
     return out, offset, end_offsets
 
 
+def ceiling(reached: NDArray[np.float32]) -> float:
+    """The devkit's 11-point AP at a precision of 1 of curves that end at recalls `reached` `(T,)`, averaged."""
+    grid = np.arange(0, 1 + 1e-3, 0.1)
+    return float(np.mean([(grid <= r).sum() / len(grid) for r in reached]))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("pairs", type=Path)
@@ -83,6 +93,7 @@ def main() -> None:
         print(
             f"(i) AP crossing, {name}: {100 * ap['ap']:.1f} ({ap['predictions']} elements kept), recall reached at "
             + " / ".join(f"{t} m {100 * r:.1f}" for t, r in zip(THRESHOLDS[PED_CROSSING], reached, strict=True))
+            + f"; at a precision of 1: {100 * ceiling(reached):.1f}"
         )
     gt_idx, pred_idx, _, _, pairs = detection_ap["predictions"].index[PED_CROSSING]
     # Each gt crossing's nearest predicted crossing within the loosest threshold (-1: none).
@@ -104,14 +115,31 @@ def main() -> None:
     found_inserted = inserted & (nearest >= 0) & ~near_flagged
     placed[nearest[found_inserted]] = target.points[gt_idx[found_inserted]]
     placed_ap = DetectionAP(target, replace(pred, points=placed))  # the flags only select: one distance pass each
+    # The deleted crossings' stale elements: kept predictions on their geometry (the prior's, passed on), to 1 cm.
+    on_deleted = (~current[gt_idx][pairs.gt]) & (pairs.distance < STALE_M) & kept[pred_idx[pairs.pred]]
+    stale = np.unique(pred_idx[pairs.pred[on_deleted]])
+    no_stale = kept.copy()
+    no_stale[stale] = False
     what_if = {
         "no unchanged crossing flagged deleted": (detection_ap["predictions"], unflagged),
         "the found inserted crossings placed exactly": (placed_ap, kept),
         "both": (placed_ap, unflagged),
+        f"the {len(stale)} deleted crossings' stale elements flagged deleted": (detection_ap["predictions"], no_stale),
     }
     print("\n| (i) AP crossing if | AP |\n|---|---|")
     for label, (ap_of, selected) in what_if.items():
         print(f"| {label} | {100 * ap_of(current, selected)['ped_crossing']['ap']:.1f} |")
+    kept_crossings = pred_idx[kept[pred_idx]]
+    rank = np.empty(len(kept_crossings), dtype=np.int64)
+    rank[np.argsort(-pred.score[kept_crossings], kind="stable")] = np.arange(1, len(kept_crossings) + 1)
+    where = np.searchsorted(kept_crossings, stale)
+    print(
+        "\nstale elements kept: none"
+        if not len(stale)
+        else f"\nstale elements kept: scores {', '.join(f'{v:.2f}' for v in pred.score[stale])}; confidence ranks "
+        f"{', '.join(str(v) for v in rank[where])} of {len(kept_crossings)} kept crossings; |x| "
+        f"{', '.join(f'{v:.1f}' for v in np.abs(pred.points[stale, 0].mean(axis=1)[:, 0]))} m"
+    )
     print("\n| current crossings | |x| m | count | kept | falsely flagged deleted | not found |")
     print("|---|---|---|---|---|---|")
     for label, rows in (("unchanged", ~inserted), ("inserted", inserted)):

@@ -934,6 +934,31 @@ def test_edge_refiner_reads_the_road_whatever_height_the_decoder_gives() -> None
             assert torch.allclose(refined, points, atol=1e-6)  # on the ground, unmoved at initialisation
 
 
+def test_edge_refiner_passes_each_read_at_the_last_ones_geometry() -> None:
+    cfg = replace(TINY, edge_refine_points=4, edge_refine_passes=2)
+    for bad in (replace(cfg, edge_refine_passes=0), replace(cfg, edge_refine_points=0)):
+        with pytest.raises(ValueError, match="edge_refine_passes"):
+            bad.validate()
+    assert cfg.without_images().edge_refine_passes == 1
+    image, K, poses = ground_image(cfg, lambda x, y: x)
+    cameras = (image[None, None], K, poses, torch.ones(1, 1, dtype=torch.bool))
+    points = crossing_points(torch.tensor([16.0]), torch.tensor([1.5]), cfg)[None]  # edges at x 14.5 and 17.5
+    output = {"points": points, "logits": torch.zeros(1, 1, cfg.num_classes)}
+    outward = torch.linspace(-30.0, 30.0, EDGE_SAMPLES)  # scores peaked at the outer sample: +EDGE_RANGE_M a pass
+    for passes in (1, 2, 3):
+        refiner = EdgeRefiner(replace(cfg, edge_refine_passes=passes))
+        read: list[torch.Tensor] = []
+        refiner.evidence.register_forward_hook(lambda m, i, o, read=read: read.append(i[0]) or o + outward)
+        refined = refiner(output, *cameras)["points"][0, 0, 1:, :, 0]  # (2, P): the boundaries' x
+        assert len(read) == passes
+        left = 14.5 - passes * EDGE_RANGE_M
+        assert torch.allclose(refined, torch.tensor([left, 17.5 + passes * EDGE_RANGE_M])[:, None], atol=1e-3)
+        # The last pass read its left profiles from the last but one's left boundary outward.
+        steps = torch.linspace(-EDGE_RANGE_M, EDGE_RANGE_M, EDGE_SAMPLES)
+        last_left = read[-1][: cfg.edge_refine_points, 0]  # (R, S): channel 0, the ground x
+        assert torch.allclose(last_left, (left + EDGE_RANGE_M - steps).expand_as(last_left), atol=0.1)
+
+
 Frames = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
 
 

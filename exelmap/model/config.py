@@ -98,6 +98,12 @@ class ModelConfig:
             insertions' ends closer (median 1.09 → 0.79 and 1.46 → 0.93 m) and raised seed 2's frame-level AP (i)
             but not seed 0's (docs/benchmarks.md, "The crossings' ends"), so no preset or variant uses it. False:
             the ends stay the decoder's.
+        edge_refine_passes: with `edge_refine_points`, the refiner runs this many times, each pass from the last's
+            geometry on the ground (the sampling positions detached between passes), so that a detection that
+            starts farther off than a profile reaches comes closer in steps; the loss reaches the last pass, the
+            denoising stays one pass. On the hour variant's val, a second pass at prediction brought the found
+            insertions' edges and ends closer and raised the fused maps' AP (i) on three seeds, but the frame-level
+            AP (i) on one of them (docs/benchmarks.md, "The profiles read on the road"). 1: one pass.
         num_points: points per polyline.
         num_classes: element classes (lane, ped_crossing).
         num_boundary_types: boundary types (none, solid, dashed).
@@ -164,6 +170,7 @@ class ModelConfig:
     edge_refine_points: int = 0
     edge_refine_noise_m: float = 0.0
     edge_refine_ends: bool = False
+    edge_refine_passes: int = 1
     num_points: int = 10
     num_classes: int = 2
     num_boundary_types: int = len(BOUNDARY_TYPES)
@@ -232,6 +239,7 @@ class ModelConfig:
             edge_refine_points=0,
             edge_refine_noise_m=0.0,
             edge_refine_ends=False,
+            edge_refine_passes=1,
         )
 
     def validate(self) -> None:
@@ -267,6 +275,10 @@ class ModelConfig:
             )
         if self.edge_refine_ends and not self.edge_refine_points:
             raise ValueError("edge_refine_ends needs edge_refine_points")
+        if self.edge_refine_passes < 1 or (self.edge_refine_passes > 1 and not self.edge_refine_points):
+            raise ValueError(
+                f"edge_refine_passes must be >= 1 and more needs edge_refine_points, got {self.edge_refine_passes}"
+            )
         if self.cell_nms_m < 0 or (self.cell_nms_m and not self.cell_geometry):
             raise ValueError(f"cell_nms_m must be >= 0 and needs cell_geometry, got {self.cell_nms_m}")
         for change in DETECTED:

@@ -236,9 +236,10 @@ class EdgeRefiner(nn.Module):
         prior_points: Tensor | None = None,
         prior_mask: Tensor | None = None,
     ) -> dict[str, Tensor]:
-        """The last decoder layer's `output` with `points` refined and the unrefined ones as `coarse_points`; in
-        training with `edge_refine_noise_m`, also `denoised_points`: every query refined from its unrefined
-        geometry with each boundary moved along its normal by a uniform draw within ±`edge_refine_noise_m`.
+        """The last decoder layer's `output` with `points` refined (`edge_refine_passes` times) and the unrefined
+        ones as `coarse_points`; in training with `edge_refine_noise_m`, also `denoised_points`: every query
+        refined once from its unrefined geometry with each boundary moved along its normal by a uniform draw within
+        ±`edge_refine_noise_m`.
         With the prior map, the geometry is first set on its ground (`on_ground`) and the refined elements end on
         it: the profiles are read on the road itself, whatever height the decoder gave.
 
@@ -256,6 +257,8 @@ class EdgeRefiner(nn.Module):
         q0 = self.config.prior_slots  # the prior's slots keep the stale map's geometry
         coarse = grounded(points.detach())
         refined = grounded(self.refine(coarse[:, q0:], logits[:, q0:], cameras))
+        for _ in range(self.config.edge_refine_passes - 1):  # each pass reads the profiles at the last's geometry
+            refined = grounded(self.refine(refined.detach(), logits[:, q0:], cameras))
         # The refined output trains only the shift; `coarse_points` trains the decoder, as without refinement.
         out = output | {"points": torch.cat([points[:, :q0].detach(), refined], 1), "coarse_points": points}
         noise = self.config.edge_refine_noise_m

@@ -8,10 +8,11 @@ log-level events (j) of the update. Prints one markdown table per set; predictio
 `--out`.
 
     python bench/fused_bench.py --world DEMO --runs RUN [RUN ...] [--sets val test] [--out fused_bench]
-        [--no-weigh-by-view]
+        [--no-weigh-by-view] [--refine-passes N]
 
 A run folder without `model.pt` names a demo folder's own predictions: `--runs DEMO/predictions/model` reads
-`DEMO/predictions/<set>_model.parquet`. Give each fusion setting its own `--out` (what is there is reused).
+`DEMO/predictions/<set>_model.parquet`. Give each fusion or refinement setting its own `--out` (what is there is
+reused).
 """
 
 from __future__ import annotations
@@ -40,6 +41,9 @@ def main() -> None:
     parser.add_argument(
         "--no-weigh-by-view", action="store_true", help="count every frame's vote alike (FusionConfig.weigh_by_view)"
     )
+    parser.add_argument(
+        "--refine-passes", type=int, help="predict with this edge_refine_passes (runs whose model has a refiner)"
+    )
     args = parser.parse_args()
     config = FusionConfig(weigh_by_view=not args.no_weigh_by_view)
     print(f"{date.today()}, {cpu_name()}, world {args.world}")
@@ -56,7 +60,15 @@ def main() -> None:
             if not (run / "model.pt").is_file():
                 frame = run.parent / f"{split}_{run.name}.parquet"  # a demo folder's predictions
             elif not frame.exists():
-                predict(run / "model.pt", pairs, frame, batch_size=4, progress=False, threads=1)
+                predict(
+                    run / "model.pt",
+                    pairs,
+                    frame,
+                    batch_size=4,
+                    progress=False,
+                    threads=1,
+                    refine_passes=args.refine_passes,
+                )
             updates[run.name] = out / f"{run.name}_update"
             if not (updates[run.name] / "predictions.parquet").exists():
                 update(pairs, frame, updates[run.name], config, progress=False)

@@ -9,11 +9,11 @@ detecting last-layer crossing (scored ≥ 0.3, centre within 3 m) gives the edge
 and after the refiner (`bench/placement_bench.edge_error`), by distance ahead, with the mean height error of the
 detection's unrefined points and of the prior's ground under the truth (`exelmap.model.refine.on_ground`); and the
 run's `model.pt` is written, to score with `bench/fused_bench.py --runs OUT`. With `--steps 0` a checkpoint that
-has a refiner is evaluated as it is; `--passes N` evaluates it with `edge_refine_passes` N (each pass from the last's
-geometry) and, with `--out`, writes that checkpoint too.
+has a refiner is evaluated as it is; `--passes N` evaluates with `edge_refine_passes` N (each pass from the last's
+geometry; `bench/fused_bench.py --refine-passes N` scores the same).
 
     python bench/refiner_stage2.py --checkpoint RUN/model.pt --train PAIRS --val PAIRS --out OUT [--steps 1500]
-    python bench/refiner_stage2.py --checkpoint OUT/model.pt --val PAIRS --steps 0 --passes 2 [--out OUT2]
+    python bench/refiner_stage2.py --checkpoint OUT/model.pt --val PAIRS --steps 0 --passes 2
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from exelmap.model.data import FrameDataset, collate
 from exelmap.model.losses import layer_losses
-from exelmap.model.network import ExelMap, build_model, load_model, save_model
+from exelmap.model.network import ExelMap, build_model, load_model, reconfigured, save_model
 from exelmap.model.refine import on_ground
 
 BANDS = ((0, 10), (10, 15), (15, 26))
@@ -87,12 +87,8 @@ def main() -> None:
     if bool(base.config.edge_refine_points) != (args.steps == 0):
         raise SystemExit(f"{args.checkpoint}: train a refiner on a checkpoint without one, or give --steps 0")
     model, seconds = (base, 0.0) if args.steps == 0 else train_refiner(base, args)
-    if args.passes is not None and args.passes != model.config.edge_refine_passes:
-        passes = ExelMap(replace(model.config, edge_refine_passes=args.passes))
-        passes.load_state_dict(model.state_dict())
-        model = passes
-        if args.out is not None:
-            save_model(args.out / "model.pt", model, {"passes_of": str(args.checkpoint)})
+    if args.passes is not None:
+        model = reconfigured(model, replace(model.config, edge_refine_passes=args.passes))
     cfg = model.config
     model.eval()
     val = FrameDataset(args.val, cfg)

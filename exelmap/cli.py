@@ -426,6 +426,13 @@ def predict(
             "more, instead of the checkpoint's threshold; no retraining."
         ),
     ] = None,
+    refine_passes: Annotated[
+        int | None,
+        typer.Option(
+            help="Run the checkpoint's edge refiner this many times, each pass from the last's geometry, instead "
+            "of its edge_refine_passes; no retraining."
+        ),
+    ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Write predictions in the interchange format: a trained model's, or a baseline's."""
@@ -433,6 +440,8 @@ def predict(
         raise UsageError("give either --checkpoint or --baseline passthrough")
     if flag_threshold and baseline is not None:
         raise UsageError("--flag-threshold needs --checkpoint: a baseline flags nothing")
+    if refine_passes is not None and baseline is not None:
+        raise UsageError("--refine-passes needs --checkpoint: a baseline refines nothing")
     if baseline is not None:
         from exelmap.eval.baselines import write_passthrough
 
@@ -454,6 +463,7 @@ def predict(
         threads=threads,
         images_from=images_from.replace("-", "_"),
         flag_thresholds=_flag_thresholds(flag_threshold or []),
+        refine_passes=refine_passes,
     )
     typer.echo(f"{frames} frames of predictions written to {out}")
 

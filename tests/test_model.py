@@ -36,7 +36,14 @@ from exelmap.model.losses import (
     sigmoid_focal,
     total_loss,
 )
-from exelmap.model.network import ModelInputs, build_model, load_model, outputs_to_elements, save_model
+from exelmap.model.network import (
+    ModelInputs,
+    build_model,
+    load_model,
+    outputs_to_elements,
+    reconfigured,
+    save_model,
+)
 from exelmap.model.prior_encoder import PriorEncoder
 from exelmap.model.refine import EDGE_RANGE_M, EDGE_SAMPLES, END_RANGE_M, END_SAMPLES, EdgeRefiner, on_ground
 from tests.helpers import CALIBRATED_LOG
@@ -940,6 +947,14 @@ def test_edge_refiner_passes_each_read_at_the_last_ones_geometry() -> None:
         with pytest.raises(ValueError, match="edge_refine_passes"):
             bad.validate()
     assert cfg.without_images().edge_refine_passes == 1
+    # The passes are chosen at prediction on the same weights; a config that builds other parameters is refused.
+    model = build_model(cfg)
+    again = reconfigured(model, replace(cfg, edge_refine_passes=3))
+    assert again.refiner.config.edge_refine_passes == 3 and again.config.edge_refine_passes == 3
+    weights, kept = model.state_dict(), again.state_dict()
+    assert weights.keys() == kept.keys() and all(torch.equal(weights[k], kept[k]) for k in weights)
+    with pytest.raises(RuntimeError, match="end_evidence"):
+        reconfigured(model, replace(cfg, edge_refine_ends=True))
     image, K, poses = ground_image(cfg, lambda x, y: x)
     cameras = (image[None, None], K, poses, torch.ones(1, 1, dtype=torch.bool))
     points = crossing_points(torch.tensor([16.0]), torch.tensor([1.5]), cfg)[None]  # edges at x 14.5 and 17.5

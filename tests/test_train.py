@@ -28,7 +28,7 @@ from exelmap.errors import DataError, UsageError
 from exelmap.model.config import PRESETS
 from exelmap.model.data import FrameDataset, collate
 from exelmap.model.losses import match, total_loss
-from exelmap.model.network import build_model
+from exelmap.model.network import build_model, save_model
 from exelmap.model.train import predict_elements
 from exelmap.synth.pairs import SynthConfig, synthesize
 from exelmap.synth.propose import propose
@@ -431,6 +431,43 @@ def test_predict_and_evaluate_a_trained_model(pairs: Path, tmp_path: Path) -> No
         assert not (tmp_path / "bad.parquet").exists()
     baseline = ["predict", "--baseline", "passthrough", "--data", str(pairs), "--out", str(tmp_path / "bad.parquet")]
     result = runner.invoke(app, [*baseline, "--flag-threshold", "insertion=0.4"])
+    assert result.exit_code == 2 and "needs --checkpoint" in result.output
+
+
+def test_predict_runs_the_refiner_as_many_passes_as_asked(pairs: Path, tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    model = build_model(replace(PRESETS["tiny"], edge_refine_points=4))
+    with torch.no_grad():  # a refiner that moves the boundaries, so that every pass shows
+        model.refiner.evidence[-1].weight.normal_(0, 0.3)
+    save_model(tmp_path / "refiner.pt", model)
+    save_model(tmp_path / "plain.pt", build_model(PRESETS["tiny"]))
+    runner = CliRunner()
+    frames = load_pairs(pairs).frames
+
+    def run(checkpoint: str, *extra: str) -> tuple[int, str, Path]:
+        out = tmp_path / f"{checkpoint}{'_'.join(extra)}.parquet"
+        args = ["predict", "--checkpoint", str(tmp_path / f"{checkpoint}.pt"), "--data", str(pairs), "--out", str(out)]
+        result = runner.invoke(app, [*args, "--quiet", *extra])
+        return result.exit_code, result.output, out
+
+    points = {}
+    for extra, recorded in (((), 1), (("--refine-passes", "1"), 1), (("--refine-passes", "2"), 2)):
+        code, output, out = run("refiner", *extra)
+        assert code == 0, output
+        assert json.loads(pq.read_schema(out).metadata[b"exelmap.refine_passes"]) == recorded
+        points[extra] = read_predictions(out, frames).elements.points
+    assert np.array_equal(points[()], points[("--refine-passes", "1")])
+    assert not np.allclose(points[()], points[("--refine-passes", "2")], atol=1e-3)
+    code, output, out = run("plain")
+    assert code == 0 and json.loads(pq.read_schema(out).metadata[b"exelmap.refine_passes"]) == 0
+    for checkpoint, extra, problem in (
+        ("refiner", ("--refine-passes", "0"), "edge_refine_passes must be >= 1"),
+        ("plain", ("--refine-passes", "2"), "has no edge refiner"),
+    ):
+        code, output, out = run(checkpoint, *extra)
+        assert code == 2 and problem in output and not out.exists(), output
+    baseline = ["predict", "--baseline", "passthrough", "--data", str(pairs), "--out", str(tmp_path / "bad.parquet")]
+    result = runner.invoke(app, [*baseline, "--refine-passes", "2"])
     assert result.exit_code == 2 and "needs --checkpoint" in result.output
 
 

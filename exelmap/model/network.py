@@ -120,6 +120,18 @@ def build_model(config: ModelConfig, backbone_weights: Path | None = None) -> Ex
     return model
 
 
+def reconfigured(model: ExelMap, config: ModelConfig) -> ExelMap:
+    """`model`'s weights in a network built for `config`, on the model's device: for the choices made at prediction
+    without retraining (flag thresholds, `edge_refine_passes`). The configs must build the same parameters.
+
+    Raises:
+        RuntimeError: `config` builds other parameters than `model`'s.
+    """
+    out = ExelMap(config)
+    out.load_state_dict(model.state_dict())
+    return out.to(next(model.parameters()).device).train(model.training)
+
+
 def full_precision(output: dict[str, Tensor]) -> dict[str, Tensor]:
     """One layer's outputs with every floating tensor in float32 (after bf16 autocast); masks stay bool."""
     return {k: v.float() if v.is_floating_point() else v for k, v in output.items()}

@@ -22,7 +22,7 @@ import random
 import sys
 import tempfile
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +49,7 @@ from exelmap.model.network import (
     load_model,
     outputs_to_elements,
     read_checkpoint,
+    reconfigured,
     save_model,
 )
 
@@ -629,23 +630,36 @@ def predict(
     threads: int = 0,
     images_from: str = "frame",
     flag_thresholds: dict[Change, float] | None = None,
+    refine_passes: int | None = None,
 ) -> int:
     """`exelmap predict`: write the model's predictions for every frame of `pairs`; returns frames predicted.
 
     Frames dropped for missing images (with `skip_missing`) get no row: evaluate reports them. `images_from`
     "other_log" is a control: each frame gets the cameras of the frame at its place in the next log
-    (`FrameDataset`). `flag_thresholds` replaces the checkpoint's `ModelConfig.flag_threshold` of the changes it
-    names (the head probability from which each is flagged; no retraining). The file's metadata records the
-    checkpoint and the thresholds used.
+    (`FrameDataset`). Without retraining, `flag_thresholds` replaces the checkpoint's `ModelConfig.flag_threshold`
+    of the changes it names (the head probability from which each is flagged), and `refine_passes` its
+    `edge_refine_passes` (the checkpoint must have an edge refiner). The file's metadata records the checkpoint,
+    the thresholds and the refinement passes used (0: no refiner).
     """
     check_predictions_out(out, [pairs])
     configure_threads(threads)
     model, _ = load_model(checkpoint)
+    config = model.config
     if flag_thresholds:
         try:
-            model.config = model.config.with_flag_thresholds(flag_thresholds)
+            config = config.with_flag_thresholds(flag_thresholds)
         except ValueError as e:
             raise UsageError(f"--flag-threshold: {e}") from None
+    if refine_passes is not None:
+        if not config.edge_refine_points:
+            raise UsageError(f"--refine-passes: {checkpoint} has no edge refiner (edge_refine_points 0)")
+        config = replace(config, edge_refine_passes=refine_passes)
+        try:
+            config.validate()
+        except ValueError as e:
+            raise UsageError(f"--refine-passes: {e}") from None
+    if config != model.config:
+        model = reconfigured(model, config)
     model.to(_device())
     dataset = FrameDataset(pairs, model.config, image_root, skip_missing=skip_missing, images_from=images_from)
     for note in dataset.notes():
@@ -658,7 +672,12 @@ def predict(
     if elements is None:
         raise DataError("no frames to predict", path=pairs)
     thresholds = {c.noun: model.config.flag_threshold(c) for c in DETECTED}
-    metadata = {"exelmap.checkpoint": str(checkpoint), "exelmap.flag_thresholds": json.dumps(thresholds)}
+    passes = config.edge_refine_passes if config.edge_refine_points else 0
+    metadata = {
+        "exelmap.checkpoint": str(checkpoint),
+        "exelmap.flag_thresholds": json.dumps(thresholds),
+        "exelmap.refine_passes": json.dumps(passes),
+    }
     write_predictions(out, keys, elements, metadata)
     return len(keys)
 

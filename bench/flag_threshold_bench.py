@@ -6,7 +6,7 @@ For each run (a folder holding `model.pt`: the model, its no-image control) and 
 deletion mAcc (ε = 0.3) and the crossing AP (i). Prints one markdown table; predictions and reports stay in `--out`.
 
     python bench/flag_threshold_bench.py --world DEMO --runs RUN [RUN ...] --change insertion \
-        --thresholds 0.3 0.35 0.4 0.45 0.5 [--set val] [--out flag_threshold_bench]
+        --thresholds 0.3 0.35 0.4 0.45 0.5 [--set val] [--out flag_threshold_bench] [--refine-passes N]
 """
 
 from __future__ import annotations
@@ -32,6 +32,9 @@ def main() -> None:
     parser.add_argument("--thresholds", type=float, nargs="+", required=True)
     parser.add_argument("--set", dest="split", default="val", help="the held-out set to score (choose on val)")
     parser.add_argument("--out", type=Path, default=Path("flag_threshold_bench"))
+    parser.add_argument(
+        "--refine-passes", type=int, help="predict with this edge_refine_passes (runs whose model has a refiner)"
+    )
     args = parser.parse_args()
     change = Change.from_noun(args.change)
     pairs = args.world / "pairs" / args.split
@@ -43,7 +46,15 @@ def main() -> None:
             folder = args.out / args.split / run.name / f"{change.noun}_{t}"
             folder.mkdir(parents=True, exist_ok=True)
             preds = folder / "predictions.parquet"
-            predict(run / "model.pt", pairs, preds, progress=False, flag_thresholds={change: t})
+            predict(
+                run / "model.pt",
+                pairs,
+                preds,
+                progress=False,
+                threads=1,
+                flag_thresholds={change: t},
+                refine_passes=args.refine_passes,
+            )
             scores = validation_scores(pairs, preds, folder / "report")
             cells = " | ".join("–" if scores.get(k) is None else f"{100 * scores[k]:.1f}" for k in COLUMNS)
             print(f"| {run.name} | {t} | {cells} |", flush=True)

@@ -9,8 +9,8 @@ recall each reaches at each threshold: the devkit's 11-point AP credits no tenth
 that a precision of 1 would give at that recall is its ceiling. Last, what each loss costs: the AP (i) the
 predictions would reach with the deletion flags of the unchanged crossings' nearest predictions taken off, with the
 inserted crossings' nearest kept predictions moved onto their truth, with both, and with the deleted crossings' stale
-elements (kept predictions on their exact geometry) flagged deleted; with the scores and confidence ranks of those
-stale elements among the kept crossings.
+elements (kept predictions within `STALE_M` of their geometry) flagged deleted; with the scores and confidence
+ranks of those stale elements among the kept crossings.
 Then, for the found inserted crossings (their nearest kept prediction within the loosest threshold), the median
 error of that prediction's edges (each boundary's mean offset across it, along the road) and ends (each boundary's
 extent along the truth's direction), and how many lie under the tightest threshold as predicted and with the edges,

@@ -4,11 +4,12 @@ The checkpoint's network (trained without `edge_refine_points`) gets an `EdgeRef
 `edge_refine_points` 8, denoising `edge_refine_noise_m`); everything else is frozen and kept in eval mode. The
 refiner learns for `--steps` steps of 2 training frames (AdamW 1e-3, 50 warm-up steps, cosine) from its two terms,
 the refined geometry's L1 and the denoising L1 (`exelmap.model.losses.layer_losses`); with `--ends` the refiner
-moves the crossings' ends too (`edge_refine_ends`). Then, on the val pairs, for every inserted crossing its nearest
-detecting last-layer crossing (scored ≥ 0.3, centre within 3 m) gives the edges' error along the road before
-and after the refiner (`bench/placement_bench.edge_error`), by distance ahead, with the mean height error of the
-detection's unrefined points and of the prior's ground under the truth (`exelmap.model.refine.on_ground`); and the
-run's `model.pt` is written, to score with `bench/fused_bench.py --runs OUT`. With `--steps 0` a checkpoint that
+moves the crossings' ends too (`edge_refine_ends`), with `--turn` each boundary may turn (`edge_refine_turn`).
+Then, on the val pairs, for every inserted crossing its nearest detecting last-layer crossing (scored ≥ 0.3,
+centre within 3 m) gives the edges' error along the road before and after the refiner
+(`bench/placement_bench.edge_error`), by distance ahead, with the mean height error of the detection's unrefined
+points and of the prior's ground under the truth (`exelmap.model.refine.on_ground`); and the run's `model.pt` is
+written, to score with `bench/fused_bench.py --runs OUT`. With `--steps 0` a checkpoint that
 has a refiner is evaluated as it is; `--passes N` evaluates with `edge_refine_passes` N (each pass from the last's
 geometry; `bench/fused_bench.py --refine-passes N` scores the same).
 
@@ -41,7 +42,13 @@ BANDS = ((0, 10), (10, 15), (15, 26))
 
 def train_refiner(base: ExelMap, args: argparse.Namespace) -> tuple[ExelMap, float]:
     """`base` with a refiner trained on `args.train` (the rest frozen), written to `args.out/model.pt`."""
-    cfg = replace(base.config, edge_refine_points=8, edge_refine_noise_m=args.noise, edge_refine_ends=args.ends)
+    cfg = replace(
+        base.config,
+        edge_refine_points=8,
+        edge_refine_noise_m=args.noise,
+        edge_refine_ends=args.ends,
+        edge_refine_turn=args.turn,
+    )
     model = build_model(cfg)
     missing, unexpected = model.load_state_dict(base.state_dict(), strict=False)
     assert not unexpected and all(k.startswith("refiner.") for k in missing), (missing, unexpected)
@@ -77,6 +84,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=1500)
     parser.add_argument("--noise", type=float, default=1.0, help="edge_refine_noise_m")
     parser.add_argument("--ends", action="store_true", help="edge_refine_ends: refine the crossings' ends too")
+    parser.add_argument("--turn", action="store_true", help="edge_refine_turn: the boundaries may turn")
     parser.add_argument("--passes", type=int, help="edge_refine_passes at evaluation (default: the checkpoint's)")
     args = parser.parse_args()
     if args.steps and (args.train is None or args.out is None):

@@ -1099,6 +1099,55 @@ def test_edge_refiner_learns_to_move_the_crossings_ends_onto_the_paint() -> None
     assert before > 0.3 and after < 0.5 * before, (before, after)
 
 
+def test_edge_refiner_turns_each_boundary_by_its_halves_shifts() -> None:
+    cfg = replace(TINY, edge_refine_points=4, edge_refine_turn=True)
+    with pytest.raises(ValueError, match="edge_refine_turn"):
+        replace(cfg, edge_refine_points=1).validate()
+    assert not cfg.without_images().edge_refine_turn
+    image, K, poses = ground_image(cfg, lambda x, y: x)
+    cameras = (image[None, None], K, poses, torch.ones(1, 1, dtype=torch.bool))
+    points = crossing_points(torch.tensor([16.0]), torch.tensor([1.5]), cfg)[None]  # edges at x 14.5 and 17.5
+    output = {"points": points, "logits": torch.zeros(1, 1, cfg.num_classes)}
+    refiner = EdgeRefiner(cfg)
+    assert torch.equal(refiner(output, *cameras)["points"], points)  # zero shift and slope at initialisation
+    # Scores peaked outward on each boundary's first two profiles and inward on its last two: the halves shift by
+    # +EDGE_RANGE_M and −EDGE_RANGE_M, the whole by 0 (the sums cancel), so each boundary turns about its middle,
+    # by the halves' difference over the distance between their centres (2 / 3 of the boundary with 4 profiles).
+    ramp = torch.linspace(-30.0, 30.0, EDGE_SAMPLES)
+    sign = torch.tensor([1.0, 1.0, -1.0, -1.0]).repeat(2)[:, None, None]  # (2 sides · 4 points, 1, 1), left first
+    refiner.evidence.register_forward_hook(lambda m, i, o: o + sign * ramp)
+    refined = refiner(output, *cameras)["points"][0, 0]  # (3, P, 3)
+    t = torch.linspace(-0.5, 0.5, cfg.num_points)
+    shift = -2 * EDGE_RANGE_M / (2 / 3) * t  # outward, along each boundary
+    assert torch.allclose(refined[1, :, 0], 14.5 - shift, atol=1e-2)  # the left boundary's outward is −x
+    assert torch.allclose(refined[2, :, 0], 17.5 + shift, atol=1e-2)
+    assert torch.allclose(refined[0], (refined[1] + refined[2]) / 2) and torch.equal(
+        refined[..., 1], points[0, 0, ..., 1]
+    )
+
+
+def test_edge_refiner_learns_to_turn_the_boundaries_onto_the_paint() -> None:
+    """A painted band on the road whose edges lie up to 17° off the crossings' (placed at the band's middle):
+    trained on the geometry loss alone, the turning refiner puts the boundaries' ends within a fraction of that."""
+    cfg = replace(TINY, edge_refine_points=4, edge_refine_turn=True)
+    g = torch.Generator().manual_seed(0)
+
+    def batch(n: int) -> Frames:
+        x0, slope = 10 + 4 * torch.rand(n, generator=g), 0.6 * torch.rand(n, generator=g) - 0.3
+        paint = [
+            lambda x, y, a=a, k=k: np.abs(x - a - k * y) < 1.5 for a, k in zip(x0.tolist(), slope.tolist(), strict=True)
+        ]
+        images, K, poses = painted_frames(cfg, paint, g)
+        coarse = crossing_points(x0, torch.full((n,), 1.5), cfg)
+        truth = coarse.clone()
+        truth[..., 0] += slope[:, None, None] * truth[..., 1]  # each point along x by the band's slope at its y
+        return coarse[:, None], truth[:, None], images, K, poses
+
+    coarse, truth, refined = trained_alone(cfg, batch, torch.zeros(cfg.num_classes))
+    before, after = [float((p[:, :, 1:] - truth[:, :, 1:]).abs()[..., [0, -1], 0].mean()) for p in (coarse, refined)]
+    assert before > 0.3 and after < 0.5 * before, (before, after)
+
+
 def test_edge_refiner_leaves_the_prior_elements_and_trains_the_decoder_apart() -> None:
     cfg = replace(TINY, prior_mode="queries", num_queries=40, selected_queries=10, edge_refine_points=4)
     torch.manual_seed(0)

@@ -98,6 +98,10 @@ class ModelConfig:
             insertions' ends closer (median 1.09 → 0.79 and 1.46 → 0.93 m) and raised seed 2's frame-level AP (i)
             but not seed 0's (docs/benchmarks.md, "The crossings' ends"), so no preset or variant uses it. False:
             the ends stay the decoder's.
+        edge_refine_turn: with `edge_refine_points` (at least 2), each boundary's shift varies linearly along it:
+            the shift from all its profiles at its middle, plus a slope from the difference of its two halves'
+            shifts, so that a detection a few degrees off the paint's direction turns onto it
+            (`exelmap.model.refine`). False: each boundary moves rigidly.
         edge_refine_passes: with `edge_refine_points`, the refiner runs this many times, each pass from the last's
             geometry on the ground (the sampling positions detached between passes), so that a detection that
             starts farther off than a profile reaches comes closer in steps; the loss reaches the last pass, the
@@ -170,6 +174,7 @@ class ModelConfig:
     edge_refine_points: int = 0
     edge_refine_noise_m: float = 0.0
     edge_refine_ends: bool = False
+    edge_refine_turn: bool = False
     edge_refine_passes: int = 1
     num_points: int = 10
     num_classes: int = 2
@@ -239,6 +244,7 @@ class ModelConfig:
             edge_refine_points=0,
             edge_refine_noise_m=0.0,
             edge_refine_ends=False,
+            edge_refine_turn=False,
             edge_refine_passes=1,
         )
 
@@ -275,6 +281,8 @@ class ModelConfig:
             )
         if self.edge_refine_ends and not self.edge_refine_points:
             raise ValueError("edge_refine_ends needs edge_refine_points")
+        if self.edge_refine_turn and self.edge_refine_points < 2:
+            raise ValueError(f"edge_refine_turn needs edge_refine_points >= 2, got {self.edge_refine_points}")
         if self.edge_refine_passes < 1 or (self.edge_refine_passes > 1 and not self.edge_refine_points):
             raise ValueError(
                 f"edge_refine_passes must be >= 1 and more needs edge_refine_points, got {self.edge_refine_passes}"

@@ -23,7 +23,9 @@ pixels show them (docs/benchmarks.md, "Where the width is lost, probed"). This m
   lies, as a keypoint head does, where the multilayer perceptron it replaced had to learn every offset apart
   (docs/benchmarks.md, "The edge refiner's head");
 - the boundary moves by its shift along its normal, the centerline by the mean of both: the element keeps its shape
-  and its length across the road, and its width and position along the road follow the paint;
+  and its length across the road, and its width and position along the road follow the paint; with
+  `edge_refine_turn` the shift varies linearly along each boundary, its slope from the soft-argmaxes of the two
+  halves' summed scores, so that a boundary can also turn onto the paint's direction;
 - with `edge_refine_ends`, then the ends: at `edge_refine_points` points across each end (from the left boundary's
   end to the right's), profiles of `END_SAMPLES` points within ±`END_RANGE_M` along the element's direction
   (`direction`, outward at either end) are read the same way and scored by a head of their own
@@ -92,10 +94,13 @@ def on_ground(points: Tensor, prior_points: Tensor, prior_mask: Tensor) -> Tenso
 
 
 def moved_apart(points: Tensor, normal: Tensor, shift: Tensor) -> Tensor:
-    """Elements `(B, Q, 3, P, 3)` with the left boundary moved `shift[..., 0]` metres along `normal` `(B, Q, P, 3)`
-    and the right `shift[..., 1]` against it (`shift` `(B, Q, 2)`: outward), the centerline between them."""
-    left = points[:, :, 1] + shift[:, :, 0, None, None] * normal
-    right = points[:, :, 2] - shift[:, :, 1, None, None] * normal
+    """Elements `(B, Q, 3, P, 3)` with the left boundary moved `shift[:, :, 0]` metres along `normal` `(B, Q, P, 3)`
+    and the right `shift[:, :, 1]` against it (`shift` `(B, Q, 2)`, or `(B, Q, 2, P)` per point: outward), the
+    centerline between them."""
+    if shift.dim() == 3:
+        shift = shift[..., None]
+    left = points[:, :, 1] + shift[:, :, 0, :, None] * normal
+    right = points[:, :, 2] - shift[:, :, 1, :, None] * normal
     return torch.stack([(left + right) / 2, left, right], 2)
 
 
@@ -205,26 +210,50 @@ class EdgeRefiner(nn.Module):
         outward = torch.stack([-along, along], 2)[:, :, :, None].expand_as(base)
         return self._sample(base, outward, self.end_steps, images, K, ego_SE3_cam, cam_mask), along
 
-    def _shift(self, evidence: nn.Module, features: Tensor, logits: Tensor, steps: Tensor) -> Tensor:
-        """`(B, Q, 2)` outward shifts of two sides from their profiles `features` `(B, Q, 2, R, S, 4)` and the
-        queries' class `logits` `(B, Q, C)`: the soft-argmax over the offsets of `evidence`'s scores summed over R."""
+    def _scores(self, evidence: nn.Module, features: Tensor, logits: Tensor) -> Tensor:
+        """`(B, Q, 2, R, S)` `evidence`'s score of every sample of the profiles `features` `(B, Q, 2, R, S, 4)`,
+        given the queries' class `logits` `(B, Q, C)`."""
         b, q, _, r, s, _ = features.shape
         probs = logits.detach().sigmoid()[:, :, None, None, None].expand(-1, -1, 2, r, s, -1)  # (B, Q, 2, R, S, C)
         x = torch.cat([features, probs], -1).reshape(b * q * 2 * r, s, -1).transpose(1, 2)
-        score = evidence(x).view(b, q, 2, r, s).sum(3)  # (B, Q, 2, S)
-        return (score.softmax(-1) * steps).sum(-1)
+        return evidence(x).view(b, q, 2, r, s)
+
+    @staticmethod
+    def _soft_argmax(score: Tensor, steps: Tensor) -> Tensor:
+        """`(...)` the soft-argmax over the offsets `steps` `(S,)` of scores `(..., R, S)` summed over R."""
+        return (score.sum(-2).softmax(-1) * steps).sum(-1)
+
+    def _boundary_shift(self, features: Tensor, logits: Tensor, num_points: int) -> Tensor:
+        """The boundaries' outward shifts from their profiles `features` `(B, Q, 2, R, S, 4)`: `(B, Q, 2)` from
+        all R points' scores; with `edge_refine_turn`, `(B, Q, 2, num_points)` along each boundary, that shift at
+        its middle plus a slope, the difference of its halves' shifts over the distance between their centres."""
+        score = self._scores(self.evidence, features, logits)
+        shift = self._soft_argmax(score, self.steps)
+        if not self.config.edge_refine_turn:
+            return shift
+        r = score.shape[3]
+        half = r // 2
+        first, last = (
+            self._soft_argmax(score[:, :, :, :half], self.steps),
+            self._soft_argmax(score[:, :, :, half:], self.steps),
+        )
+        t = torch.linspace(0, 1, r, device=score.device, dtype=score.dtype)  # the profiles' places along the boundary
+        slope = (last - first) / (t[half:].mean() - t[:half].mean())  # (B, Q, 2): metres per boundary length
+        along = torch.linspace(-0.5, 0.5, num_points, device=score.device, dtype=score.dtype)
+        return shift[..., None] + slope[..., None] * along
 
     def refine(self, points: Tensor, logits: Tensor, cameras: tuple[Tensor, Tensor, Tensor, Tensor]) -> Tensor:
         """`(B, Q, 3, P, 3)` elements `points` with both boundaries shifted along their normals and, with
         `edge_refine_ends`, the crossings' ends along their direction (see module doc); `logits` `(B, Q, C)` their
         class logits; `cameras` `(images, K, ego_SE3_cam, cam_mask)`."""
         features, normal = self.profiles(points, *cameras)  # (B, Q, 2, R, S, 4)
-        refined = moved_apart(points, normal, self._shift(self.evidence, features, logits, self.steps))
+        refined = moved_apart(points, normal, self._boundary_shift(features, logits, points.shape[3]))
         if self.end_evidence is None:
             return refined
         features, along = self.end_profiles(refined, *cameras)
         crossing = logits.detach().sigmoid()[..., PED_CROSSING, None]  # (B, Q, 1): a lane's ends are not paint
-        return stretched(refined, along, crossing * self._shift(self.end_evidence, features, logits, self.end_steps))
+        shift = self._soft_argmax(self._scores(self.end_evidence, features, logits), self.end_steps)
+        return stretched(refined, along, crossing * shift)
 
     def forward(
         self,

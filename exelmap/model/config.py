@@ -101,7 +101,9 @@ class ModelConfig:
         edge_refine_turn: with `edge_refine_points` (at least 2), each boundary's shift varies linearly along it:
             the shift from all its profiles at its middle, plus a slope from the difference of its two halves'
             shifts, so that a detection a few degrees off the paint's direction turns onto it
-            (`exelmap.model.refine`). False: each boundary moves rigidly.
+            (`exelmap.model.refine`). On the hour variant's val it put fewer found insertions under 0.5 m on two
+            seeds (docs/benchmarks.md, "The profiles read on the road"), so no preset or variant uses it. False:
+            each boundary moves rigidly.
         edge_refine_passes: with `edge_refine_points`, the refiner runs this many times, each pass from the last's
             geometry on the ground (the sampling positions detached between passes), so that a detection that
             starts farther off than a profile reaches comes closer in steps; the loss reaches the last pass, the

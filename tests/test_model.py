@@ -1121,9 +1121,8 @@ def test_edge_refiner_turns_each_boundary_by_its_halves_shifts() -> None:
     shift = -2 * EDGE_RANGE_M / (2 / 3) * t  # outward, along each boundary
     assert torch.allclose(refined[1, :, 0], 14.5 - shift, atol=1e-2)  # the left boundary's outward is −x
     assert torch.allclose(refined[2, :, 0], 17.5 + shift, atol=1e-2)
-    assert torch.allclose(refined[0], (refined[1] + refined[2]) / 2) and torch.equal(
-        refined[..., 1], points[0, 0, ..., 1]
-    )
+    assert torch.allclose(refined[0], (refined[1] + refined[2]) / 2)
+    assert torch.equal(refined[..., 1], points[0, 0, ..., 1])  # across the road: unmoved
 
 
 def test_edge_refiner_learns_to_turn_the_boundaries_onto_the_paint() -> None:

@@ -14,6 +14,7 @@ from av2.geometry.camera.pinhole_camera import PinholeCamera
 
 from exelmap.data.cameras import RING_CAMERAS
 from exelmap.data.change import DETECTED, Change
+from exelmap.data.elements import LANE, PED_CROSSING
 from exelmap.errors import UsageError
 from exelmap.model.bev_encoder import CameraAttention
 from exelmap.model.config import PRESETS, ModelConfig
@@ -667,6 +668,30 @@ def test_flag_threshold_moves_the_flag_to_the_head_probability_it_names() -> Non
             replace(TINY, insert_flag_threshold=bad).validate()
     with pytest.raises(ValueError, match="deletion: the positive weight"):
         replace(TINY, delete_pos_weight=0.0).validate()
+
+
+def test_a_prior_element_keeps_its_kind_in_the_predictions() -> None:
+    cfg = replace(TINY, prior_mode="queries", num_queries=40, selected_queries=10)
+    b, q, p = 1, cfg.num_queries, cfg.num_points
+    logits = torch.full((b, q, cfg.num_classes), -3.0)
+    logits[..., PED_CROSSING] = 2.0  # every query reads as a crossing
+    logits[0, 0, LANE] = -1.0  # slot 0: a lane of the stale map, its lane probability low
+    out = {
+        "logits": logits,
+        "change": torch.zeros(b, q, len(DETECTED)),
+        "types": torch.zeros(b, q, 2, cfg.num_boundary_types),
+        "points": torch.zeros(b, q, 3, p, 3),
+    }
+    prior_kind = torch.tensor([[LANE, PED_CROSSING, LANE]])
+    prior_mask = torch.tensor([[True, True, False]])  # slot 2: padding
+    plain = outputs_to_elements(out, cfg)
+    judged = outputs_to_elements(out, cfg, prior_kind, prior_mask)
+    assert (plain.kind == PED_CROSSING).all()
+    assert judged.kind[0] == LANE and np.isclose(judged.score[0], torch.sigmoid(torch.tensor(-1.0)).item())
+    assert np.array_equal(judged.kind[1:], plain.kind[1:]) and np.array_equal(judged.score[1:], plain.score[1:])
+    # Without prior slots (the prior read by cross-attention) every query is classed by its own head.
+    attended = outputs_to_elements(out, replace(cfg, prior_mode="cross_attention"), prior_kind, prior_mask)
+    assert np.array_equal(attended.kind, plain.kind)
 
 
 def test_backbone_weights_from_a_torchvision_state_dict(tmp_path: Path) -> None:

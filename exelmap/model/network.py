@@ -137,17 +137,29 @@ def full_precision(output: dict[str, Tensor]) -> dict[str, Tensor]:
     return {k: v.float() if v.is_floating_point() else v for k, v in output.items()}
 
 
-def outputs_to_elements(output: dict[str, Tensor], config: ModelConfig) -> FrameElements:
+def outputs_to_elements(
+    output: dict[str, Tensor], config: ModelConfig, prior_kind: Tensor | None = None, prior_mask: Tensor | None = None
+) -> FrameElements:
     """The last layer's outputs → predicted elements of the B frames (the evaluate interchange format).
 
     Every query is an element: kind = the most likely class, score = its probability, p_change = the
     change heads' probabilities with each change's odds divided by those of its `ModelConfig.flag_threshold`
-    (so that the format's flag, ≥ 0.5, falls at that threshold), boundary types = the most likely types.
+    (so that the format's flag, ≥ 0.5, falls at that threshold), boundary types = the most likely types. With the
+    batch's `prior_kind` and `prior_mask` `(B, M)` (`ModelInputs`), a slot that holds a present prior element
+    (`ModelConfig.prior_slots`) keeps that element's kind, and its score is that class's probability: the network
+    judges the stale map's elements, it does not class them again (a lane of the stale map never comes out as a
+    crossing).
     """
     probs = output["logits"].detach().float().sigmoid()
     thresholds = torch.tensor([config.flag_threshold(c) for c in DETECTED], device=probs.device)
     p_change = (output["change"].detach().float() - torch.logit(thresholds)).sigmoid()
     score, kind = probs.max(-1)
+    if config.prior_slots and prior_kind is not None and prior_mask is not None:
+        m = min(config.prior_slots, prior_kind.shape[1])
+        own = prior_kind[:, :m].to(kind)
+        present = prior_mask[:, :m]
+        kind[:, :m] = torch.where(present, own, kind[:, :m])
+        score[:, :m] = torch.where(present, probs[:, :m].gather(-1, own[..., None])[..., 0], score[:, :m])
     b, q = score.shape
     types = output["types"].detach().argmax(-1)
     return FrameElements(

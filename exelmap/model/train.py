@@ -612,11 +612,14 @@ def predict_elements(
     done = 0
     with torch.no_grad():
         for inputs, _, keys in tqdm(loader, desc="predict", unit="batch", disable=not progress):
+            batch = inputs.to(device)
             with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=autocast):
-                outputs = model(inputs.to(device))
+                outputs = model(batch)
             unseen = passthrough(dataset.left_out_prior(list(range(done, done + len(keys)))))
             done += len(keys)
-            yield keys, merge_frames(outputs_to_elements(full_precision(outputs[-1]), model.config), unseen)
+            last = full_precision(outputs[-1])
+            elements = outputs_to_elements(last, model.config, batch.prior_kind, batch.prior_mask)
+            yield keys, merge_frames(elements, unseen)
 
 
 def predict(

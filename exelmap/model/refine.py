@@ -233,10 +233,8 @@ class EdgeRefiner(nn.Module):
             return shift
         r = score.shape[3]
         half = r // 2
-        first, last = (
-            self._soft_argmax(score[:, :, :, :half], self.steps),
-            self._soft_argmax(score[:, :, :, half:], self.steps),
-        )
+        first = self._soft_argmax(score[..., :half, :], self.steps)
+        last = self._soft_argmax(score[..., half:, :], self.steps)
         t = torch.linspace(0, 1, r, device=score.device, dtype=score.dtype)  # the profiles' places along the boundary
         slope = (last - first) / (t[half:].mean() - t[:half].mean())  # (B, Q, 2): metres per boundary length
         along = torch.linspace(-0.5, 0.5, num_points, device=score.device, dtype=score.dtype)

@@ -25,7 +25,7 @@ from exelmap.data.predictions import MAX_ELEMENTS_PER_FRAME, read_predictions
 from exelmap.data.prepare import prepare
 from exelmap.errors import DataError, UsageError
 from exelmap.eval.baselines import write_passthrough
-from exelmap.synth.pairs import synthesize
+from exelmap.synth.pairs import SynthConfig, synthesize
 from exelmap.world.town import WorldConfig, generate_log
 from tests.helpers import AV2_LOG_IDS, REPO
 
@@ -432,6 +432,38 @@ def test_rows_dropped_or_labels_zeroed_are_detected(world: dict[str, Path], tmp_
     assert pq.read_table(shard).num_rows == table.num_rows
     with pytest.raises(DataError, match="differs from the SHA-256"):
         PairsDataset(pairs).frames(log)
+
+
+def test_predictions_of_other_pairs_are_refused(world: dict[str, Path], tmp_path: Path) -> None:
+    """The same frames with other changes (another synth seed): predictions of one are never scored on the other."""
+    other = tmp_path / "other"
+    synthesize(world["ds"], other, SynthConfig(seed=1), progress=False)
+    mine, theirs = PairsDataset(world["pairs"]).log_digests(), PairsDataset(other).log_digests()
+    changed = sorted(log for log in mine if mine[log] != theirs[log])
+    assert changed and load_pairs(other).frames == load_pairs(world["pairs"]).frames
+    with pytest.raises(DataError, match=f"log {changed[0]} was predicted from other pairs"):
+        read_predictions(world["pred"], load_pairs(other).frames, log_digests=theirs)
+    read_predictions(world["pred"], load_pairs(world["pairs"]).frames, log_digests=mine)
+    for command in ("evaluate", "update"):
+        out = tmp_path / command
+        code, text = cli(command, "--pairs", str(other), "--pred", str(world["pred"]), "--out", str(out))
+        one_line_error(code, text, str(world["pred"]), "exelmap.pairs", "predict again", exit_code=1)
+        assert not out.exists() or not any(p.is_file() for p in out.rglob("*")), command
+    # A file from another tool has no stamp and is read as it is; a broken stamp is refused.
+    table = pq.read_table(world["pred"])
+    meta = {k: v for k, v in table.schema.metadata.items() if k != b"exelmap.pairs"}
+    pq.write_table(table.replace_schema_metadata(meta), tmp_path / "external.parquet")
+    read_predictions(tmp_path / "external.parquet", load_pairs(other).frames, log_digests=theirs)
+    pq.write_table(table.replace_schema_metadata({**meta, b"exelmap.pairs": b"[1, 2"}), tmp_path / "broken.parquet")
+    with pytest.raises(DataError, match="not a JSON object"):
+        read_predictions(tmp_path / "broken.parquet", load_pairs(other).frames, log_digests=theirs)
+
+
+def test_a_model_is_refused_on_frames_of_another_field_of_view(world: dict[str, Path], tmp_path: Path) -> None:
+    base = ["train", "--data", str(world["pairs"]), "--out", str(tmp_path / "r"), "--steps", "1"]
+    one_line_error(*cli(*base, "--set", "fov_x=51.2"), "±25 × ±25 m", "--set fov_x=25 --set fov_y=25", exit_code=2)
+    one_line_error(*cli(*base, "--set", "fov_y=0"), "fov_x and fov_y must be finite and positive", exit_code=2)
+    assert not (tmp_path / "r").exists()
 
 
 def test_prepare_rerun_on_changed_input_converts_again(av2_val: Path, tmp_path: Path) -> None:

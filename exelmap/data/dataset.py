@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -234,7 +235,18 @@ class PairsDataset(_ShardFolder):
 
     def __init__(self, path: Path) -> None:
         super().__init__(path)
-        self.num_points: int = int(self.manifest["prepare_config"]["num_points"])
+        prepared = self.manifest["prepare_config"]
+        self.num_points: int = int(prepared["num_points"])
+        self.fov: tuple[float, float] = (float(prepared["fov_x"]), float(prepared["fov_y"]))
+
+    def log_digests(self) -> dict[str, str]:
+        """Per log written, a digest of its shards' SHA-256 (its frames, prior and target, and its stale map): the
+        stamp of the predictions made from it (`exelmap.data.predictions.PAIRS_KEY`)."""
+        return {
+            log_id: hashlib.sha256(json.dumps(entry["shards"], sort_keys=True).encode()).hexdigest()[:16]
+            for log_id, entry in self.manifest["logs"].items()
+            if entry["status"] == "ok"
+        }
 
     def data(self) -> PreparedDataset:
         """The prepared dataset the pairs were made from."""
@@ -256,6 +268,9 @@ class PairsFrames:
         log_ids: the logs.
         target: the change map (ground truth): current elements plus deleted stale elements, labels as flags.
         prior: the stale map's elements.
+        num_points: points per polyline.
+        cameras: with `load_pairs(cameras=True)`, each frame's camera records.
+        log_digests: per log, the digest of its shards (`PairsDataset.log_digests`).
     """
 
     frames: list[tuple[str, int]]
@@ -265,6 +280,7 @@ class PairsFrames:
     prior: FrameElements
     num_points: int
     cameras: list[list[dict[str, Any]]] | None = None
+    log_digests: dict[str, str] = field(default_factory=dict)
 
 
 def load_pairs(path: Path, progress: bool = False, cameras: bool = False) -> PairsFrames:
@@ -290,4 +306,5 @@ def load_pairs(path: Path, progress: bool = False, cameras: bool = False) -> Pai
         prior=FrameElements.concatenate_frames(priors),
         num_points=pairs.num_points,
         cameras=rigs if cameras else None,
+        log_digests=pairs.log_digests(),
     )

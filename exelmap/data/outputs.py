@@ -14,6 +14,7 @@ The rules every command follows (documented in `docs/format.md`, "Bad input"):
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import hashlib
@@ -152,8 +153,10 @@ def check_output_file(out: Path, inputs: Iterable[Path | None], is_ours: bool | 
 
 @contextmanager
 def writer_lock(folder: Path) -> Iterator[None]:
-    """Hold the folder's advisory write lock; a second writer gets a `UsageError` naming the first one's pid."""
+    """Hold the folder's advisory write lock; a second writer gets a `UsageError` naming the first one's pid. A
+    folder that the lock made and that is left empty (the writer refused its input) is removed again."""
     folder = Path(folder)
+    created = not folder.exists()
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / LOCK_NAME
     while True:
@@ -186,3 +189,6 @@ def writer_lock(folder: Path) -> Iterator[None]:
     finally:
         path.unlink(missing_ok=True)
         os.close(fd)
+        if created:
+            with contextlib.suppress(OSError):  # not empty: the writer wrote something
+                folder.rmdir()

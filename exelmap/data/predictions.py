@@ -10,6 +10,8 @@ of the pairs without a row has no predictions (reported).
 
 from __future__ import annotations
 
+import json
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -302,16 +304,25 @@ class Predictions:
 
 
 def read_predictions(
-    path: Path, frames: list[tuple[str, int]], num_points: int = 10, ignore_unknown: bool = False
+    path: Path,
+    frames: list[tuple[str, int]],
+    num_points: int = 10,
+    ignore_unknown: bool = False,
+    log_digests: Mapping[str, str] | None = None,
 ) -> Predictions:
     """Read `predictions.parquet` and align it to `frames` (`(log_id, timestamp_ns)` pairs, in order).
 
-    With `ignore_unknown`, rows for other frames are skipped (e.g. to show one log of a larger file).
+    With `ignore_unknown`, rows for other frames are skipped (e.g. to show one log of a larger file). With
+    `log_digests` (`PairsDataset.log_digests` of the pairs that `frames` come from), a file stamped with the pairs
+    it was predicted from (`PAIRS_KEY`) is refused if any of its logs was predicted from other pairs, or from
+    this log before it was made again: the same frames with another prior or target. A file without the stamp
+    (from another tool) is read as it is.
 
     Raises:
         DataError: unreadable file, missing columns, predictions for frames not in `frames`, duplicate frames,
-            polylines of the wrong length, non-finite coordinates or scores, probabilities outside [0, 1], unknown
-            kinds or boundary types — each naming the file, the frame and the field.
+            predictions from other pairs, polylines of the wrong length, non-finite coordinates or scores,
+            probabilities outside [0, 1], unknown kinds or boundary types — each naming the file, the frame and
+            the field.
     """
     path = Path(path)
     if not path.is_file():
@@ -347,6 +358,8 @@ def read_predictions(
             f"timestamp {unknown[0][1]}",
             path=path,
         )
+    if log_digests is not None:
+        _check_pairs(path, table.schema.metadata, {log_id for log_id, _ in keys}, log_digests)
     read = frame_elements_from_lists(table["elements"], num_points, str(path), truth=False)
     row_of_element = read.frame_index()
     _check_values(read, row_of_element, keys, path)
@@ -357,6 +370,28 @@ def read_predictions(
     aligned = read.take(np.argsort(position[row_of_element], kind="stable"), counts)
     present = set(keys)
     return Predictions(elements=aligned, missing=[k for k in frames if k not in present])
+
+
+def _check_pairs(
+    path: Path, metadata: Mapping[bytes, bytes] | None, logs: set[str], log_digests: Mapping[str, str]
+) -> None:
+    raw = (metadata or {}).get(PAIRS_KEY.encode())
+    if raw is None:
+        return
+    try:
+        stamped = json.loads(raw)
+        if not isinstance(stamped, dict):
+            raise ValueError
+    except ValueError:
+        raise DataError("is not a JSON object of log ids and digests", path=path, field=PAIRS_KEY) from None
+    for log_id in sorted(logs):
+        if stamped.get(log_id) != log_digests.get(log_id):
+            raise DataError(
+                f"log {log_id} was predicted from other pairs, or from this log before its pairs were made again "
+                "(its prior, target or stale map differ): predict again on these pairs",
+                path=path,
+                field=PAIRS_KEY,
+            )
 
 
 def _check_values(e: FrameElements, row: NDArray[np.int64], keys: list[tuple[str, int]], path: Path) -> None:
@@ -383,6 +418,7 @@ def _check_values(e: FrameElements, row: NDArray[np.int64], keys: list[tuple[str
 
 
 PREDICTIONS_KIND = "predictions"
+PAIRS_KEY = "exelmap.pairs"  # metadata: JSON {log_id: the digest of the pairs' log predicted from}
 
 
 def check_predictions_out(out: Path, inputs: list[Path]) -> None:
@@ -393,9 +429,14 @@ def check_predictions_out(out: Path, inputs: list[Path]) -> None:
 
 
 def write_predictions(
-    path: Path, frames: list[tuple[str, int]], elements: FrameElements, metadata: dict[str, str] | None = None
+    path: Path,
+    frames: list[tuple[str, int]],
+    elements: FrameElements,
+    metadata: dict[str, str] | None = None,
+    log_digests: Mapping[str, str] | None = None,
 ) -> None:
-    """Write `elements` (aligned to `frames`) as `predictions.parquet`, atomically."""
+    """Write `elements` (aligned to `frames`) as `predictions.parquet`, atomically, stamped with the
+    `log_digests` of the pairs the frames come from (`PairsDataset.log_digests`; `read_predictions` checks them)."""
 
     num_points = elements.points.shape[2]
     width = 3 * num_points
@@ -425,4 +466,12 @@ def write_predictions(
         ],
         schema=schema,
     )
-    write_parquet_atomic(table, Path(path), {"exelmap.kind": PREDICTIONS_KIND, **(metadata or {})})
+    meta = {"exelmap.kind": PREDICTIONS_KIND, **(metadata or {})}
+    if log_digests is not None:
+        meta[PAIRS_KEY] = pairs_stamp(log_digests, {log_id for log_id, _ in frames})
+    write_parquet_atomic(table, Path(path), meta)
+
+
+def pairs_stamp(log_digests: Mapping[str, str], logs: set[str]) -> str:
+    """The `PAIRS_KEY` metadata value for predictions of `logs`."""
+    return json.dumps({log_id: log_digests[log_id] for log_id in sorted(logs)})

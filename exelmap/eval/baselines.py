@@ -86,5 +86,5 @@ def write_passthrough(pairs: Path, out: Path) -> int:
 
     check_predictions_out(out, [pairs])
     data = load_pairs(pairs)
-    write_predictions(out, data.frames, passthrough(data.prior), {"exelmap.baseline": "passthrough"})
+    write_predictions(out, data.frames, passthrough(data.prior), {"exelmap.baseline": "passthrough"}, data.log_digests)
     return len(data.frames)

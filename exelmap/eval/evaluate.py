@@ -130,7 +130,7 @@ def evaluate(
     if out is not None:
         check_output_folder(Path(out), None, REPORT_NAMES, inputs=[pairs, predictions, update_dir])
     data = load_pairs(pairs, progress, cameras=config.visible_only)
-    read = read_predictions(predictions, data.frames, data.num_points)
+    read = read_predictions(predictions, data.frames, data.num_points, log_digests=data.log_digests)
     pred = diff_against_prior(read.elements, data.prior) if diff_prior else read.elements
     visible = visible_elements(data.target, data.cameras) if config.visible_only else None
     if visible is not None and not any(data.cameras):

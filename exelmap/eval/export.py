@@ -94,7 +94,11 @@ def export_openlanev2(pairs: Path, out: Path, predictions: Path | None = None) -
     data = load_pairs(pairs)
     dataset = PairsDataset(pairs)
     tokens = [(dataset.split(log_id) or "val", log_id, str(ts)) for log_id, ts in data.frames]
-    pred = read_predictions(predictions, data.frames, data.num_points).elements if predictions else None
+    pred = (
+        read_predictions(predictions, data.frames, data.num_points, log_digests=data.log_digests).elements
+        if predictions
+        else None
+    )
     gt, preds = devkit_dicts(
         tokens,
         data.target,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Literal
 
@@ -255,6 +256,8 @@ class ModelConfig:
             raise ValueError(f"prior_mode must be none, cross_attention or queries, got {self.prior_mode!r}")
         if self.num_boundary_types != len(BOUNDARY_TYPES):
             raise ValueError(f"num_boundary_types must be {len(BOUNDARY_TYPES)} (exelmap.data.marks.BOUNDARY_TYPES)")
+        if not (math.isfinite(self.fov_x) and math.isfinite(self.fov_y) and self.fov_x > 0 and self.fov_y > 0):
+            raise ValueError(f"fov_x and fov_y must be finite and positive, got {self.fov_x} and {self.fov_y}")
         if self.backbone not in ("resnet50", "resnet18", "tiny"):
             raise ValueError(f"unknown backbone {self.backbone!r}")
         if self.fpn_start_level not in (2, 3):

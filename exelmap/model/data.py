@@ -117,6 +117,12 @@ class FrameDataset(Dataset):
             raise UsageError(
                 f"{pairs}: polylines of {self.pairs.num_points} points, the model expects {config.num_points}"
             )
+        if not np.allclose(self.pairs.fov, (config.fov_x, config.fov_y), rtol=0, atol=1e-6):
+            fx, fy = self.pairs.fov
+            raise UsageError(
+                f"{pairs}: frames cropped to ±{fx:g} × ±{fy:g} m (prepare_config fov_x / fov_y), the model's field "
+                f"of view is ±{config.fov_x:g} × ±{config.fov_y:g} m: train with --set fov_x={fx:g} --set fov_y={fy:g}"
+            )
         self.load_images = load_images
         data = self.pairs.data() if image_root is None and load_images else None
         keys, cameras, priors, prior_ids, targets, topologies = [], [], [], [], [], []

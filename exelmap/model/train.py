@@ -681,7 +681,7 @@ def predict(
         "exelmap.flag_thresholds": json.dumps(thresholds),
         "exelmap.refine_passes": json.dumps(passes),
     }
-    write_predictions(out, keys, elements, metadata)
+    write_predictions(out, keys, elements, metadata, dataset.pairs.log_digests())
     return len(keys)
 
 
@@ -696,5 +696,5 @@ def validate(
         parts.append(e)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "predictions.parquet"
-        write_predictions(path, keys, FrameElements.concatenate_frames(parts))
+        write_predictions(path, keys, FrameElements.concatenate_frames(parts), log_digests=dataset.pairs.log_digests())
         return scorer(pairs, path, out)

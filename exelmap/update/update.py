@@ -32,9 +32,11 @@ from exelmap.data.elements import KIND_NAMES, PED_CROSSING, MapElements
 from exelmap.data.marks import BOUNDARY_TYPE_NAMES
 from exelmap.data.outputs import check_log_id, check_output_folder, remove_own_temporaries, writer_lock
 from exelmap.data.predictions import (
+    PAIRS_KEY,
     PREDICTIONS_KIND,
     FrameElements,
     frame_elements_from_lists,
+    pairs_stamp,
     read_predictions,
     write_predictions,
 )
@@ -179,7 +181,9 @@ def update_log(
         }
         rows = [{**c.to_record(), "city": city} for c in fused]
         schema.write_text_atomic(updated, out / "maps" / log_id / name)
-        write_predictions(frames_path, [(log_id, int(t)) for t in timestamps], frames, {"exelmap.source": KIND})
+        write_predictions(
+            frames_path, [(log_id, int(t)) for t in timestamps], frames, {"exelmap.source": KIND}, pairs.log_digests()
+        )
         schema.write_json_atomic({"fingerprint": fingerprint, "counts": counts, "changes": rows}, record_path)
     except (DataError, OSError) as e:
         error = e if isinstance(e, DataError) else DataError(f"cannot read or write: {e}")
@@ -229,7 +233,7 @@ def update(
     start = perf_counter()
     dataset = PairsDataset(pairs)
     data = load_pairs(pairs)
-    read = read_predictions(predictions, data.frames, data.num_points)
+    read = read_predictions(predictions, data.frames, data.num_points, log_digests=data.log_digests)
     if len(read.missing) == len(data.frames):
         raise DataError("no prediction for any frame of the pairs (an empty predictions file?)", path=predictions)
     missing_logs = {log_id for log_id, _ in read.missing}
@@ -280,21 +284,26 @@ def update(
         summary.changes = [FusedChange.from_record(r) for r in rows]
         cities = {r["log_id"]: r["city"] for r in rows}
         schema.write_json_atomic(_geojson(summary.changes, cities), out / "changes.geojson")
-        _write_frames(out, [r.log_id for r in results if r.status != "failed"], config)
+        _write_frames(out, [r.log_id for r in results if r.status != "failed"], config, dataset.log_digests())
         report = _report(summary, dataset, predictions, config)
         schema.write_json_atomic(report, out / "update.json")
         schema.write_text_atomic(format_update(report) + "\n", out / "update.md")
     return summary
 
 
-def _write_frames(out: Path, log_ids: list[str], config: FusionConfig) -> None:
+def _write_frames(out: Path, log_ids: list[str], config: FusionConfig, log_digests: dict[str, str]) -> None:
     """`predictions.parquet`: the logs' parts (`logs/<log_id>.parquet`) one after the other; the failed logs have
     none, so `evaluate` reports their frames as missing."""
     parts = [
         schema.read_parquet(out / "logs" / f"{log_id}.parquet").replace_schema_metadata(None) for log_id in log_ids
     ]
     table = pa.concat_tables(parts) if parts else schema.predictions_schema().empty_table()
-    meta = {"exelmap.kind": PREDICTIONS_KIND, "exelmap.source": KIND, "exelmap.fusion_config_hash": config.hash()}
+    meta = {
+        "exelmap.kind": PREDICTIONS_KIND,
+        "exelmap.source": KIND,
+        "exelmap.fusion_config_hash": config.hash(),
+        PAIRS_KEY: pairs_stamp(log_digests, set(log_ids)),
+    }
     schema.write_parquet_atomic(table.replace_schema_metadata(None), out / "predictions.parquet", meta)
 
 

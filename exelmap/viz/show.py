@@ -270,13 +270,13 @@ def show(
         target = frame_elements_from_lists(table["target"], num_points, where, truth=True)
     else:
         prior, target = frame_elements_from_lists(table["elements"], num_points, where, truth=True), None
+    if predictions is not None and src.kind != "pairs":
+        raise UsageError("--pred needs a synth PAIRS folder (the change labels to compare with)")
     pred = (
-        read_predictions(predictions, keys, num_points, ignore_unknown=True).elements
+        read_predictions(predictions, keys, num_points, True, src.folder.log_digests()).elements
         if predictions is not None
         else None
     )
-    if pred is not None and src.kind != "pairs":
-        raise UsageError("--pred needs a synth PAIRS folder (the change labels to compare with)")
     cams = table["cameras"].to_pylist()
     chosen = list(range(len(keys))) if frames is None else frames
     bad = [f for f in chosen if not 0 <= f < len(keys)]

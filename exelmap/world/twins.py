@@ -61,7 +61,7 @@ def twin_accuracy(
     rows = {c: np.nonzero(frame_has(data.target, data.target.flagged(c)) & (partner >= 0))[0] for c in PAIRED}
     out: dict[str, dict[str, dict[str, float | int | list[float] | None]]] = {}
     for name, path in predictions.items():
-        predicted = read_predictions(path, data.frames, data.num_points).elements
+        predicted = read_predictions(path, data.frames, data.num_points, log_digests=data.log_digests).elements
         out[name] = {}
         for change, f in rows.items():
             if len(f):

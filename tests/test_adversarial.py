@@ -324,11 +324,16 @@ def test_numeric_options_are_validated(world: dict[str, Path], tmp_path: Path) -
             "theta",
         ),
         (["prepare", "--root", str(world["logs"]), "--out", str(tmp_path / "d"), "--rate", "-1"], "rate"),
+        (
+            ["predict", "--checkpoint", str(tmp_path / "m.pt"), "--data", str(pairs), "--out", str(tmp_path / "p")]
+            + ["--batch-size", "0"],
+            "--batch-size must be at least 1",
+        ),
         (["prepare", "--root", str(world["logs"]), "--out", str(tmp_path / "d"), "--workers", "0"], "workers"),
     ]
     for args, needle in cases:
         one_line_error(*cli(*args), needle, exit_code=2)
-    assert not any((tmp_path / n).exists() for n in ("r", "e", "d", "e.geojson"))
+    assert not any((tmp_path / n).exists() for n in ("r", "e", "d", "e.geojson", "p"))
 
 
 def test_a_dataset_whose_every_log_failed_gives_no_empty_pairs(tmp_path: Path) -> None:

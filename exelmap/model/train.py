@@ -644,6 +644,8 @@ def predict(
     `edge_refine_passes` (the checkpoint must have an edge refiner). The file's metadata records the checkpoint,
     the thresholds and the refinement passes used (0: no refiner).
     """
+    if batch_size < 1:
+        raise UsageError(f"--batch-size must be at least 1, got {batch_size}")
     check_predictions_out(out, [pairs])
     configure_threads(threads)
     model, _ = load_model(checkpoint)

@@ -4,11 +4,12 @@ For each run (a folder holding `model.pt`, e.g. from `bench/learning_bench.py`) 
 world: predict every frame, fuse the log's frames with `exelmap update` (default `FusionConfig`), and evaluate both
 the frame-level predictions and `UPDATE_DIR/predictions.parquet` (the updated map cropped back into every frame)
 with the strategies (a)–(i), beside the pass-through prior, with the paired accuracy on the twin logs. Then the
-log-level events (j) of the update. Prints one markdown table per set; predictions, updates and reports stay in
-`--out`.
+log-level events (j) of the update. With `--online`, also the online update (`exelmap update --online`: each
+frame's updated map fused from that frame and the ones before it), scored the same way. Prints one markdown
+table per set; predictions, updates and reports stay in `--out`.
 
     python bench/fused_bench.py --world DEMO --runs RUN [RUN ...] [--sets val test] [--out fused_bench]
-        [--no-weigh-by-view] [--refine-passes N]
+        [--no-weigh-by-view] [--refine-passes N] [--online]
 
 A run folder without `model.pt` names a demo folder's own predictions: `--runs DEMO/predictions/model` reads
 `DEMO/predictions/<set>_model.parquet`. Give each fusion or refinement setting its own `--out` (what is there is
@@ -18,6 +19,7 @@ reused).
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from datetime import date
 from pathlib import Path
 
@@ -44,8 +46,14 @@ def main() -> None:
     parser.add_argument(
         "--refine-passes", type=int, help="predict with this edge_refine_passes (runs whose model has a refiner)"
     )
+    parser.add_argument(
+        "--online",
+        action="store_true",
+        help="also the online update (FusionConfig.online): each frame's from the frames so far",
+    )
     args = parser.parse_args()
     config = FusionConfig(weigh_by_view=not args.no_weigh_by_view)
+    fusions = {"fused": config, **({"online": replace(config, online=True)} if args.online else {})}
     print(f"{date.today()}, {cpu_name()}, world {args.world}")
     for split in args.sets:
         pairs = args.world / "pairs" / split
@@ -69,11 +77,13 @@ def main() -> None:
                     threads=1,
                     refine_passes=args.refine_passes,
                 )
-            updates[run.name] = out / f"{run.name}_update"
-            if not (updates[run.name] / "predictions.parquet").exists():
-                update(pairs, frame, updates[run.name], config, progress=False)
             preds[run.name] = frame
-            preds[f"{run.name}, fused"] = updates[run.name] / "predictions.parquet"
+            for label, fusion in fusions.items():
+                folder = out / f"{run.name}_{'update' if label == 'fused' else label}"
+                if not (folder / "predictions.parquet").exists():
+                    update(pairs, frame, folder, fusion, progress=False)
+                preds[f"{run.name}, {label}"] = folder / "predictions.parquet"
+            updates[run.name] = out / f"{run.name}_update"
         reports = {
             f"{split}/{who}": evaluate(pairs, path, out / "reports" / who.replace(", ", "_"), progress=False)
             for who, path in preds.items()

@@ -9,6 +9,7 @@ prior's scores on the same val logs (`pass-through_<world>`, step 0 in the table
 
     python bench/learning_bench.py [--variants queries cells cross_attention] [--steps 2000] [--seeds 0]
         [--world DEMO] [--train-world MORE_DRIVES] [--set 'image_size=[192, 256]'] [--train-set ema_decay=0.999]
+        [--no-controls]
 
 The table and the picture hold every run in `--out`, so runs of separate invocations into one folder are shown
 together; `--plot-only` redraws them without training.
@@ -89,6 +90,12 @@ def main() -> None:
     parser.add_argument("--val-every", type=int, default=500)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--plot-only", action="store_true", help="draw the runs already in --out")
+    parser.add_argument(
+        "--no-controls",
+        action="store_true",
+        help="train the image models only, where their controls are trained already: a control has no cameras, so "
+        "options of the image branch (image_size, decoder_image_points, the refiner) build the same control",
+    )
     args = parser.parse_args()
     extra = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
     train_extra = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.train_set)}
@@ -115,7 +122,9 @@ def main() -> None:
                     checkpoint_every=args.steps,
                     **train_extra,
                 )
-                runs = {f"{variant}_seed{seed}": model, f"{variant}_no_images_seed{seed}": model.without_images()}
+                runs = {f"{variant}_seed{seed}": model}
+                if not args.no_controls:
+                    runs[f"{variant}_no_images_seed{seed}"] = model.without_images()
                 train_pairs = (args.train_world or world) / "pairs" / "train"
                 train_side_by_side(train_pairs, args.out, runs, training, True, world / "pairs" / "val")
     curves = {run.name: validation_curve(run) for run in sorted(p.parent for p in args.out.glob("*/metrics.jsonl"))}

@@ -544,6 +544,14 @@ def update_command(
             "best; --no-weigh-by-view: every frame of evidence counts alike."
         ),
     ] = True,
+    online: Annotated[
+        bool,
+        typer.Option(
+            "--online",
+            help="The updated map seen from each frame (predictions.parquet) is fused from that frame and the ones "
+            "before it only, as the vehicle would know it then; the change report and maps still fuse the whole log.",
+        ),
+    ] = False,
     min_score: Annotated[float, typer.Option(help="Detections with a lower element score are ignored.")] = 0.3,
     assoc_overlap: Annotated[
         float, typer.Option(help="Overlap (intersection over the smaller polygon) that makes two detections one.")
@@ -568,6 +576,7 @@ def update_command(
         min_frames=min_frames,
         min_confidence=min_confidence,
         weigh_by_view=weigh_by_view,
+        online=online,
     )
     summary = update(
         pairs, pred, out, config, workers=workers, progress=not quiet, executor=executor, ray_address=ray_address

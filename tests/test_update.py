@@ -21,7 +21,7 @@ from exelmap.data.change import LEFT_SIDE, Change
 from exelmap.data.dataset import PairsDataset, PreparedDataset, load_pairs
 from exelmap.data.elements import LANE, PED_CROSSING, MapElements
 from exelmap.data.marks import BOUNDARY_TYPES, boundary_type, retyped_mark
-from exelmap.data.predictions import FrameElements, probabilities, read_predictions, write_predictions
+from exelmap.data.predictions import FrameElements, passthrough, probabilities, read_predictions, write_predictions
 from exelmap.data.prepare import prepare
 from exelmap.errors import DataError, UsageError
 from exelmap.eval.baselines import write_passthrough
@@ -198,6 +198,60 @@ def test_the_updated_map_seen_from_every_frame(demo: Path, tmp_path: Path) -> No
     b = read_predictions(tmp_path / "prior.parquet", data.frames).elements
     for name in ("frame_offsets", "kind", "points", "left_type", "right_type", "score", "p_change"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def _per_frame(parts: list[FrameElements]) -> list[FrameElements]:
+    """Each frame of `parts` (concatenated in order) as its own one-frame `FrameElements`."""
+    e = FrameElements.concatenate_frames(parts)
+    o = e.frame_offsets
+    return [e.take(np.arange(o[f], o[f + 1]), np.array([o[f + 1] - o[f]])) for f in range(e.num_frames)]
+
+
+def _same(a: FrameElements, b: FrameElements) -> bool:
+    names = ("frame_offsets", "kind", "points", "left_type", "right_type", "score", "p_change")
+    return all(np.array_equal(getattr(a, n), getattr(b, n)) for n in names)
+
+
+def test_the_online_update_reads_only_the_frames_so_far(demo: Path, tmp_path: Path) -> None:
+    """`--online`: each frame's updated map is fused from that frame and the ones before it. Of perfect
+    predictions, the first frame of a log accepts nothing yet (`min_frames` 2: the prior), the last is the whole
+    log's answer, and predictions replaced by the prior from a quarter into each log on leave every frame before
+    unchanged (and undo changes after it); the change report is the whole log's either way."""
+    pairs = demo / "pairs" / "train"
+    data = load_pairs(pairs)
+    perfect = oracle(pairs, tmp_path / "oracle.parquet")
+    update(pairs, perfect, tmp_path / "offline", progress=False)
+    code = (
+        CliRunner()
+        .invoke(
+            app,
+            ["update", "--pairs", str(pairs), "--pred", str(perfect), "--out", str(tmp_path / "online"), "--online"],
+        )
+        .exit_code
+    )
+    assert code == 0 and "`predictions.parquet` is online" in (tmp_path / "online" / "update.md").read_text()
+    assert "is online" not in (tmp_path / "offline" / "update.md").read_text()
+    assert (tmp_path / "online" / "changes.geojson").read_bytes() == (
+        tmp_path / "offline" / "changes.geojson"
+    ).read_bytes()
+
+    def frames_of(folder: Path) -> list[FrameElements]:
+        return _per_frame([read_predictions(folder / "predictions.parquet", data.frames).elements])
+
+    offline, online = frames_of(tmp_path / "offline"), frames_of(tmp_path / "online")
+    prior, truth = _per_frame([passthrough(data.prior)]), _per_frame([data.target])
+    firsts = [int(np.argmax(data.log_of_frame == i)) for i in range(len(data.log_ids))]
+    lasts = [int(len(data.frames) - 1 - np.argmax(data.log_of_frame[::-1] == i)) for i in range(len(data.log_ids))]
+    assert all(_same(online[f], prior[f]) for f in firsts)
+    assert all(_same(online[f], offline[f]) for f in lasts)
+    assert sum(not _same(online[f], offline[f]) for f in range(len(data.frames))) > 0  # earlier frames know less
+    cut = [firsts[i] + (lasts[i] - firsts[i]) // 4 for i in data.log_of_frame]  # per frame: a quarter into its log
+    garbled = [prior[f] if f > cut[f] else truth[f] for f in range(len(data.frames))]
+    write_predictions(tmp_path / "garbled.parquet", data.frames, FrameElements.concatenate_frames(garbled))
+    update(pairs, tmp_path / "garbled.parquet", tmp_path / "later", FusionConfig(online=True), progress=False)
+    later = frames_of(tmp_path / "later")
+    assert all(_same(later[f], online[f]) for f in range(len(data.frames)) if f <= cut[f])
+    assert any(not _same(later[f], online[f]) for f in range(len(data.frames)) if f > cut[f])
 
 
 def test_a_reviewer_keeps_a_detected_insertion_and_synth_accepts_it(demo: Path, tmp_path: Path) -> None:

@@ -89,6 +89,10 @@ class FusionConfig:
         min_frames: frames that must flag a change for it to be accepted.
         min_confidence: weighted mean vote over the frames of evidence needed to accept a change.
         weigh_by_view: weigh each frame's vote by the element's image area in its cameras (else all weigh 1).
+        online: the updated map seen from each frame (`UPDATE_DIR/predictions.parquet`) is fused from that frame
+            and the frames before it only, as a vehicle driving the log would hold it then
+            (`exelmap.update.update.online_frames`); the change report and the updated AV2 maps still fuse the
+            whole log. Off: every frame sees the whole log's answer.
     """
 
     min_score: float = 0.3
@@ -97,6 +101,7 @@ class FusionConfig:
     min_frames: int = 2
     min_confidence: float = 0.5
     weigh_by_view: bool = True
+    online: bool = False
 
     def validate(self) -> None:
         """Raise `UsageError` for values outside their ranges."""

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+from numpy.typing import NDArray
 
 from exelmap import __version__
 from exelmap.data import schema
@@ -166,9 +167,13 @@ def update_log(
         retyped = marking_boundaries(stale, accepted)
         retype = segment_retypes(stale, retyped)
         updated = apply_map_changes(text, doc, name, remove, add, retype)
-        frames = updated_frames(
-            prior, prior_ids, poses, accepted, retyped, stale.element_id, fov, float(cfg["min_piece_length"])
-        )
+        min_length = float(cfg["min_piece_length"])
+        if config.online:
+            frames = online_frames(
+                log_id, timestamps, poses, prior, prior_ids, pred, stale, fov, config, rigs, min_length
+            )
+        else:
+            frames = updated_frames(prior, prior_ids, poses, accepted, retyped, stale.element_id, fov, min_length)
         city = table["city"][0].as_py()
         counts = {
             "frames": table.num_rows,
@@ -189,6 +194,57 @@ def update_log(
         error = e if isinstance(e, DataError) else DataError(f"cannot read or write: {e}")
         return LogResult(log_id, None, "failed", reason=str(error.with_context(log_id=log_id)))
     return LogResult(log_id, None, "ok", counts=counts, records={"changes": rows}, seconds=perf_counter() - start)
+
+
+def online_frames(
+    log_id: str,
+    timestamps: NDArray[np.int64],
+    city_SE3_ego: NDArray[np.float64],
+    prior: FrameElements,
+    prior_ids: NDArray[np.int64],
+    pred: FrameElements,
+    stale: MapElements,
+    fov: tuple[float, float],
+    config: FusionConfig,
+    rigs: Rigs | None,
+    min_length: float,
+) -> FrameElements:
+    """One log's updated map per frame, each fused from its frame and the frames before it only (`fuse_log` on
+    frames 0..t, its accepted changes cropped into frame t by `updated_frames`): what a vehicle driving the log
+    would know at each frame. The last frame's is the whole log's answer. Arguments as for `fuse_log`, with
+    `min_length` prepare's shortest piece; F fusions of up to F frames per log.
+    """
+    parts = []
+    for t in range(len(timestamps)):
+        seen = np.arange(t + 1)
+        fused = fuse_log(
+            log_id,
+            timestamps[seen],
+            city_SE3_ego[seen],
+            _frames(prior, 0, t + 1),
+            prior_ids[: prior.frame_offsets[t + 1]],
+            _frames(pred, 0, t + 1),
+            stale,
+            fov,
+            config,
+            rigs.take(seen) if rigs is not None else None,
+        )
+        accepted = [c for c in fused if c.accepted]
+        retyped = marking_boundaries(stale, accepted)
+        a, b = prior.frame_offsets[t], prior.frame_offsets[t + 1]
+        here = _frames(prior, t, t + 1)
+        parts.append(
+            updated_frames(
+                here, prior_ids[a:b], city_SE3_ego[t : t + 1], accepted, retyped, stale.element_id, fov, min_length
+            )
+        )
+    return FrameElements.concatenate_frames(parts)
+
+
+def _frames(e: FrameElements, start: int, stop: int) -> FrameElements:
+    """The elements of frames `start`..`stop - 1`."""
+    a, b = e.frame_offsets[start], e.frame_offsets[stop]
+    return e.take(np.arange(a, b), np.diff(e.frame_offsets[start : stop + 1]))
 
 
 def _fingerprint(pairs: PairsDataset, log_id: str, pred: FrameElements, config: FusionConfig) -> str:
@@ -404,6 +460,11 @@ def format_update(report: dict[str, Any]) -> str:
         f"{c['markings']} marking changes accepted of {c['hypotheses']} hypotheses (rules: at least "
         f"{report['config']['min_frames']} frames flag it, {weighed}mean vote ≥ {report['config']['min_confidence']}).",
     ]
+    if report["config"].get("online"):
+        lines += [
+            "",
+            "`predictions.parquet` is online: each frame's updated map is fused from it and the frames before.",
+        ]
     for log_id, entry in report["logs"].items():
         lines += ["", f"## {log_id}", ""]
         if entry["status"] == "failed":

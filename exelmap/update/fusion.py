@@ -54,9 +54,9 @@ from typing import Any
 import numpy as np
 import shapely
 from numpy.typing import NDArray
-from scipy.interpolate import LinearNDInterpolator
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import Delaunay
 
 from exelmap.data.change import SIDE_BITS, Change
 from exelmap.data.elements import LANE, PED_CROSSING, MapElements
@@ -303,6 +303,7 @@ def fuse_log(
     fov: tuple[float, float],
     config: FusionConfig,
     rigs: Rigs | None = None,
+    surface: RoadSurface | None = None,
 ) -> list[FusedChange]:
     """The change hypotheses of one log (see module docstring), insertions first, each with its votes.
 
@@ -314,12 +315,13 @@ def fuse_log(
         stale: the stale map (city frame, full resolution).
         fov: `(fov_x, fov_y)` half extents of the field of view.
         rigs: the frames' cameras, for the votes' weights; None: each frame weighs 1.
+        surface: `road_surface(stale)`, where the caller fuses the same log more than once.
     """
     detections = pred.score >= config.min_score
     ego_SE3_city = np.linalg.inv(city_SE3_ego)
     insertions = _insertions(log_id, timestamps, city_SE3_ego, ego_SE3_city, rigs, pred, detections, fov, config)
     if insertions:
-        heights = on_surface(np.stack([c.points for c in insertions]), road_surface(stale))
+        heights = on_surface(np.stack([c.points for c in insertions]), surface or road_surface(stale))
         for change, points in zip(insertions, heights, strict=True):
             change.points = points
     return [
@@ -328,17 +330,47 @@ def fuse_log(
     ]
 
 
-def road_surface(stale: MapElements) -> LinearNDInterpolator | None:
+@dataclass(frozen=True)
+class RoadSurface:
+    """Heights linear over triangles: `corners` `(T, 3, 3)` (city frame), with a tree of their ground-plane
+    outlines to find the triangle under a point.
+
+    Heights are interpolated in numpy, not with scipy's `LinearNDInterpolator`: its barycentric transforms go
+    through threaded BLAS/LAPACK, which took 2–13 s per triangulation on a 2-core machine busy with training.
+    """
+
+    corners: NDArray[np.float64]
+    tree: shapely.STRtree
+
+    def __call__(self, xy: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The heights at `xy` `(M, 2)`; NaN where no triangle lies under the point."""
+        point, triangle = self.tree.query(shapely.points(xy), predicate="intersects")
+        a, b, c = (self.corners[triangle, k] for k in range(3))  # (H, 3) each
+        p = xy[point]
+        ab, ac, ap = b[:, :2] - a[:, :2], c[:, :2] - a[:, :2], p - a[:, :2]
+        det = ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0]  # never 0: flat triangles were dropped
+        u = (ap[:, 0] * ac[:, 1] - ap[:, 1] * ac[:, 0]) / det
+        v = (ab[:, 0] * ap[:, 1] - ab[:, 1] * ap[:, 0]) / det
+        z = np.full(len(xy), np.nan)
+        z[point] = (1.0 - u - v) * a[:, 2] + u * b[:, 2] + v * c[:, 2]  # on a shared edge: either triangle's
+        return z
+
+
+def road_surface(stale: MapElements) -> RoadSurface | None:
     """The road surface of the stale map: heights linear over a Delaunay triangulation of its lanes' boundary
     points (city frame); None when it has fewer than 3 such points, or all on one line."""
     lanes = stale.take(np.nonzero(stale.kind == LANE)[0])
     points = np.unique(np.concatenate([lanes.left, lanes.right]), axis=0)  # (N, 3)
     if len(points) < 3 or np.linalg.matrix_rank(points[:, :2] - points[0, :2]) < 2:
         return None
-    return LinearNDInterpolator(points[:, :2], points[:, 2])
+    corners = points[Delaunay(points[:, :2]).simplices]  # (T, 3, 3)
+    ab, ac = corners[:, 1, :2] - corners[:, 0, :2], corners[:, 2, :2] - corners[:, 0, :2]
+    area2 = np.abs(ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0])
+    corners = corners[area2 > 1e-9 * max(float(area2.max()), 1e-300)]  # qhull's flat slivers of collinear points
+    return RoadSurface(corners, shapely.STRtree(shapely.polygons(corners[:, :, :2])))
 
 
-def on_surface(points: NDArray[np.float64], surface: LinearNDInterpolator | None) -> NDArray[np.float64]:
+def on_surface(points: NDArray[np.float64], surface: RoadSurface | None) -> NDArray[np.float64]:
     """`points` `(..., 3)` (city frame) with the heights of `surface` wherever it covers them within
     `SURFACE_SNAP_M` of their own, their own elsewhere."""
     if surface is None:

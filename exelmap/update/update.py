@@ -47,7 +47,7 @@ from exelmap.synth.edits import city_to_wgs84
 from exelmap.synth.marking import shared_copies
 from exelmap.update.av2_map import Retype, apply_map_changes, max_id, read_map_text
 from exelmap.update.frames import updated_frames
-from exelmap.update.fusion import FusedChange, FusionConfig, Rigs, fuse_log
+from exelmap.update.fusion import FusedChange, FusionConfig, Rigs, fuse_log, road_surface
 
 KIND = "exelmap.update"
 OUTPUT_NAMES = ("changes.geojson", "update.json", "update.md", "predictions.parquet", "maps", "logs")
@@ -214,7 +214,7 @@ def online_frames(
     would know at each frame. The last frame's is the whole log's answer. Arguments as for `fuse_log`, with
     `min_length` prepare's shortest piece; F fusions of up to F frames per log.
     """
-    parts = []
+    parts, surface = [], road_surface(stale)
     for t in range(len(timestamps)):
         seen = np.arange(t + 1)
         fused = fuse_log(
@@ -228,6 +228,7 @@ def online_frames(
             fov,
             config,
             rigs.take(seen) if rigs is not None else None,
+            surface,
         )
         accepted = [c for c in fused if c.accepted]
         retyped = marking_boundaries(stale, accepted)

@@ -232,11 +232,17 @@ def online_frames(
         )
         accepted = [c for c in fused if c.accepted]
         retyped = marking_boundaries(stale, accepted)
-        a, b = prior.frame_offsets[t], prior.frame_offsets[t + 1]
-        here = _frames(prior, t, t + 1)
+        here = slice(prior.frame_offsets[t], prior.frame_offsets[t + 1])
         parts.append(
             updated_frames(
-                here, prior_ids[a:b], city_SE3_ego[t : t + 1], accepted, retyped, stale.element_id, fov, min_length
+                _frames(prior, t, t + 1),
+                prior_ids[here],
+                city_SE3_ego[t : t + 1],
+                accepted,
+                retyped,
+                stale.element_id,
+                fov,
+                min_length,
             )
         )
     return FrameElements.concatenate_frames(parts)

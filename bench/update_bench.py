@@ -25,9 +25,9 @@ from scipy.interpolate import LinearNDInterpolator
 from exelmap.data import schema
 from exelmap.data.dataset import PairsDataset, load_pairs
 from exelmap.data.elements import LANE
-from exelmap.data.predictions import frame_elements_from_lists, read_predictions
+from exelmap.data.predictions import element_ids, frame_elements_from_lists, read_predictions
 from exelmap.update.fusion import FusionConfig, Rigs, fuse_log, road_surface
-from exelmap.update.update import _element_ids, online_frames
+from exelmap.update.update import online_frames
 
 
 def main() -> None:
@@ -48,7 +48,7 @@ def main() -> None:
         table = pairs.frames(log_id, ["timestamp_ns", "city_SE3_ego", "prior", "cameras"])
         poses = table["city_SE3_ego"].combine_chunks().flatten().to_numpy().reshape(-1, 4, 4)
         prior = frame_elements_from_lists(table["prior"], data.num_points, log_id, truth=True)
-        ids, timestamps = _element_ids(table["prior"]), table["timestamp_ns"].to_numpy()
+        ids, timestamps = element_ids(table["prior"], log_id), table["timestamp_ns"].to_numpy()
         stale = schema.map_elements_from_table(pairs.map_table(log_id))
         rigs = Rigs.from_records(table["cameras"].to_pylist())
         start = time.perf_counter()

@@ -210,6 +210,13 @@ def _in_range(values: NDArray, allowed: tuple[int, ...], where: str, field: str)
     _refuse(~np.isin(values, allowed), values, f"not one of {', '.join(map(str, allowed))}", where, field)
 
 
+def element_ids(elements: pa.ListArray | pa.ChunkedArray, where: str) -> NDArray[np.int64]:
+    """`(N,)` the `element_id` of every element of a `list<element struct>` column (pairs' prior / target), frame
+    after frame, as `frame_elements_from_lists` flattens them; refused if nulls or not integers (`where`: the file)."""
+    elements = elements.combine_chunks() if isinstance(elements, pa.ChunkedArray) else elements
+    return _values(elements.flatten(), "element_id", where, integer=True).astype(np.int64)
+
+
 def frame_elements_from_lists(elements: pa.ListArray, num_points: int, where: str, truth: bool) -> FrameElements:
     """Flatten a `list<element struct>` column into `FrameElements`, validating raw values before any cast.
 

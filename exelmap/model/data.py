@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 import torch
 import torch.nn.functional as F
 from numpy.typing import NDArray
@@ -26,7 +25,7 @@ from exelmap.data.change import Change
 from exelmap.data.dataset import PairsDataset
 from exelmap.data.elements import PED_CROSSING, MapElements
 from exelmap.data.fov import crop_to_fov
-from exelmap.data.predictions import FrameElements, frame_elements_from_lists
+from exelmap.data.predictions import FrameElements, element_ids, frame_elements_from_lists
 from exelmap.errors import DataError, UsageError
 from exelmap.model.augment import FlipGroup, FrameMaps, augment_frame
 from exelmap.model.config import ModelConfig
@@ -68,10 +67,6 @@ class Sample:
     prior_types: Tensor  # (M, 2)
     prior_kind: Tensor  # (M,)
     target: Target
-
-
-def _element_ids(column: pa.ChunkedArray) -> np.ndarray:
-    return column.combine_chunks().flatten().field("element_id").to_numpy()
 
 
 class FrameDataset(Dataset):
@@ -138,7 +133,7 @@ class FrameDataset(Dataset):
             root = Path(image_root) if image_root is not None else data.log_root(log_id) if data else Path()
             self.image_roots += [root] * table.num_rows
             priors.append(frame_elements_from_lists(table["prior"], config.num_points, where, truth=True))
-            prior_ids.append(_element_ids(table["prior"]))
+            prior_ids.append(element_ids(table["prior"], where))
             target = frame_elements_from_lists(table["target"], config.num_points, where, truth=True)
             targets.append(target)
             successors = dict(
@@ -147,7 +142,7 @@ class FrameDataset(Dataset):
                     strict=True,
                 )
             )
-            topologies.append((target, _element_ids(table["target"]), successors))
+            topologies.append((target, element_ids(table["target"], where), successors))
         self.keys, self.cameras = keys, cameras
         self.prior = FrameElements.concatenate_frames(priors)
         self.prior_ids = np.concatenate(prior_ids) if prior_ids else np.zeros(0, np.int64)

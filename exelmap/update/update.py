@@ -36,6 +36,7 @@ from exelmap.data.predictions import (
     PAIRS_KEY,
     PREDICTIONS_KIND,
     FrameElements,
+    element_ids,
     frame_elements_from_lists,
     pairs_stamp,
     read_predictions,
@@ -59,10 +60,6 @@ class UpdateSummary(RunSummary):
     """What `update` did: per log its result; `changes` every hypothesis (accepted or not)."""
 
     changes: list[FusedChange] = field(default_factory=list)
-
-
-def _element_ids(elements: pa.ChunkedArray) -> np.ndarray:
-    return elements.combine_chunks().flatten().field("element_id").to_numpy().astype(np.int64)
 
 
 def stale_map_text(
@@ -152,7 +149,7 @@ def update_log(
         prior = frame_elements_from_lists(table["prior"], pairs.num_points, where, truth=True)
         stale = schema.map_elements_from_table(pairs.map_table(log_id))
         cfg = pairs.manifest["prepare_config"]
-        timestamps, prior_ids = table["timestamp_ns"].to_numpy(), _element_ids(table["prior"])
+        timestamps, prior_ids = table["timestamp_ns"].to_numpy(), element_ids(table["prior"], where)
         fov = (float(cfg["fov_x"]), float(cfg["fov_y"]))
         rigs = Rigs.from_records(table["cameras"].to_pylist())
         fused = fuse_log(log_id, timestamps, poses, prior, prior_ids, pred, stale, fov, config, rigs)

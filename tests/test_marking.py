@@ -16,7 +16,7 @@ from exelmap.data.change import LEFT_SIDE, RIGHT_SIDE, Change
 from exelmap.data.dataset import PairsDataset, PreparedDataset
 from exelmap.data.elements import LANE, PED_CROSSING
 from exelmap.data.marks import DASHED, SOLID
-from exelmap.data.predictions import FrameElements, frame_elements_from_lists, one_hot, probabilities
+from exelmap.data.predictions import FrameElements, element_ids, frame_elements_from_lists, one_hot, probabilities
 from exelmap.errors import DataError
 from exelmap.eval.strategies import EvalConfig, all_strategies
 from exelmap.synth.edits import city_to_wgs84
@@ -259,3 +259,15 @@ def test_stored_labels_are_range_checked_and_sides_agree_with_them(flipped: Path
         with pytest.raises(DataError, match=message) as info:
             frame_elements_from_lists(lists, 10, "x.parquet", truth=True)
         assert f"elements.{field}" in str(info.value), name
+    # The element ids, read beside the elements (network frames, the update), are checked alike.
+    ids = children["element_id"].to_pylist()
+    assert element_ids(target, "x.parquet").tolist() == ids
+    for bad, message in (([None] + ids[1:], "null value"), ([float(i) for i in ids], "expected an integer")):
+        kind = pa.float64() if message == "expected an integer" else children["element_id"].type
+        fields = {**children, "element_id": pa.array(bad, kind)}
+        lists = pa.ListArray.from_arrays(
+            target.offsets, pa.StructArray.from_arrays(list(fields.values()), list(fields))
+        )
+        with pytest.raises(DataError, match=message) as info:
+            element_ids(lists, "x.parquet")
+        assert "elements.element_id" in str(info.value) and "x.parquet" in str(info.value)

@@ -9,7 +9,7 @@ frame's updated map fused from that frame and the ones before it), scored the sa
 table per set; predictions, updates and reports stay in `--out`.
 
     python bench/fused_bench.py --world DEMO --runs RUN [RUN ...] [--sets val test] [--out fused_bench]
-        [--no-weigh-by-view] [--refine-passes N] [--online]
+        [--no-weigh-by-view] [--refine-passes N] [--online [--online-min-frames N [N ...]]]
 
 A run folder without `model.pt` names a demo folder's own predictions: `--runs DEMO/predictions/model` reads
 `DEMO/predictions/<set>_model.parquet`. Give each fusion or refinement setting its own `--out` (what is there is
@@ -51,9 +51,18 @@ def main() -> None:
         action="store_true",
         help="also the online update (FusionConfig.online): each frame's from the frames so far",
     )
+    parser.add_argument(
+        "--online-min-frames",
+        type=int,
+        nargs="+",
+        default=[FusionConfig.min_frames],
+        help="with --online, one online update per value of min_frames (rows `online<N>` beside the default's)",
+    )
     args = parser.parse_args()
     config = FusionConfig(weigh_by_view=not args.no_weigh_by_view)
-    fusions = {"fused": config, **({"online": replace(config, online=True)} if args.online else {})}
+    fusions = {"fused": config}
+    for n in args.online_min_frames if args.online else []:
+        fusions["online" if n == config.min_frames else f"online{n}"] = replace(config, online=True, min_frames=n)
     print(f"{date.today()}, {cpu_name()}, world {args.world}")
     for split in args.sets:
         pairs = args.world / "pairs" / split

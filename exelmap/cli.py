@@ -557,8 +557,18 @@ def update_command(
         float, typer.Option(help="Overlap (intersection over the smaller polygon) that makes two detections one.")
     ] = 0.5,
     merge_overlap: Annotated[
-        float, typer.Option(help="Overlap at which two crossing hypotheses, each joined from its detections, are one.")
+        float,
+        typer.Option(
+            help="Overlap at which two parallel crossing hypotheses, each joined from its detections, are one."
+        ),
     ] = 0.1,
+    fragment_overlap: Annotated[
+        float,
+        typer.Option(
+            help="Overlap at which two crossing hypotheses are one whatever their directions (pieces of one crossing "
+            "drawn at another angle; a map's crossings overlap at their corners by less)."
+        ),
+    ] = 0.25,
     workers: Annotated[int, typer.Option(help="Processes working on logs in parallel.")] = 1,
     executor: Annotated[str, typer.Option(help="local or ray (one Ray task per log).")] = "local",
     ray_address: Annotated[str | None, typer.Option(help="Ray cluster to join (default: a local instance).")] = None,
@@ -573,6 +583,7 @@ def update_command(
         min_score=min_score,
         assoc_overlap=assoc_overlap,
         merge_overlap=merge_overlap,
+        fragment_overlap=fragment_overlap,
         min_frames=min_frames,
         min_confidence=min_confidence,
         weigh_by_view=weigh_by_view,

@@ -694,9 +694,32 @@ def test_split_detections_of_one_crossing_are_merged() -> None:
     assert [c.frames_seen for c in merged] == [6, 6]
     assert merged[0].confidence == pytest.approx(0.6) and merged[1].confidence == pytest.approx(0.7)
     assert 10 < merged[0].points[0, :, 0].mean() < 11.6 and merged[1].points[0, :, 0].mean() == pytest.approx(20)
-    split = fuse(FusionConfig(merge_overlap=1.0))  # only identical outlines merge: the split stays
+    split = fuse(FusionConfig(merge_overlap=1.0, fragment_overlap=1.0))  # only identical outlines merge: it stays
     assert sorted(round(c.confidence, 6) for c in split) == [0.3, 0.3, 0.7]
     assert sum(c.accepted for c in split) == 1
+
+
+def test_a_crossing_seen_in_part_at_an_angle_is_one_crossing() -> None:
+    """Six frames, the ego still: a crossing at x = 10 (edges along y) detected whole in four frames and, in two,
+    as a piece with its edges drawn along x (the model's view of its near end). The piece overlaps the crossing by
+    0.31 of its area: under `assoc_overlap`, and not parallel. Apart, neither half reaches a mean vote of 0.5; as
+    the one crossing it is (an overlap above `FRAGMENT_OVERLAP`, which crossings of a map never reach at their
+    corners), it is flagged in all six frames, and keeps the whole detections' outline."""
+    whole = crossing(10, 0)
+    t = np.linspace(7, 11, 10)
+    piece = np.stack([np.stack([t, np.full(10, y), np.zeros(10)], 1) for y in (3.0, 1.5, 4.5)])
+    pred = _frames([[whole]] * 4 + [[piece]] * 2, [[(0.7, 0)]] * 6)
+    poses = np.repeat(np.eye(4)[None], 6, axis=0)
+    empty = _frames([[]] * 6, [[]] * 6)
+    from exelmap.synth.changes import polygon_crossing
+
+    stale = polygon_crossing(np.array([[0.0, 40, 0], [3, 40, 0], [3, 46, 0], [0, 46, 0]]), 7)
+    fused = fuse_log(
+        "log", np.arange(6), poses, empty, np.zeros(0, np.int64), pred, stale, (25.0, 25.0), FusionConfig()
+    )
+    assert len(fused) == 1 and fused[0].accepted and fused[0].frames_seen == 6
+    assert fused[0].confidence == pytest.approx(0.7)
+    assert np.abs(fused[0].points - whole).max() < 1e-6
 
 
 def test_crossings_of_a_real_map_that_meet_at_corners_stay_apart(fixtures: Path) -> None:

@@ -17,7 +17,9 @@ and seen in how many frames. Rules (`docs/format.md`, "update"):
   crossings overlap by `merge_overlap` and run parallel (within `PARALLEL_MAX_ANGLE_DEG`) are then one crossing,
   joined again from all their detections: detections a metre or two apart, each overlapping the first one less
   than `assoc_overlap`, had split it. Two crossings of a map overlap only where they meet at an angle, at
-  intersection corners.
+  intersection corners, and there by little; so hypotheses whose crossings overlap by `fragment_overlap` are one
+  crossing whatever their directions: pieces of it the network drew at another angle (edges along the road), each
+  flagged in a few frames only, had split it into hypotheses none of which reached `min_confidence`.
 - **Heights.** An inserted element lies on the road the stale map's lanes record: its heights are that surface's
   (linear over a triangulation of the lanes' boundary points) wherever it lies over them within `SURFACE_SNAP_M`
   of its detected height, the detections' elsewhere (off the lanes, or where the triangulation spans two levels,
@@ -28,10 +30,11 @@ and seen in how many frames. Rules (`docs/format.md`, "update"):
   element of its class that overlaps it most (ego frame, overlap ≥ `assoc_overlap`). A marking change's sides and
   new types are, per side, the type most of the flagging frames' matched predictions give it.
 - **Evidence** comes only from the frames in whose field of view the element lies: the frames whose prior holds
-  it (deletions, marking changes), or whose ±fov box holds the hypothesis' centroid (insertions). An element that
+  it (deletions, marking changes), or whose ±fov box holds the joined outline's centroid (insertions). An element that
   has left the view is no evidence either way.
 - **Votes.** In each of those frames: for an insertion, the highest `p_insert` among the frame's detections that
-  overlap the hypothesis (0 when nothing there: the model did not see it); for a deletion (marking change),
+  overlap the hypothesis' joined outline, or that it is joined from (0 when nothing there: the model did not see
+  it); for a deletion (marking change),
   `p_delete` (`p_marking`) of the matched prediction (0 when none matched: nothing claims it changed).
   Unflagged predictions and unmatched prior elements thus argue for "unchanged".
 - **Weights.** A frame's vote counts as much as its cameras see of the element (`weigh_by_view`): the element's
@@ -68,8 +71,8 @@ from exelmap.eval.visibility import MIN_DEPTH_M
 CLIP_TOLERANCE_M = 0.5  # a detected point this close to its frame's field-of-view edge may be cut there
 # Two crossing directions count as parallel when closer to parallel than to perpendicular. Two crossings of one map
 # overlap only where they meet at an angle (at intersection corners; in the real AV2 fixture maps by up to 0.16 of
-# the smaller one, at 55-90 degrees), so only parallel hypotheses are merged, and a joined crossing leaves out the
-# detections not parallel to its largest one.
+# the smaller one, at 55-90 degrees), so only parallel hypotheses are merged at `merge_overlap` (others at the larger
+# `fragment_overlap`), and a joined crossing leaves out the detections not parallel to its largest one.
 PARALLEL_MAX_ANGLE_DEG = 45.0
 # An inserted point takes the stale lanes' surface height when its detected height is this close to it; farther, the
 # surface there is not its road (a triangle spanning a bridge and the road under it) and the detection stays.
@@ -85,7 +88,11 @@ class FusionConfig:
         min_score: detections with a lower element score are ignored.
         assoc_overlap: overlap (intersection over the smaller polygon) that makes two detections, or a detection
             and a stale element, one element.
-        merge_overlap: overlap at which two crossing hypotheses, each joined from its detections, are one crossing.
+        merge_overlap: overlap at which two parallel crossing hypotheses, each joined from its detections, are one
+            crossing.
+        fragment_overlap: overlap at which two crossing hypotheses are one crossing whatever their directions:
+            pieces of one crossing that the network drew at another angle. Crossings of a map overlap only at
+            their corners, in the real AV2 fixture maps by at most 0.16.
         min_frames: frames that must flag a change for it to be accepted.
         min_confidence: weighted mean vote over the frames of evidence needed to accept a change.
         weigh_by_view: weigh each frame's vote by the element's image area in its cameras (else all weigh 1).
@@ -98,6 +105,7 @@ class FusionConfig:
     min_score: float = 0.3
     assoc_overlap: float = 0.5
     merge_overlap: float = 0.1
+    fragment_overlap: float = 0.25
     min_frames: int = 2
     min_confidence: float = 0.5
     weigh_by_view: bool = True
@@ -105,11 +113,11 @@ class FusionConfig:
 
     def validate(self) -> None:
         """Raise `UsageError` for values outside their ranges."""
-        for name in ("min_score", "assoc_overlap", "merge_overlap", "min_confidence"):
+        for name in ("min_score", "assoc_overlap", "merge_overlap", "fragment_overlap", "min_confidence"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise UsageError(f"{name} must be within [0, 1], got {value}")
-        for name in ("assoc_overlap", "merge_overlap"):
+        for name in ("assoc_overlap", "merge_overlap", "fragment_overlap"):
             if getattr(self, name) == 0.0:
                 raise UsageError(f"{name} must be above 0")
         if self.min_frames < 1:
@@ -424,13 +432,14 @@ def _insertions(
         mine = np.asarray(mine)
         rep = int(mine[np.argmax(areas[mine])])
         kind = int(pred.kind[candidates[rep]])
-        centroid = polygons[rep].centroid
+        shape = outlines(points[None])[0]
+        centroid = shape.centroid
         c = np.array([centroid.x, centroid.y, points[:, :, 2].mean(), 1.0])
         in_view = np.abs((ego_SE3_city @ c)[:, :2]) <= np.asarray(fov)
         visible = np.nonzero(in_view.all(axis=1))[0]
         # Votes: in each frame of evidence, the highest p_insert among the detections overlapping the hypothesis.
         same_kind = np.nonzero(pred.kind[candidates] == kind)[0]
-        near = same_kind[overlap(np.full(len(same_kind), polygons[rep]), polygons[same_kind]) >= config.assoc_overlap]
+        near = same_kind[overlap(np.full(len(same_kind), shape), polygons[same_kind]) >= config.assoc_overlap]
         near = np.union1d(near, mine)
         vote = np.zeros(len(poses))
         np.maximum.at(vote, frame_of[candidates[near]], p_insert[near])
@@ -472,8 +481,9 @@ def _merge_crossings(
     config: FusionConfig,
 ) -> tuple[list[list[int]], list[NDArray[np.float64]]]:
     """Crossing hypotheses (`members`: detection indices, `kind` per detection) whose `geometry` outlines overlap
-    by `merge_overlap` or more and run within `PARALLEL_MAX_ANGLE_DEG` of each other are one crossing: merged, and
-    `join`ed again from all their detections, until none are left to merge."""
+    by `merge_overlap` or more and run within `PARALLEL_MAX_ANGLE_DEG` of each other, or by `fragment_overlap` or
+    more at any angle, are one crossing: merged, and `join`ed again from all their detections, until none are left
+    to merge."""
     while True:
         crossing = np.array([h for h, m in enumerate(members) if kind[m[0]] == PED_CROSSING])
         if len(crossing) < 2:
@@ -482,7 +492,8 @@ def _merge_crossings(
         shapes, direction = outlines(points), _long_axis(points)
         a, b = np.triu_indices(len(crossing), k=1)
         parallel = np.abs(np.sum(direction[a] * direction[b], axis=1)) >= np.cos(np.radians(PARALLEL_MAX_ANGLE_DEG))
-        touching = parallel & (overlap(shapes[a], shapes[b]) >= config.merge_overlap)
+        shared = overlap(shapes[a], shapes[b])
+        touching = (parallel & (shared >= config.merge_overlap)) | (shared >= config.fragment_overlap)
         if not touching.any():
             return members, geometry
         graph = coo_matrix(

@@ -702,21 +702,26 @@ def test_split_detections_of_one_crossing_are_merged() -> None:
 def test_a_crossing_seen_in_part_at_an_angle_is_one_crossing() -> None:
     """Six frames, the ego still: a crossing at x = 10 (edges along y) detected whole in four frames and, in two,
     as a piece with its edges drawn along x (the model's view of its near end). The piece overlaps the crossing by
-    0.31 of its area: under `assoc_overlap`, and not parallel. Apart, neither half reaches a mean vote of 0.5; as
-    the one crossing it is (an overlap above `FRAGMENT_OVERLAP`, which crossings of a map never reach at their
-    corners), it is flagged in all six frames, and keeps the whole detections' outline."""
+    0.375 of its area: under `assoc_overlap`, and at 90 degrees, so the parallel merge leaves it apart. Apart
+    (`fragment_overlap` 1), neither half reaches a mean vote of 0.5; as the one crossing it is (an overlap above
+    `fragment_overlap`, which the real AV2 maps' crossings do not reach at their corners), it is flagged in all six
+    frames, and keeps the whole detections' outline."""
     whole = crossing(10, 0)
-    t = np.linspace(7, 11, 10)
-    piece = np.stack([np.stack([t, np.full(10, y), np.zeros(10)], 1) for y in (3.0, 1.5, 4.5)])
+    t = np.linspace(6, 12, 10)  # 6 m along x, 2 m across: its long axis is x
+    piece = np.stack([np.stack([t, np.full(10, y), np.zeros(10)], 1) for y in (2.5, 1.5, 3.5)])
     pred = _frames([[whole]] * 4 + [[piece]] * 2, [[(0.7, 0)]] * 6)
     poses = np.repeat(np.eye(4)[None], 6, axis=0)
     empty = _frames([[]] * 6, [[]] * 6)
     from exelmap.synth.changes import polygon_crossing
 
     stale = polygon_crossing(np.array([[0.0, 40, 0], [3, 40, 0], [3, 46, 0], [0, 46, 0]]), 7)
-    fused = fuse_log(
-        "log", np.arange(6), poses, empty, np.zeros(0, np.int64), pred, stale, (25.0, 25.0), FusionConfig()
-    )
+
+    def fuse(config: FusionConfig) -> list:
+        return fuse_log("log", np.arange(6), poses, empty, np.zeros(0, np.int64), pred, stale, (25.0, 25.0), config)
+
+    apart = fuse(FusionConfig(fragment_overlap=1.0))
+    assert len(apart) == 2 and not any(c.accepted for c in apart)
+    fused = fuse(FusionConfig())
     assert len(fused) == 1 and fused[0].accepted and fused[0].frames_seen == 6
     assert fused[0].confidence == pytest.approx(0.7)
     assert np.abs(fused[0].points - whole).max() < 1e-6

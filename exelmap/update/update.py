@@ -48,7 +48,7 @@ from exelmap.synth.edits import city_to_wgs84
 from exelmap.synth.marking import shared_copies
 from exelmap.update.av2_map import Retype, apply_map_changes, max_id, read_map_text
 from exelmap.update.frames import updated_frames
-from exelmap.update.fusion import FusedChange, FusionConfig, Rigs, fuse_log, road_surface
+from exelmap.update.fusion import FusedChange, FusionConfig, Rigs, RoadSurface, fuse_log, road_surface
 
 KIND = "exelmap.update"
 OUTPUT_NAMES = ("changes.geojson", "update.json", "update.md", "predictions.parquet", "maps", "logs")
@@ -152,7 +152,8 @@ def update_log(
         timestamps, prior_ids = table["timestamp_ns"].to_numpy(), element_ids(table["prior"], where)
         fov = (float(cfg["fov_x"]), float(cfg["fov_y"]))
         rigs = Rigs.from_records(table["cameras"].to_pylist())
-        fused = fuse_log(log_id, timestamps, poses, prior, prior_ids, pred, stale, fov, config, rigs)
+        surface = road_surface(stale)
+        fused = fuse_log(log_id, timestamps, poses, prior, prior_ids, pred, stale, fov, config, rigs, surface)
         name, text, doc = stale_map_text(pairs, log_id, changes)
         next_id = max_id(doc) + 1
         accepted = [c for c in fused if c.accepted]
@@ -167,7 +168,19 @@ def update_log(
         min_length = float(cfg["min_piece_length"])
         if config.online:
             frames = online_frames(
-                log_id, timestamps, poses, prior, prior_ids, pred, stale, fov, config, rigs, min_length
+                log_id,
+                timestamps,
+                poses,
+                prior,
+                prior_ids,
+                pred,
+                stale,
+                fov,
+                config,
+                rigs,
+                min_length,
+                surface=surface,
+                whole=accepted,
             )
         else:
             frames = updated_frames(prior, prior_ids, poses, accepted, retyped, stale.element_id, fov, min_length)
@@ -205,29 +218,37 @@ def online_frames(
     config: FusionConfig,
     rigs: Rigs | None,
     min_length: float,
+    surface: RoadSurface | None = None,
+    whole: list[FusedChange] | None = None,
 ) -> FrameElements:
     """One log's updated map per frame, each fused from its frame and the frames before it only (`fuse_log` on
     frames 0..t, its accepted changes cropped into frame t by `updated_frames`): what a vehicle driving the log
     would know at each frame. The last frame's is the whole log's answer. Arguments as for `fuse_log`, with
-    `min_length` prepare's shortest piece; F fusions of up to F frames per log.
+    `min_length` prepare's shortest piece, `surface` `road_surface(stale)` (None: made here) and `whole` the
+    whole log's accepted changes where the caller has them (the last frame's; None: fused here); F fusions of up
+    to F frames per log.
     """
-    parts, surface = [], road_surface(stale)
+    parts, surface = [], surface or road_surface(stale)
+    last = len(timestamps) - 1
     for t in range(len(timestamps)):
-        seen = np.arange(t + 1)
-        fused = fuse_log(
-            log_id,
-            timestamps[seen],
-            city_SE3_ego[seen],
-            _frames(prior, 0, t + 1),
-            prior_ids[: prior.frame_offsets[t + 1]],
-            _frames(pred, 0, t + 1),
-            stale,
-            fov,
-            config,
-            rigs.take(seen) if rigs is not None else None,
-            surface,
-        )
-        accepted = [c for c in fused if c.accepted]
+        if t == last and whole is not None:
+            accepted = whole
+        else:
+            seen = np.arange(t + 1)
+            fused = fuse_log(
+                log_id,
+                timestamps[seen],
+                city_SE3_ego[seen],
+                _frames(prior, 0, t + 1),
+                prior_ids[: prior.frame_offsets[t + 1]],
+                _frames(pred, 0, t + 1),
+                stale,
+                fov,
+                config,
+                rigs.take(seen) if rigs is not None else None,
+                surface,
+            )
+            accepted = [c for c in fused if c.accepted]
         retyped = marking_boundaries(stale, accepted)
         here = slice(prior.frame_offsets[t], prior.frame_offsets[t + 1])
         parts.append(
